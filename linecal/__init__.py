@@ -1,0 +1,8 @@
+"""linecal: production-line IMU calibration on motorised gimbals."""
+
+from importlib.metadata import PackageNotFoundError, version
+
+try:
+    __version__ = version("linecal")
+except PackageNotFoundError:  # running from a source tree that was not installed
+    __version__ = "0.0.0+unknown"

@@ -1,0 +1,58 @@
+"""The ``linecal`` command. Each part registers its own sub-commands; heavy imports (CasADi, plotting)
+happen only when a command that needs them runs, so a station PC without them can run its commands."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+from collections.abc import Callable, Sequence
+
+from linecal import __version__
+from shared.errors import LinecalError
+
+#: Modules with a ``register(subparsers)`` function, in the order of ``linecal --help``.
+_COMMAND_MODULES = (
+    "services.calibration.cli",
+    "stations.cli",
+    "services.cli",
+    "linecal.demo_cli",
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="linecal", description="Production-line calibration of IMUs on motorised gimbals."
+    )
+    parser.add_argument("--version", action="version", version=f"linecal {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name in _COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name == name:  # that part is not built yet in this tree
+                continue
+            raise
+        module.register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(asctime)s %(levelname)-7s %(name)s: %(message)s",
+        stream=sys.stdout,
+    )
+    handler: Callable[[argparse.Namespace], int] = args.handler
+    try:
+        return handler(args)
+    except LinecalError as exc:
+        print(f"linecal {args.command}: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"linecal {args.command}: interrupted", file=sys.stderr)
+        return 130

@@ -1,0 +1,1 @@
+"""Line-server services: the calibration core, the solver service and the results service."""

@@ -1,0 +1,257 @@
+"""Accelerometer and magnetometer calibration (eq. 5-6) for batches of units.
+
+``min over K, b of sum_i (m - |K u_i - b|)^2`` over the static poses ``u_i`` of each unit, with ``K``
+diagonal (eq. 4) or symmetric 3x3 (the full model: cross-axis and soft-iron terms; a general 3x3 gain is
+not identifiable from magnitudes alone because a rotation of ``K`` leaves every ``|K u - b|`` unchanged).
+
+Each unit is solved in normalised variables so Ipopt sees numbers of order one whatever the ADC scale:
+with the closed-form guess ``(K0, b0)``, centre ``u0 = K0^-1 b0`` and radius ``s`` of the raw samples,
+``v_i = (u_i - u0) / s``, ``K = (m / s) Kt`` and ``b = m bt + K u0``, so that eq. 6 becomes
+``m^2 sum_i (1 - |Kt v_i - bt|)^2``: the same minimiser. Units of one batch are padded to a common pose
+count with zero-weight rows and handled as arrays, so the per-unit cost is mostly the solver's.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from services.calibration._checks import check_pose_count, check_samples, excitation, unexcited
+from services.calibration._ellipsoid import ellipsoid_guess
+from services.calibration._stacked import StackedSolver
+from services.calibration._uncertainty import field_jacobian, field_residuals, parameter_std
+from shared.errors import FitRefusedError
+from shared.limits import Limits
+from shared.records import FitFailure, FitQuality, SensorCalibration, Verdict
+from shared.sensor_model import (
+    DEFAULT_FIELD,
+    OUTPUT_UNITS,
+    FloatArray,
+    GainModel,
+    SensorKind,
+    bias_raw,
+)
+
+N_PARAMS = {GainModel.DIAGONAL: 6, GainModel.FULL: 9}
+_OFF_DIAGONAL = ((0, 1), (0, 2), (1, 2))
+#: Largest factor by which a fitted gain may differ from the closed-form guess before it is degenerate.
+MAX_GAIN_MOVE = 5.0
+
+
+def pose_bucket(n: int) -> int:
+    """Poses are padded (with zero weight) to a multiple of 16 so few solver shapes exist."""
+    return max(16, -(-n // 16) * 16)
+
+
+@dataclass(frozen=True)
+class FieldJob:
+    """One unit's static dataset: rows of raw ``(x, y, z)`` counts, one row per pose."""
+
+    sensor: SensorKind
+    raw: FloatArray
+    field: float | None = None
+    model: GainModel = GainModel.DIAGONAL
+    #: ADC rails ``(low, high)``; a value at or beyond a rail is saturated.
+    raw_range: tuple[float, float] | None = None
+    #: Optional initial guess ``(K, b)`` (report section 5); by default the closed-form ellipsoid fit.
+    initial: tuple[FloatArray, FloatArray] | None = None
+
+    @property
+    def m(self) -> float:
+        return self.field if self.field is not None else DEFAULT_FIELD[self.sensor]
+
+
+def gain_matrix(theta: ca.SX, model: GainModel) -> ca.SX:
+    t = theta
+    if model is GainModel.DIAGONAL:
+        return ca.diag(t[0:3])
+    return ca.vertcat(
+        ca.horzcat(t[0], t[3], t[4]), ca.horzcat(t[3], t[1], t[5]), ca.horzcat(t[4], t[5], t[2])
+    )
+
+
+def _gains_np(theta: FloatArray, model: GainModel) -> FloatArray:
+    """(B, p) parameters -> (B, 3, 3) gain matrices."""
+    K = np.zeros((theta.shape[0], 3, 3))
+    K[:, [0, 1, 2], [0, 1, 2]] = theta[:, :3]
+    if model is GainModel.FULL:
+        for col, (i, j) in enumerate(_OFF_DIAGONAL, start=3):
+            K[:, i, j] = K[:, j, i] = theta[:, col]
+    return K
+
+
+def _theta_np(K: FloatArray, b: FloatArray, model: GainModel) -> FloatArray:
+    parts = [K[:, [0, 1, 2], [0, 1, 2]]]
+    if model is GainModel.FULL:
+        parts.append(np.stack([K[:, i, j] for i, j in _OFF_DIAGONAL], axis=1))
+    parts.append(b)
+    return np.concatenate(parts, axis=1)
+
+
+def field_objective(model: GainModel, n_poses: int) -> ca.Function:
+    """Eq. 6 for one unit in normalised variables; parameters are the scaled poses and their weights."""
+    n_theta = N_PARAMS[model]
+    theta = ca.SX.sym("theta", n_theta)
+    p = ca.SX.sym("p", 4 * n_poses)
+    V = ca.reshape(p[: 3 * n_poses], n_poses, 3)
+    w = p[3 * n_poses:]
+    b = theta[n_theta - 3:]
+    C = V @ gain_matrix(theta, model).T - ca.repmat(b.T, n_poses, 1)
+    r = 1 - ca.sqrt(ca.sum2(C**2))
+    return ca.Function("eq6", [theta, p], [ca.sum1(w * r**2)])
+
+
+def normalise(
+    raw: FloatArray, w: FloatArray, m: FloatArray, K0: FloatArray, b0: FloatArray, model: GainModel
+) -> tuple[FloatArray, FloatArray, tuple[FloatArray, FloatArray, FloatArray]]:
+    """Initial parameters (B, p), NLP parameters (B, 4 N) and the scaling ``(m, s, u0)`` (module doc)."""
+    u0 = np.linalg.solve(K0, b0[..., None])[..., 0]
+    s = np.median(np.linalg.norm(raw - u0[:, None, :], axis=-1), axis=1)
+    v = (raw - u0[:, None, :]) / s[:, None, None]
+    params = np.concatenate([v.transpose(0, 2, 1).reshape(len(v), -1), w], axis=1)
+    theta0 = _theta_np(K0 * (s / m)[:, None, None], (b0 - np.einsum("bij,bj->bi", K0, u0)) / m[:, None], model)
+    return theta0, params, (m, s, u0)
+
+
+def denormalise(
+    theta: FloatArray, scaling: tuple[FloatArray, FloatArray, FloatArray], model: GainModel
+) -> tuple[FloatArray, FloatArray]:
+    """``K`` (B, 3, 3) and ``b`` (B, 3) in physical units from normalised parameters."""
+    m, s, u0 = scaling
+    K = _gains_np(theta, model) * (m / s)[:, None, None]
+    return K, m[:, None] * theta[:, -3:] + np.einsum("bij,bj->bi", K, u0)
+
+
+class FieldFitter:
+    """Fits many units' accelerometers or magnetometers per call; solvers are built once and kept."""
+
+    def __init__(self, limits: Limits | None = None) -> None:
+        self._limits = limits or Limits()
+        self._solvers: dict[tuple[GainModel, int], StackedSolver] = {}
+
+    def solver(self, model: GainModel, n_poses: int) -> StackedSolver:
+        key = (model, pose_bucket(n_poses))
+        if key not in self._solvers:
+            self._solvers[key] = StackedSolver(field_objective(model, key[1]))
+        return self._solvers[key]
+
+    def fit(self, jobs: Sequence[FieldJob]) -> list[SensorCalibration | FitFailure]:
+        """Fit every job; each gets a calibration (PASS or FAIL) or a failure with its reason."""
+        out: list[SensorCalibration | FitFailure | None] = [None] * len(jobs)
+        groups: dict[tuple[GainModel, int], list[int]] = {}
+        for i, job in enumerate(jobs):
+            what = f"{job.sensor.value} dataset"
+            try:
+                check_samples(np.asarray(job.raw, dtype=float), what, job.raw_range)
+                check_pose_count(len(job.raw), N_PARAMS[job.model], what)
+            except FitRefusedError as exc:
+                out[i] = FitFailure(sensor=job.sensor, model=job.model, reason=str(exc))
+                continue
+            groups.setdefault((job.model, pose_bucket(len(job.raw))), []).append(i)
+        for (model, n_b), members in groups.items():
+            for i, result in zip(members, self._fit_group(model, n_b, [jobs[i] for i in members]), strict=True):
+                out[i] = result
+        return [o for o in out if o is not None]
+
+    def _fit_group(
+        self, model: GainModel, n_b: int, jobs: list[FieldJob]
+    ) -> list[SensorCalibration | FitFailure]:
+        B = len(jobs)
+        raw = np.empty((B, n_b, 3))
+        w = np.zeros((B, n_b))
+        for j, job in enumerate(jobs):
+            n = len(job.raw)
+            raw[j, :n] = job.raw
+            raw[j, n:] = job.raw[0]  # padding: a real pose with zero weight keeps every norm finite
+            w[j, :n] = 1.0
+        m = np.array([job.m for job in jobs])
+        results: list[SensorCalibration | FitFailure | None] = [None] * B
+        ratio, directions = excitation(raw, w)
+        K0, b0, on_ellipsoid = ellipsoid_guess(raw, w, m, model)
+        for j, job in enumerate(jobs):
+            if job.initial is not None:
+                Kj = np.asarray(job.initial[0], dtype=float)
+                K0[j] = np.diag(Kj) if Kj.ndim == 1 else Kj
+                b0[j] = np.asarray(job.initial[1], dtype=float)
+                on_ellipsoid[j] = True
+        for j, job in enumerate(jobs):
+            what = f"{job.sensor.value} dataset"
+            refusal = unexcited(ratio[j], directions[j], what)
+            if refusal is None and not on_ellipsoid[j]:
+                refusal = FitRefusedError(
+                    f"{what}: the raw samples do not lie on an ellipsoid (the closed-form fit is not "
+                    "positive definite); expected a stationary sensor in one homogeneous field seen from "
+                    "many orientations. Check that the sensor was still at every pose and that no pose is "
+                    "an outlier."
+                )
+            if refusal is not None:
+                results[j] = FitFailure(sensor=job.sensor, model=model, reason=str(refusal))
+        live = [j for j in range(B) if results[j] is None]
+        if live:
+            sol = self._solve(model, n_b, raw[live], w[live], m[live], K0[live], b0[live])
+            for k, j in enumerate(live):
+                got = sol[k]
+                results[j] = (
+                    FitFailure(sensor=jobs[j].sensor, model=model, reason=f"{jobs[j].sensor.value} dataset: {got}")
+                    if isinstance(got, str) else self._record(jobs[j], *got)
+                )
+        return [r for r in results if r is not None]
+
+    def _solve(
+        self, model: GainModel, n_b: int, raw: FloatArray, w: FloatArray, m: FloatArray,
+        K0: FloatArray, b0: FloatArray,
+    ) -> list[tuple[FloatArray, FloatArray, FloatArray, FloatArray, str, int] | str]:
+        theta0, params, scaling = normalise(raw, w, m, K0, b0, model)
+        sol = self.solver(model, n_b).solve(theta0, params)
+        K, b = denormalise(sol.theta, scaling, model)
+        resid = field_residuals(raw, K, b, m)
+        std = parameter_std(field_jacobian(raw, K, b, model), resid, w)
+        out: list[tuple[FloatArray, FloatArray, FloatArray, FloatArray, str, int] | str] = []
+        # Eq. 6 has the trap K -> 0, |b| = m that zeroes every residual; a gain that ends far from the
+        # closed-form guess (Kt = 1) has fallen into it.
+        drift = np.abs(sol.theta[:, :3])
+        for j in range(len(raw)):
+            if not sol.converged[j]:
+                out.append("Ipopt did not converge; no calibration is given. The poses may be too few or "
+                           "inconsistent (a moving or disturbed sensor).")
+            elif np.any(drift[j] < 1 / MAX_GAIN_MOVE) or np.any(drift[j] > MAX_GAIN_MOVE):
+                out.append(
+                    "the fit collapsed to a degenerate solution (a gain moved by more than a factor "
+                    f"{MAX_GAIN_MOVE:g} from the closed-form ellipsoid fit, towards K = 0, |b| = m); the poses do "
+                    "not describe one field seen from many orientations. Check the sensor and the poses."
+                )
+            else:
+                n = int(w[j].sum())
+                out.append((K[j], b[j], resid[j, :n], std[j], sol.status, sol.iterations))
+        return out
+
+    def _record(
+        self, job: FieldJob, K: FloatArray, b: FloatArray, residuals: FloatArray, std: FloatArray,
+        status: str, iterations: int,
+    ) -> SensorCalibration:
+        model = job.model
+        rms = float(np.sqrt(np.mean(residuals**2)))
+        max_abs = float(np.max(np.abs(residuals)))
+        limits = getattr(self._limits, job.sensor.value)
+        checks = limits.evaluate(np.diag(K).tolist(), b.tolist(), rms, max_abs)
+        gain: list[float | None] | list[list[float]]
+        gain_std: list[float] | list[list[float]]
+        if model is GainModel.DIAGONAL:
+            gain, gain_std = np.diag(K).tolist(), std[:3].tolist()
+        else:
+            gain, gain_std = K.tolist(), _gains_np(std[None, :6], model)[0].tolist()
+        quality = FitQuality(
+            n_samples=len(residuals), rms=rms, max_abs_residual=max_abs, gain_std=gain_std,
+            bias_std=std[-3:].tolist(), solver_status=status, iterations=iterations,
+            residual_unit=OUTPUT_UNITS[job.sensor],
+            note="" if len(residuals) > N_PARAMS[model]
+            else "as many poses as parameters: the uncertainty cannot be estimated (NaN)",
+        )
+        return SensorCalibration(
+            sensor=job.sensor, model=model, gain=gain, bias=b.tolist(), bias_raw=bias_raw(K, b).tolist(),
+            output_unit=OUTPUT_UNITS[job.sensor], quality=quality,
+            verdict=Verdict.PASS if all(c.passed for c in checks) else Verdict.FAIL, checks=checks,
+        )

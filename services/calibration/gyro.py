@@ -1,0 +1,278 @@
+"""Gyroscope calibration (eq. 7-8) for batches of units.
+
+For each axis ``a`` the unit is rotated by a known angle ``r`` about ``a``; with sampling period ``T``,
+
+    min over k_a of [r - T sum_t (k_a u_a,t - b_a,t)]^2                        (7)
+    b_a,t = b_a,0 + t/n (b_a,n - b_a,0)                                         (8)
+
+where ``b_a,0`` and ``b_a,n`` come from the stationary means before and after the rotation (the first and
+last rows of the dataset). With ``c = K u - b`` (eq. 1) a still sensor reads ``c = 0``, so the bias in
+output units is ``b_a,t = k_a ubar_a,t``, ``ubar`` the raw stationary mean interpolated by eq. 8.
+
+The full model replaces the three gains by a 3x3 matrix ``K`` from the three rotations:
+``min over K of sum_a |r_a e_a - K S_a|^2`` with ``S_a = T sum_t (u_t - ubar_t)`` the bias-free integral
+of rotation ``a``; it captures cross-axis sensitivity and misalignment.
+
+Eq. 7 is quadratic in ``k``: Ipopt solves it in one Newton step, and the tests check it against the
+closed form. Uncertainty: the white noise of the rate samples (from successive differences) integrated
+over the rotation, ``sd(S) = T sd(u) sqrt(n)``, propagated to the gains.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from services.calibration._checks import AXES, check_gyro_rotation, check_samples
+from services.calibration._stacked import StackedSolver
+from shared.errors import FitRefusedError
+from shared.limits import Limits
+from shared.records import FitFailure, FitQuality, SensorCalibration, Verdict
+from shared.sensor_model import OUTPUT_UNITS, FloatArray, GainModel, SensorKind
+
+
+def sample_bucket(n: int) -> int:
+    return max(64, -(-n // 64) * 64)
+
+
+@dataclass(frozen=True)
+class GyroRotation:
+    """One rotation dataset: first and last rows are the stationary means, the rows between are logged
+    during the rotation, all raw counts ``(x, y, z)``."""
+
+    raw: FloatArray
+    angle_deg: float = 180.0
+    period_s: float = 1.0 / 256.0
+    #: Standard deviation of the raw rate per axis, measured on the stationary samples, if known.
+    noise_sd: FloatArray | None = None
+
+
+@dataclass(frozen=True)
+class GyroJob:
+    """One unit's gyroscope: a rotation about one or more axes (0 = x, 1 = y, 2 = z)."""
+
+    rotations: Mapping[int, GyroRotation]
+    model: GainModel = GainModel.DIAGONAL
+    raw_range: tuple[float, float] | None = None
+    limits_key: str = field(default="gyro")
+
+
+def interpolated_bias(raw: FloatArray) -> FloatArray:
+    """Eq. 8 in raw counts for every row: from the first row's mean to the last row's mean."""
+    n = raw.shape[0] - 1
+    t = np.arange(n + 1)[:, None] / n
+    return np.asarray(raw[0] + t * (raw[-1] - raw[0]), dtype=float)
+
+
+def rate_noise(raw: FloatArray) -> FloatArray:
+    """White-noise standard deviation per axis from second differences of the rotation samples.
+
+    Second differences cancel the smooth part of the motion (var = 6 sd^2 for white noise); the median
+    keeps the jerk at the start and end of a move from dominating. Used when the stationary samples
+    themselves are not at hand (a file holds only their means).
+    """
+    d2 = np.diff(raw[1:-1], n=2, axis=0)
+    if len(d2) < 2:
+        return np.zeros(3)
+    mad = np.median(np.abs(d2 - np.median(d2, axis=0)), axis=0)
+    return np.asarray(1.4826 * mad / np.sqrt(6.0), dtype=float)
+
+
+def eq7_objective(n_samples: int) -> ca.Function:
+    """Eq. 7 for one axis, divided by r^2, in the gain scaled by a nominal ``k_s``.
+
+    Parameters: raw rate ``u`` (n), eq. 8 raw bias ``ubar`` (n), weights (n), ``T k_s / r``.
+    """
+    kt = ca.SX.sym("kt")
+    p = ca.SX.sym("p", 3 * n_samples + 1)
+    u, ubar, w = p[:n_samples], p[n_samples:2 * n_samples], p[2 * n_samples:3 * n_samples]
+    scale = p[3 * n_samples]
+    integral = scale * ca.sum1(w * (kt * u - kt * ubar))
+    return ca.Function("eq7", [kt, p], [(1 - integral) ** 2])
+
+
+def full_objective() -> ca.Function:
+    """``sum_a |r_a e_a - K S_a|^2 / r_a^2`` with ``K = k_s Kt``; parameters ``S`` (9), ``r`` (3), ``k_s``."""
+    kt = ca.SX.sym("Kt", 9)
+    p = ca.SX.sym("p", 13)
+    K = ca.reshape(kt, 3, 3) * p[12]
+    S = ca.reshape(p[:9], 3, 3)
+    r = p[9:12]
+    err = (ca.diag(r) - K @ S) @ ca.diag(1 / r)
+    return ca.Function("gyro_full", [kt, p], [ca.sumsqr(err)])
+
+
+@dataclass
+class _Axis:
+    job: int
+    axis: int
+    rotation: GyroRotation
+    raw: FloatArray
+    ubar: FloatArray
+    integral: FloatArray  # S: T sum_t (u_t - ubar_t), all three axes, raw counts * s
+    noise: FloatArray
+
+
+class GyroFitter:
+    """Fits many units' gyroscopes per call; one solver per sample-count bucket, built once."""
+
+    def __init__(self, limits: Limits | None = None) -> None:
+        self._limits = limits or Limits()
+        self._axis_solvers: dict[int, StackedSolver] = {}
+        self._full_solver: StackedSolver | None = None
+
+    def axis_solver(self, n_samples: int) -> StackedSolver:
+        n_b = sample_bucket(n_samples)
+        if n_b not in self._axis_solvers:
+            self._axis_solvers[n_b] = StackedSolver(eq7_objective(n_b))
+        return self._axis_solvers[n_b]
+
+    def fit(self, jobs: Sequence[GyroJob]) -> list[SensorCalibration | FitFailure]:
+        failures: dict[int, str] = {}
+        axes: list[_Axis] = []
+        for i, job in enumerate(jobs):
+            try:
+                axes.extend(self._prepare(i, job))
+            except FitRefusedError as exc:
+                failures[i] = str(exc)
+        gains: dict[tuple[int, int], float] = {}
+        converged: dict[int, bool] = {}
+        by_bucket: dict[int, list[_Axis]] = {}
+        for a in axes:
+            by_bucket.setdefault(sample_bucket(len(a.raw)), []).append(a)
+        status: dict[int, tuple[str, int]] = {}
+        for n_b, group in by_bucket.items():
+            k, ok, st, it = self._solve_axes(n_b, group)
+            for a, kj, okj in zip(group, k, ok, strict=True):
+                gains[(a.job, a.axis)] = kj
+                converged[a.job] = converged.get(a.job, True) and bool(okj)
+                status[a.job] = (st, it)
+        full_jobs = [i for i, j in enumerate(jobs) if j.model is GainModel.FULL and i not in failures]
+        full_K = self._solve_full(full_jobs, axes) if full_jobs else {}
+        results: list[SensorCalibration | FitFailure] = []
+        for i, job in enumerate(jobs):
+            if i in failures:
+                results.append(FitFailure(sensor=SensorKind.GYRO, model=job.model, reason=failures[i]))
+                continue
+            mine = [a for a in axes if a.job == i]
+            solved = converged.get(i, False) and (job.model is GainModel.DIAGONAL or full_K.get(i) is not None)
+            if not solved:
+                results.append(FitFailure(
+                    sensor=SensorKind.GYRO, model=job.model,
+                    reason="Ipopt did not converge on the gyroscope fit; no calibration is given.",
+                ))
+                continue
+            st, it = status[i]
+            results.append(self._record(job, mine, gains, full_K.get(i), st, it))
+        return results
+
+    def _prepare(self, i: int, job: GyroJob) -> list[_Axis]:
+        if not job.rotations:
+            raise FitRefusedError("gyroscope job has no rotation dataset; expected one per axis to calibrate.")
+        if job.model is GainModel.FULL and sorted(job.rotations) != [0, 1, 2]:
+            raise FitRefusedError(
+                "the full gyroscope model needs rotations about x, y and z; got "
+                + ", ".join(AXES[a] for a in sorted(job.rotations)) + ". Add the missing rotations or "
+                "use the diagonal model."
+            )
+        out = []
+        for axis, rot in sorted(job.rotations.items()):
+            what = f"gyro {AXES[axis]} rotation"
+            raw = np.asarray(rot.raw, dtype=float)
+            check_samples(raw, what, job.raw_range)
+            check_gyro_rotation(raw, axis, what)
+            if rot.angle_deg == 0 or rot.period_s <= 0:
+                raise FitRefusedError(f"{what}: angle {rot.angle_deg} deg and period {rot.period_s} s; expected a "
+                                 "non-zero angle and a positive sampling period.")
+            ubar = interpolated_bias(raw)
+            integral = rot.period_s * (raw - ubar).sum(axis=0)
+            noise = rate_noise(raw) if rot.noise_sd is None else np.asarray(rot.noise_sd, dtype=float)
+            out.append(_Axis(i, axis, rot, raw, ubar, integral, noise))
+        return out
+
+    def _solve_axes(self, n_b: int, group: list[_Axis]) -> tuple[list[float], np.ndarray, str, int]:
+        rows, theta0, scales = [], [], []
+        for a in group:
+            n = len(a.raw)
+            u = np.zeros(n_b)
+            ubar = np.zeros(n_b)
+            w = np.zeros(n_b)
+            u[:n], ubar[:n], w[:n] = a.raw[:, a.axis], a.ubar[:, a.axis], 1.0
+            # Nominal gain from the size of the rotation alone (no sign): the solver finds the rest.
+            k_s = abs(a.rotation.angle_deg) / (a.rotation.period_s * float(np.abs(u - ubar).sum()) or 1.0)
+            rows.append(np.r_[u, ubar, w, a.rotation.period_s * k_s / a.rotation.angle_deg])
+            theta0.append([1.0])
+            scales.append(k_s)
+        sol = self.axis_solver(n_b).solve(np.array(theta0), np.vstack(rows))
+        return (sol.theta[:, 0] * np.array(scales)).tolist(), sol.converged, sol.status, sol.iterations
+
+    def _solve_full(self, jobs: list[int], axes: list[_Axis]) -> dict[int, FloatArray | None]:
+        if self._full_solver is None:
+            self._full_solver = StackedSolver(full_objective())
+        params, theta0, scales = [], [], []
+        for i in jobs:
+            mine = sorted((a for a in axes if a.job == i), key=lambda a: a.axis)
+            S = np.column_stack([a.integral for a in mine])
+            r = np.array([a.rotation.angle_deg for a in mine])
+            k_s = float(np.mean(np.abs(r) / np.abs(np.diag(S))))
+            params.append(np.r_[S.ravel(order="F"), r, k_s])
+            theta0.append(np.diag(np.sign(r / np.diag(S))).ravel(order="F"))
+            scales.append(k_s)
+        sol = self._full_solver.solve(np.vstack(theta0), np.vstack(params))
+        return {
+            i: (sol.theta[j].reshape(3, 3, order="F") * scales[j] if sol.converged[j] else None)
+            for j, i in enumerate(jobs)
+        }
+
+    def _record(
+        self, job: GyroJob, mine: list[_Axis], gains: dict[tuple[int, int], float], K: FloatArray | None,
+        status: str, iterations: int,
+    ) -> SensorCalibration:
+        stationary = np.vstack([np.vstack([a.raw[0], a.raw[-1]]) for a in mine])
+        bias_raw = stationary.mean(axis=0)
+        gain: list[float | None] | list[list[float]]
+        gain_std: list[float] | list[list[float]]
+        if K is None:
+            diag: list[float | None] = [gains.get((mine[0].job, ax)) for ax in range(3)]
+            residuals = []
+            stds = [float("nan")] * 3
+            for a in mine:
+                k = gains[(a.job, a.axis)]
+                residuals.append(k * a.integral[a.axis] - a.rotation.angle_deg)  # final angle minus r
+                n = len(a.raw) - 2
+                sd_S = a.rotation.period_s * a.noise[a.axis] * np.sqrt(max(n, 1))
+                stds[a.axis] = abs(k) * sd_S / abs(a.integral[a.axis])
+            gain, gain_std = diag, stds
+            bias = [None if d is None else d * bias_raw[ax] for ax, d in enumerate(diag)]
+            gain_diag = diag
+        else:
+            S = np.column_stack([a.integral for a in mine])
+            r = np.array([a.rotation.angle_deg for a in mine])
+            residuals = list((K @ S - np.diag(r)).ravel())
+            S_inv = np.linalg.inv(S)
+            sd_S = np.column_stack([
+                a.rotation.period_s * a.noise * np.sqrt(max(len(a.raw) - 2, 1)) for a in mine
+            ])  # sd of S[k, l]
+            var = np.einsum("ik,lj,kl->ij", K**2, S_inv**2, sd_S**2)
+            gain, gain_std = K.tolist(), np.sqrt(var).tolist()
+            bias = (K @ bias_raw).tolist()
+            gain_diag = list(np.diag(K))
+        res = np.asarray(residuals, dtype=float)
+        rms = float(np.sqrt(np.mean(res**2)))
+        max_abs = float(np.max(np.abs(res)))
+        limits = getattr(self._limits, job.limits_key)
+        checks = limits.evaluate(gain_diag, [0.0 if b is None else b for b in bias], rms, max_abs)
+        quality = FitQuality(
+            n_samples=int(sum(len(a.raw) for a in mine)), rms=rms, max_abs_residual=max_abs,
+            gain_std=gain_std, bias_std=[float("nan")] * 3, solver_status=status, iterations=iterations,
+            residual_unit="deg (final integrated angle minus target)",
+            note="bias from the stationary means; it drifts, so its uncertainty is not estimated (NaN)",
+        )
+        return SensorCalibration(
+            sensor=SensorKind.GYRO, model=job.model, gain=gain, bias=bias, bias_raw=bias_raw.tolist(),
+            output_unit=OUTPUT_UNITS[SensorKind.GYRO], quality=quality,
+            verdict=Verdict.PASS if all(c.passed for c in checks) else Verdict.FAIL, checks=checks,
+        )

@@ -1,0 +1,1 @@
+"""What stations and services both import: errors, sensor model, records, wire contract, configuration."""

@@ -1,0 +1,82 @@
+"""The report's dataset files as CSV: a header row, one row per pose or sample.
+
+- ``accelMagData.csv``: one row per static pose, the mean raw counts ``ax,ay,az,mx,my,mz`` (and the
+  gimbal angles ``pan_deg,roll_deg,tilt_deg`` of the pose, for plots; ignored by the fit).
+- ``gyroXData.csv`` (and Y, Z): ``gx,gy,gz`` raw counts; the first and last rows are the stationary
+  means before and after the rotation, the rows between are logged during it (``t_s`` is the time).
+
+Other columns are ignored, so a file may carry more than a fit needs.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from shared.errors import DataError
+from shared.sensor_model import FloatArray, SensorKind
+
+COLUMNS: dict[SensorKind, tuple[str, str, str]] = {
+    SensorKind.ACCEL: ("ax", "ay", "az"),
+    SensorKind.MAG: ("mx", "my", "mz"),
+    SensorKind.GYRO: ("gx", "gy", "gz"),
+}
+ACCEL_MAG_FILE = "accelMagData.csv"
+GYRO_FILES = {0: "gyroXData.csv", 1: "gyroYData.csv", 2: "gyroZData.csv"}
+
+
+def parse_columns(text: str, columns: Sequence[str], source: str) -> FloatArray:
+    """The named columns of a CSV text as a float array (rows, len(columns))."""
+    reader = csv.reader(io.StringIO(text))
+    try:
+        header = [h.strip() for h in next(reader)]
+    except StopIteration:
+        raise DataError(f"{source}: the file is empty; expected a header row naming {', '.join(columns)}") \
+            from None
+    missing = [c for c in columns if c not in header]
+    if missing:
+        raise DataError(
+            f"{source}: no column {', '.join(missing)} in the header ({', '.join(header)}); expected "
+            f"columns {', '.join(columns)}. Rename the columns or pick the right sensor."
+        )
+    idx = [header.index(c) for c in columns]
+    rows: list[list[float]] = []
+    for line_no, row in enumerate(reader, start=2):
+        if not row or all(not cell.strip() for cell in row):
+            continue
+        try:
+            rows.append([float(row[i]) for i in idx])
+        except (ValueError, IndexError):
+            raise DataError(
+                f"{source}: line {line_no} has no number in column(s) {', '.join(columns)}: {row!r}; expected "
+                "numbers (NaN is allowed and refused later with its row)."
+            ) from None
+    if not rows:
+        raise DataError(f"{source}: the file has a header but no data rows")
+    return np.asarray(rows, dtype=float)
+
+
+def read_columns(path: Path, columns: Sequence[str]) -> FloatArray:
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise DataError(f"cannot read {path}: {exc.strerror}") from exc
+    return parse_columns(text, columns, str(path))
+
+
+def format_csv(columns: Mapping[str, FloatArray | Sequence[float]]) -> str:
+    """Columns of equal length as CSV text, full precision (repr) so a file round-trips exactly."""
+    names = list(columns)
+    data = [np.asarray(columns[n], dtype=float) for n in names]
+    lengths = {len(d) for d in data}
+    if len(lengths) != 1:
+        raise ValueError(f"columns differ in length: {dict(zip(names, map(len, data), strict=True))}")
+    out = io.StringIO()
+    out.write(",".join(names) + "\n")
+    for row in zip(*data, strict=True):
+        out.write(",".join(repr(float(v)) for v in row) + "\n")
+    return out.getvalue()
