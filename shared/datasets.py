@@ -68,7 +68,7 @@ def read_columns(path: Path, columns: Sequence[str]) -> FloatArray:
     return parse_columns(text, columns, str(path))
 
 
-def format_csv(columns: Mapping[str, FloatArray | Sequence[float]]) -> str:
+def format_csv(columns: Mapping[str, np.ndarray | Sequence[float]]) -> str:
     """Columns of equal length as CSV text, full precision (repr) so a file round-trips exactly."""
     names = list(columns)
     data = [np.asarray(columns[n], dtype=float) for n in names]

@@ -72,3 +72,59 @@ class FitFailure(Frozen):
     model: GainModel
     verdict: Verdict = Verdict.ERROR
     reason: str
+
+
+FORMAT = "linecal.calibration"
+FORMAT_VERSION = 1
+
+SensorResult = SensorCalibration | FitFailure
+
+
+class CalibrationRecord(Frozen):
+    """One unit's calibration from one run: what the results service files as ``calibration.json``."""
+
+    format: str = FORMAT
+    format_version: int = FORMAT_VERSION
+    unit_serial: str
+    station: str
+    line: str
+    run_id: str
+    slot: int
+    started_at: str
+    ended_at: str
+    routine_name: str
+    routine_hash: str
+    software_version: str
+    solver_version: str
+    accel: SensorResult
+    mag: SensorResult
+    gyro: SensorResult
+    verdict: Verdict
+
+    @staticmethod
+    def overall(results: list[SensorResult]) -> Verdict:
+        verdicts = {r.verdict for r in results}
+        if Verdict.ERROR in verdicts:
+            return Verdict.ERROR
+        return Verdict.FAIL if Verdict.FAIL in verdicts else Verdict.PASS
+
+
+def load_record(text: str | bytes) -> CalibrationRecord:
+    """Parse a ``calibration.json``; refuses a file of another format or an unknown version."""
+    import json
+
+    from shared.errors import DataError
+
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise DataError(f"calibration record is not JSON: {exc}") from exc
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
+        found = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
+        raise DataError(f"not a linecal calibration record (format {found!r}, expected {FORMAT!r})")
+    if doc.get("format_version") != FORMAT_VERSION:
+        raise DataError(
+            f"calibration record format version {doc.get('format_version')!r} is not known to this linecal "
+            f"(it reads version {FORMAT_VERSION}); upgrade linecal to read it."
+        )
+    return CalibrationRecord.model_validate(doc)

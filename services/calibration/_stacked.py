@@ -70,7 +70,7 @@ class StackedSolver:
         if batch not in self._solvers:
             # SX (expanded) solves about twice as fast as MX, but its build time grows steeply with size:
             # 1.3 s vs 0.2 s at 128 x 48 poses, 18 s vs 1.7 s at 128 x 416 (measured with bench/fits.py).
-            sym = ca.SX if self.n_param * batch <= _SX_LIMIT else ca.MX
+            sym: Any = ca.SX if self.n_param * batch <= _SX_LIMIT else ca.MX
             X = sym.sym("X", self.n_theta, batch)
             P = sym.sym("P", self.n_param, batch)
             f = ca.sum2(self._f.map(batch)(X, P))

@@ -113,7 +113,8 @@ def normalise(
     v = (raw - u0[:, None, :]) / s[:, None, None]
     params = np.concatenate([v.transpose(0, 2, 1).reshape(len(v), -1), w], axis=1)
     theta0 = _theta_np(K0 * (s / m)[:, None, None], (b0 - np.einsum("bij,bj->bi", K0, u0)) / m[:, None], model)
-    return theta0, params, (m, s, u0)
+    f64 = np.float64
+    return theta0.astype(f64), params.astype(f64), (m.astype(f64), np.asarray(s, dtype=f64), u0.astype(f64))
 
 
 def denormalise(
@@ -122,7 +123,7 @@ def denormalise(
     """``K`` (B, 3, 3) and ``b`` (B, 3) in physical units from normalised parameters."""
     m, s, u0 = scaling
     K = _gains_np(theta, model) * (m / s)[:, None, None]
-    return K, m[:, None] * theta[:, -3:] + np.einsum("bij,bj->bi", K, u0)
+    return K, np.asarray(m[:, None] * theta[:, -3:] + np.einsum("bij,bj->bi", K, u0), dtype=float)
 
 
 class FieldFitter:

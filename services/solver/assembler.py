@@ -1,0 +1,230 @@
+"""Runs from the bus to the report's datasets: follows each run's events and sample blocks.
+
+A run becomes datasets only when it is complete: its ``RunCompleted`` arrived, every segment the
+routine announced was received and every sample block of every slot is there (block numbers 0..n-1,
+in any order, duplicates ignored). Lost blocks are waited for a grace period, then the run is failed
+with the missing block numbers; an incomplete run is never fitted.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from shared.sensor_model import SensorKind
+from shared.unit_dataset import GyroDataset, UnitDataset
+from shared.wire.messages import RunAborted, RunCompleted, RunStarted, Segment, SegmentKind
+from shared.wire.samples import SampleBlockHeader
+
+_AXIS = {"x": 0, "y": 1, "z": 2}
+_COLS = {SensorKind.ACCEL: slice(0, 3), SensorKind.GYRO: slice(3, 6), SensorKind.MAG: slice(6, 9)}
+
+
+@dataclass(frozen=True)
+class RunReady:
+    started: RunStarted
+    completed: RunCompleted
+    datasets: list[UnitDataset]
+    #: Monotonic time of the run's last event, for latency figures.
+    ready_at: float
+
+
+@dataclass(frozen=True)
+class RunFailed:
+    station: str
+    run_id: str
+    serials: list[str]
+    reason: str
+
+
+Outcome = RunReady | RunFailed
+
+
+@dataclass
+class _Run:
+    station: str
+    started: RunStarted | None = None
+    segments: dict[int, Segment] = field(default_factory=dict)
+    blocks: dict[int, dict[int, tuple[np.ndarray, np.ndarray]]] = field(default_factory=dict)
+    completed: RunCompleted | None = None
+    completed_at: float = 0.0
+    duplicates: int = 0
+
+
+class RunAssembler:
+    def __init__(self, grace_s: float = 5.0) -> None:
+        self.grace_s = grace_s
+        self._runs: dict[str, _Run] = {}
+        self._finished: set[str] = set()
+        self.counters = {"blocks": 0, "duplicate_blocks": 0, "late_blocks": 0, "runs_ready": 0, "runs_failed": 0}
+
+    def in_progress(self) -> list[str]:
+        return sorted(self._runs)
+
+    def _run(self, station: str, run_id: str) -> _Run | None:
+        if run_id in self._finished:
+            return None
+        return self._runs.setdefault(run_id, _Run(station))
+
+    def on_block(self, station: str, header: SampleBlockHeader, seq: np.ndarray, data: np.ndarray) -> list[Outcome]:
+        run = self._run(station, header.run_id)
+        if run is None:
+            self.counters["late_blocks"] += 1
+            return []
+        self.counters["blocks"] += 1
+        per_slot = run.blocks.setdefault(header.slot, {})
+        if header.block in per_slot:
+            self.counters["duplicate_blocks"] += 1
+            return []
+        per_slot[header.block] = (seq, data)
+        return self._try_finish(header.run_id)
+
+    def on_event(self, station: str, event: RunStarted | Segment | RunCompleted | RunAborted) -> list[Outcome]:
+        run = self._run(station, event.run_id)
+        if run is None:
+            return []
+        if isinstance(event, RunStarted):
+            run.started = event
+        elif isinstance(event, Segment):
+            run.segments[event.index] = event
+        elif isinstance(event, RunCompleted):
+            run.completed = event
+            run.completed_at = time.monotonic()
+        else:
+            return [self._fail(event.run_id, f"the station aborted the run: {event.reason}")]
+        return self._try_finish(event.run_id)
+
+    def station_lost(self, station: str) -> list[Outcome]:
+        """The station's liveliness token went away: its unfinished runs will never complete."""
+        return [self._fail(rid, f"station {station} left the bus before the run completed (crashed or "
+                                "disconnected); nothing is fitted for it. Run the units again.")
+                for rid, run in list(self._runs.items()) if run.station == station and run.completed is None]
+
+    def poll(self) -> list[Outcome]:
+        """Fail completed runs whose missing blocks did not arrive within the grace period."""
+        now = time.monotonic()
+        out: list[Outcome] = []
+        for rid, run in list(self._runs.items()):
+            if run.completed is not None and now - run.completed_at > self.grace_s:
+                out.append(self._fail(rid, self._missing(run) or "the run's events are incomplete"))
+        return out
+
+    def _fail(self, run_id: str, reason: str) -> RunFailed:
+        run = self._runs.pop(run_id)
+        self._finished.add(run_id)
+        self.counters["runs_failed"] += 1
+        serials = [s.unit_serial for s in run.started.slots] if run.started else []
+        return RunFailed(run.station, run_id, serials, reason)
+
+    def _missing(self, run: _Run) -> str:
+        if run.started is None or run.completed is None:
+            return "the run's start or end event was not received"
+        problems = []
+        expected = run.started.segments_expected
+        if run.completed.segments != expected:
+            problems.append(f"the station measured {run.completed.segments} of {expected} segments")
+        got = sorted(run.segments)
+        if got != list(range(run.completed.segments)):
+            lost = sorted(set(range(run.completed.segments)) - set(got))
+            problems.append(f"segment event(s) {lost[:10]} were not received")
+        for slot, n in run.completed.blocks.items():
+            have = run.blocks.get(int(slot), {})
+            lost = sorted(set(range(n)) - set(have))
+            if lost:
+                problems.append(f"slot {slot}: {len(lost)} of {n} sample blocks lost ({lost[:10]})")
+        return "; ".join(problems)
+
+    def _try_finish(self, run_id: str) -> list[Outcome]:
+        run = self._runs[run_id]
+        if run.started is None or run.completed is None or self._missing(run):
+            if run.completed is not None and run.started is not None and \
+                    run.completed.segments != run.started.segments_expected:
+                return [self._fail(run_id, self._missing(run))]
+            return []
+        datasets = [self._dataset(run, slot.slot) for slot in run.started.slots]
+        del self._runs[run_id]
+        self._finished.add(run_id)
+        self.counters["runs_ready"] += 1
+        return [RunReady(run.started, run.completed, datasets, time.monotonic())]
+
+    def _dataset(self, run: _Run, slot: int) -> UnitDataset:
+        assert run.started is not None
+        info = next(s for s in run.started.slots if s.slot == slot)
+        blocks = run.blocks.get(slot, {})
+        if blocks:
+            seq = np.concatenate([blocks[i][0] for i in sorted(blocks)])
+            data = np.concatenate([blocks[i][1] for i in sorted(blocks)])
+            order = np.argsort(seq, kind="stable")
+            seq, data = seq[order], data[order]
+        else:
+            seq, data = np.zeros(0, dtype=np.int64), np.zeros((0, 9), dtype=np.int64)
+        ranges = {SensorKind.ACCEL: info.accel_range, SensorKind.GYRO: info.gyro_range,
+                  SensorKind.MAG: info.mag_range}
+        problems: dict[SensorKind, str] = {}
+
+        def samples(seg: Segment) -> np.ndarray:
+            r = next(r for r in seg.ranges if r.slot == slot)
+            lo, hi = np.searchsorted(seq, [r.first_seq, r.end_seq])
+            return data[lo:hi]
+
+        def saturated(kind: SensorKind, x: np.ndarray, where: str) -> None:
+            rails = ranges[kind]
+            if rails is not None and kind not in problems:
+                cols = x[:, _COLS[kind]]
+                hit = np.any((cols <= rails[0]) | (cols >= rails[1]), axis=0)
+                if hit.any():
+                    axes = ", ".join("xyz"[i] for i in np.flatnonzero(hit))
+                    problems[kind] = (f"{kind.value} axis {axes} saturated at the ADC rails {list(rails)} {where}; "
+                                      "a clipped sample carries no gain information. Lower the range setting "
+                                      "or the rotation speed.")
+
+        segs = [run.segments[i] for i in sorted(run.segments)]
+        poses, accel, mag = [], [], []
+        for seg in segs:
+            if seg.kind is not SegmentKind.STATIC:
+                continue
+            x = samples(seg)
+            if len(x) == 0:
+                problems.setdefault(SensorKind.ACCEL, f"no samples at pose {seg.index}")
+                problems.setdefault(SensorKind.MAG, f"no samples at pose {seg.index}")
+                continue
+            saturated(SensorKind.ACCEL, x, f"at pose {seg.index}")
+            saturated(SensorKind.MAG, x, f"at pose {seg.index}")
+            poses.append([seg.pose.pan_deg, seg.pose.roll_deg, seg.pose.tilt_deg])
+            accel.append(x[:, 0:3].mean(axis=0))
+            mag.append(x[:, 6:9].mean(axis=0))
+        gyro: dict[int, GyroDataset] = {}
+        by_step: dict[int, dict[SegmentKind, Segment]] = {}
+        for seg in segs:
+            if seg.kind is not SegmentKind.STATIC:
+                by_step.setdefault(seg.step, {})[seg.kind] = seg
+        for parts in by_step.values():
+            before, rot, after = (parts.get(k) for k in
+                                  (SegmentKind.STILL_BEFORE, SegmentKind.ROTATION, SegmentKind.STILL_AFTER))
+            if before is None or rot is None or after is None or rot.rotation_axis is None:
+                problems[SensorKind.GYRO] = "a gyro rotation lacks its stationary segment before or after"
+                continue
+            axis = _AXIS[rot.rotation_axis]
+            xb, xr, xa = samples(before), samples(rot), samples(after)
+            r = next(r for r in rot.ranges if r.slot == slot)
+            if len(xr) != r.end_seq - r.first_seq:
+                problems[SensorKind.GYRO] = (f"rotation {rot.rotation_axis}: {r.end_seq - r.first_seq - len(xr)} "
+                                             "samples missing (device gaps); the integral of eq. 7 needs them all")
+            if len(xb) < 2 or len(xa) < 2:
+                problems[SensorKind.GYRO] = f"rotation {rot.rotation_axis}: no stationary samples before or after"
+                continue
+            saturated(SensorKind.GYRO, xr, f"during rotation {rot.rotation_axis}")
+            g = slice(3, 6)
+            still = np.vstack([xb[:, g] - xb[:, g].mean(axis=0), xa[:, g] - xa[:, g].mean(axis=0)])
+            gyro[axis] = GyroDataset(
+                axis=axis, raw=np.vstack([xb[:, g].mean(axis=0), xr[:, g], xa[:, g].mean(axis=0)]).astype(float),
+                angle_deg=float(rot.rotation_angle_deg or 0.0), period_s=1.0 / info.rate_hz,
+                noise_sd=still.std(axis=0, ddof=1),
+            )
+        return UnitDataset(
+            unit_serial=info.unit_serial, slot=slot, poses_deg=np.asarray(poses, dtype=float).reshape(-1, 3),
+            accel=np.asarray(accel, dtype=float).reshape(-1, 3), mag=np.asarray(mag, dtype=float).reshape(-1, 3),
+            gyro=gyro, rate_hz=info.rate_hz, ranges=ranges, problems=problems,
+        )

@@ -1,0 +1,76 @@
+"""Fit many units' datasets in one go: every accelerometer, magnetometer and gyroscope of a batch."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from services.calibration.field import FieldFitter, FieldJob
+from services.calibration.gyro import GyroFitter, GyroJob, GyroRotation
+from shared.limits import Limits
+from shared.records import FitFailure, SensorResult
+from shared.sensor_model import GainModel, SensorKind
+from shared.unit_dataset import UnitDataset
+
+
+class FitSettings(BaseModel):
+    """How the line calibrates: field magnitudes (eq. 5), gain models and PASS/FAIL limits."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    #: Local gravity in m/s^2 (the report uses 9.8; set your site's value).
+    accel_field: float = Field(default=9.81, gt=0)
+    mag_field: float = Field(default=1.0, gt=0)
+    accel_model: GainModel = GainModel.DIAGONAL
+    mag_model: GainModel = GainModel.DIAGONAL
+    gyro_model: GainModel = GainModel.DIAGONAL
+    limits: Limits = Limits()
+
+
+@dataclass(frozen=True)
+class UnitFit:
+    dataset: UnitDataset
+    accel: SensorResult
+    mag: SensorResult
+    gyro: SensorResult
+
+
+class BatchFitter:
+    def __init__(self, settings: FitSettings) -> None:
+        self.settings = settings
+        self.field = FieldFitter(settings.limits)
+        self.gyro = GyroFitter(settings.limits)
+
+    def warm(self, n_poses: int, batch: int) -> None:
+        """Build the solvers for the routine's shape before the first run arrives."""
+        for model in {self.settings.accel_model, self.settings.mag_model}:
+            self.field.solver(model, n_poses).warm(batch)
+
+    def fit(self, datasets: list[UnitDataset]) -> list[UnitFit]:
+        s = self.settings
+        results: dict[SensorKind, list[SensorResult | None]] = {k: [None] * len(datasets) for k in SensorKind}
+        field_jobs: list[tuple[int, FieldJob]] = []
+        gyro_jobs: list[tuple[int, GyroJob]] = []
+        for i, d in enumerate(datasets):
+            for kind, raw, m, model in ((SensorKind.ACCEL, d.accel, s.accel_field, s.accel_model),
+                                        (SensorKind.MAG, d.mag, s.mag_field, s.mag_model)):
+                if kind in d.problems:
+                    results[kind][i] = FitFailure(sensor=kind, model=model, reason=d.problems[kind])
+                else:
+                    field_jobs.append((i, FieldJob(kind, raw, field=m, model=model, raw_range=d.ranges[kind])))
+            if SensorKind.GYRO in d.problems:
+                results[SensorKind.GYRO][i] = FitFailure(sensor=SensorKind.GYRO, model=s.gyro_model,
+                                                         reason=d.problems[SensorKind.GYRO])
+            else:
+                rotations = {a: GyroRotation(g.raw, g.angle_deg, g.period_s, g.noise_sd) for a, g in d.gyro.items()}
+                gyro_jobs.append((i, GyroJob(rotations, model=s.gyro_model)))
+        for (i, job), res in zip(field_jobs, self.field.fit([j for _, j in field_jobs]), strict=True):
+            results[job.sensor][i] = res
+        for (i, _), res in zip(gyro_jobs, self.gyro.fit([j for _, j in gyro_jobs]), strict=True):
+            results[SensorKind.GYRO][i] = res
+        out = []
+        for i, d in enumerate(datasets):
+            acc, mag, gyr = (results[k][i] for k in (SensorKind.ACCEL, SensorKind.MAG, SensorKind.GYRO))
+            assert acc is not None and mag is not None and gyr is not None
+            out.append(UnitFit(d, acc, mag, gyr))
+        return out

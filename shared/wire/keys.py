@@ -1,0 +1,79 @@
+"""Key expressions of the line (version ``v1``)::
+
+    linecal/v1/<line>/station/<sid>/alive      liveliness token of a station agent
+    linecal/v1/<line>/station/<sid>/state      gimbal state and routine progress (JSON)
+    linecal/v1/<line>/station/<sid>/samples    raw sample blocks (binary, see ``samples``)
+    linecal/v1/<line>/station/<sid>/events     run and segment lifecycle (JSON)
+    linecal/v1/<line>/solver/<wid>/alive       liveliness token of a solver
+    linecal/v1/<line>/solver/status            solver counters (JSON, queryable)
+    linecal/v1/<line>/results/store            results service: store a record, acknowledged (query)
+    linecal/v1/<line>/results/alive            liveliness token of the results service
+    linecal/v1/<line>/results/latest/<serial>  look-up: latest calibration of a unit (query)
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+from shared.errors import ConfigError
+
+ROOT = "linecal/v1"
+_CHUNK = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+
+
+def check_chunk(value: str, what: str) -> str:
+    """A line, station or unit name must be one plain key chunk: no ``/``, ``*``, ``$`` or spaces."""
+    if not _CHUNK.match(value):
+        raise ConfigError(
+            f"{what} {value!r} is not a valid name; expected 1-64 letters, digits, '_', '.' or '-'"
+        )
+    return value
+
+
+@dataclass(frozen=True)
+class LineKeys:
+    line: str
+
+    def __post_init__(self) -> None:
+        check_chunk(self.line, "line name")
+
+    @property
+    def base(self) -> str:
+        return f"{ROOT}/{self.line}"
+
+    def station(self, sid: str, leaf: str) -> str:
+        return f"{self.base}/station/{check_chunk(sid, 'station id')}/{leaf}"
+
+    def all_stations(self, leaf: str) -> str:
+        return f"{self.base}/station/*/{leaf}"
+
+    def solver_alive(self, wid: str) -> str:
+        return f"{self.base}/solver/{check_chunk(wid, 'solver id')}/alive"
+
+    @property
+    def solver_status(self) -> str:
+        return f"{self.base}/solver/status"
+
+    @property
+    def results_store(self) -> str:
+        return f"{self.base}/results/store"
+
+    @property
+    def results_alive(self) -> str:
+        return f"{self.base}/results/alive"
+
+    def results_latest(self, serial: str) -> str:
+        return f"{self.base}/results/latest/{check_chunk(serial, 'unit serial')}"
+
+    @property
+    def results_latest_all(self) -> str:
+        return f"{self.base}/results/latest/*"
+
+
+def station_of(key: str) -> str | None:
+    """The station id in a station key, or None."""
+    parts = key.split("/")
+    if len(parts) >= 6 and parts[3] == "station":
+        return parts[4]
+    return None

@@ -1,0 +1,109 @@
+"""JSON messages of the line: run and segment events, gimbal state (pydantic, frozen, versioned by key).
+
+A run is the calibration routine executed once on a gimbal for the units in its slots. Events are the
+only thing that tells the solver which samples belong to which pose: a ``Segment`` is published when a
+segment ends and names, per slot, the device sample range ``[first_seq, end_seq)`` it covers.
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
+
+ENCODING_JSON = "application/json"
+
+
+class Frozen(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class Pose(Frozen):
+    pan_deg: float = 0.0
+    roll_deg: float = 0.0
+    tilt_deg: float = 0.0
+
+
+class SlotInfo(Frozen):
+    slot: int = Field(ge=0)
+    unit_serial: str
+    rate_hz: float = Field(gt=0)
+    #: ADC rails (low, high) in raw counts per sensor; a value at a rail is saturated.
+    accel_range: tuple[int, int] | None = None
+    gyro_range: tuple[int, int] | None = None
+    mag_range: tuple[int, int] | None = None
+
+
+class SegmentKind(StrEnum):
+    STATIC = "static"
+    STILL_BEFORE = "still_before"
+    ROTATION = "rotation"
+    STILL_AFTER = "still_after"
+
+
+class SlotRange(Frozen):
+    slot: int
+    first_seq: int
+    end_seq: int
+
+
+class RunStarted(Frozen):
+    type: Literal["run_started"] = "run_started"
+    station: str
+    line: str
+    run_id: str
+    started_at: str
+    routine_name: str
+    routine_hash: str
+    routine: dict[str, Any]
+    software_version: str
+    slots: list[SlotInfo]
+    #: Number of segments the routine will publish; the run is complete only with all of them.
+    segments_expected: int
+
+
+class Segment(Frozen):
+    type: Literal["segment"] = "segment"
+    run_id: str
+    index: int = Field(ge=0)
+    step: int = Field(ge=0)
+    kind: SegmentKind
+    pose: Pose
+    #: For the three segments of a gyro step: the sensor axis rotated about and the signed angle.
+    rotation_axis: Literal["x", "y", "z"] | None = None
+    rotation_angle_deg: float | None = None
+    ranges: list[SlotRange]
+
+
+class RunCompleted(Frozen):
+    type: Literal["run_completed"] = "run_completed"
+    run_id: str
+    ended_at: str
+    segments: int
+    #: Sample blocks published per slot (slot -> count), so a receiver knows it has them all.
+    blocks: dict[int, int]
+
+
+class RunAborted(Frozen):
+    type: Literal["run_aborted"] = "run_aborted"
+    run_id: str
+    ended_at: str
+    reason: str
+
+
+Event = Annotated[RunStarted | Segment | RunCompleted | RunAborted, Field(discriminator="type")]
+EVENT = TypeAdapter(Event)
+
+
+class GimbalState(Frozen):
+    station: str
+    run_id: str | None
+    target: Pose
+    reported: Pose
+    moving: bool
+    step: int
+    steps: int
+    progress: float = Field(ge=0.0, le=1.0)
+    phase: str
+    t_s: float

@@ -1,0 +1,245 @@
+"""The station agent: runs the routine on its gimbal for the units in its slots and publishes it all.
+
+A run publishes ``RunStarted``, one ``Segment`` per static pose and three per gyro rotation (still
+before, rotation, still after), then ``RunCompleted`` with the number of sample blocks per slot. Any
+device error aborts the run with ``RunAborted`` and its reason; a run is never reported complete
+unless every segment was measured.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+import uuid
+from dataclasses import dataclass
+from datetime import UTC, datetime
+
+import numpy as np
+
+from linecal import __version__
+from shared.errors import DeviceError, LinecalError
+from shared.wire.messages import (
+    GimbalState,
+    Pose,
+    RunAborted,
+    RunCompleted,
+    RunStarted,
+    Segment,
+    SegmentKind,
+    SlotInfo,
+    SlotRange,
+)
+from stations.clock import Clock
+from stations.config import StationConfig
+from stations.gimbal import Gimbal
+from stations.imu.base import ImuSource
+from stations.kinematics import mounting_matrix, rot_x, rot_z, sensor_to_world
+from stations.maestro.driver import ServoController
+from stations.publisher import StationPublisher
+from stations.reader import SlotReader
+from stations.routine import GridStep, RotationStep, Routine
+
+log = logging.getLogger("linecal.station")
+
+_AXIS_INDEX = {"x": 0, "y": 1, "z": 2}
+
+
+def _utc() -> str:
+    return datetime.now(UTC).isoformat(timespec="milliseconds")
+
+
+@dataclass(frozen=True)
+class RunOutcome:
+    run_id: str
+    completed: bool
+    reason: str = ""
+
+
+def rotation_sign(step: RotationStep, mounting_deg: tuple[float, float, float]) -> float:
+    """+1 or -1: how a positive turn of the gimbal axis turns the sensor about ``step.axis``."""
+    p = step.pose
+    joint_world = {"pan": np.array([0.0, 0.0, 1.0]), "roll": rot_z(p.pan_deg) @ np.array([1.0, 0, 0]),
+                   "tilt": rot_z(p.pan_deg) @ rot_x(p.roll_deg) @ np.array([0.0, 1.0, 0])}[step.gimbal_axis]
+    # the joint axis is fixed in the frames after it, so the pose along the joint does not matter
+    R = sensor_to_world(p.pan_deg, p.roll_deg, p.tilt_deg, mounting_matrix(*mounting_deg))
+    along = float((R.T @ joint_world)[_AXIS_INDEX[step.axis]])
+    if abs(along) < 0.99:
+        raise LinecalError(
+            f"rotation about sensor {step.axis} by the {step.gimbal_axis} axis at {p} does not turn the sensor "
+            f"about {step.axis} (alignment {along:+.2f}); pick the gimbal axis and pose that do."
+        )
+    return 1.0 if along > 0 else -1.0
+
+
+class StationAgent:
+    def __init__(self, config: StationConfig, servos: ServoController, imus: dict[int, ImuSource],
+                 publisher: StationPublisher, clock: Clock, routine: Routine | None = None) -> None:
+        self.config = config
+        self.clock = clock
+        self.gimbal = Gimbal(config.gimbal, servos, clock)
+        self.servos = servos
+        self.publisher = publisher
+        self.routine = routine or config.routine()
+        self._abort = threading.Event()
+        self._abort_reason = ""
+        self.readers = {
+            s.slot: SlotReader(config.station, s.slot, imus[s.slot], publisher.samples, clock, s.block_samples,
+                               self._device_failed)
+            for s in config.slots
+        }
+        self._segments_done = 0
+        self._step = 0
+        self._run_id: str | None = None
+        self._last_state = 0.0
+        for r in self.readers.values():
+            r.start()
+
+    def _device_failed(self, reason: str) -> None:
+        self._abort_reason = reason
+        self._abort.set()
+
+    def abort(self, reason: str) -> None:
+        """Stop the current run at once (operator or shutdown)."""
+        self._device_failed(reason)
+
+    # -- state ---------------------------------------------------------------------------------------
+    def _publish_state(self, target: Pose, reported: Pose, moving: bool, phase: str, force: bool = False) -> None:
+        now = time.monotonic()
+        if not force and now - self._last_state < 0.05:
+            return
+        self._last_state = now
+        expected = max(self.routine.segments_expected(), 1)
+        self.publisher.state(GimbalState(
+            station=self.config.station, run_id=self._run_id, target=target, reported=reported, moving=moving,
+            step=self._step, steps=len(self.routine.steps), progress=min(self._segments_done / expected, 1.0),
+            phase=phase, t_s=self.clock.now(),
+        ))
+
+    def _move(self, pose: Pose, phase: str) -> Pose:
+        def on_poll(reported: Pose, moving: bool) -> None:
+            self._publish_state(pose, reported, moving, phase)
+            self._check_abort()
+
+        try:
+            arrived = self.gimbal.move(pose, self._abort, on_poll)
+        except DeviceError:
+            self._check_abort()
+            raise
+        self._check_abort()
+        self._publish_state(pose, arrived, False, phase, force=True)
+        return arrived
+
+    def _check_abort(self) -> None:
+        if self._abort.is_set():
+            raise DeviceError(self._abort_reason or "run aborted")
+
+    def _wait(self, seconds: float) -> None:
+        if not self.clock.sleep(seconds, self._abort):
+            self._check_abort()
+
+    # -- segments ------------------------------------------------------------------------------------
+    def _marks(self) -> dict[int, int]:
+        return {slot: r.mark() for slot, r in self.readers.items()}
+
+    def _segment(self, run_id: str, kind: SegmentKind, pose: Pose, first: dict[int, int],
+                 rotation: tuple[str, float] | None = None) -> None:
+        end = self._marks()
+        for slot in first:
+            if end[slot] <= first[slot]:
+                raise DeviceError(f"IMU slot {slot} delivered no samples during a {kind.value} segment at {pose}; "
+                                  "check its cable and that it streams.")
+        self.publisher.event(Segment(
+            run_id=run_id, index=self._segments_done, step=self._step, kind=kind, pose=pose,
+            rotation_axis=rotation[0] if rotation else None,  # type: ignore[arg-type]
+            rotation_angle_deg=rotation[1] if rotation else None,
+            ranges=[SlotRange(slot=s, first_seq=first[s], end_seq=end[s]) for s in sorted(first)],
+        ))
+        self._segments_done += 1
+
+    def _grid(self, run_id: str, step: GridStep) -> None:
+        for pose in step.poses():
+            here = self._move(pose, "static")
+            first = self._marks()
+            self._wait(step.dwell_s)
+            self._segment(run_id, SegmentKind.STATIC, here, first)
+
+    def _rotation(self, run_id: str, step: RotationStep) -> None:
+        sign = rotation_sign(step, self.config.gimbal.mounting_deg)
+        ax = self.config.gimbal.axis(step.gimbal_axis)
+        start_q = ax.to_qus(step.start_deg, step.gimbal_axis)
+        end_q = ax.to_qus(step.end_deg, step.gimbal_axis)
+        angle = sign * (ax.to_deg(end_q) - ax.to_deg(start_q))  # what the quantised targets really turn
+        rotation = (step.axis, angle)
+        start = self._move(step.start_pose(), "still")
+        first = self._marks()
+        self._wait(step.still_s)
+        self._segment(run_id, SegmentKind.STILL_BEFORE, start, first, rotation)
+        first = self._marks()
+        end = self._move(step.end_pose(), f"rotation {step.axis}")
+        self._segment(run_id, SegmentKind.ROTATION, end, first, rotation)
+        first = self._marks()
+        self._wait(step.still_s)
+        self._segment(run_id, SegmentKind.STILL_AFTER, end, first, rotation)
+
+    # -- run -----------------------------------------------------------------------------------------
+    def run(self, serials: dict[int, str]) -> RunOutcome:
+        """Run the routine once for the units in the slots (slot -> unit serial)."""
+        cfg = self.config
+        missing = [s.slot for s in cfg.slots if s.slot not in serials]
+        if missing:
+            raise LinecalError(f"no unit serial for slot(s) {missing}; give one per slot")
+        run_id = f"{cfg.station}-{datetime.now(UTC):%Y%m%dT%H%M%S}-{uuid.uuid4().hex[:6]}"
+        self._run_id = run_id
+        self._segments_done = 0
+        self._abort.clear()
+        self._abort_reason = ""
+        for r in self.readers.values():
+            if r.error:
+                self._abort_reason = r.error
+                self._abort.set()
+        try:
+            self._check_abort()
+            for slot, r in self.readers.items():
+                if not r.wait_first_sample(max(self.clock.real_seconds(5.0), 2.0)):
+                    raise DeviceError(f"IMU slot {slot} sends no samples; check its port and that it streams")
+            self.gimbal.configure()
+            for slot, r in self.readers.items():
+                r.begin_run(run_id, serials[slot])
+            self.publisher.event(RunStarted(
+                station=cfg.station, line=cfg.line, run_id=run_id, started_at=_utc(),
+                routine_name=self.routine.name, routine_hash=self.routine.digest(),
+                routine=self.routine.model_dump(mode="json"), software_version=__version__,
+                slots=[SlotInfo(slot=s.slot, unit_serial=serials[s.slot], rate_hz=self.readers[s.slot].source.rate_hz,
+                                accel_range=s.accel_range, gyro_range=s.gyro_range, mag_range=s.mag_range)
+                       for s in cfg.slots],
+                segments_expected=self.routine.segments_expected(),
+            ))
+            log.info("run %s started: units %s", run_id, ", ".join(serials[s] for s in sorted(serials)))
+            for i, step in enumerate(self.routine.steps):
+                self._step = i
+                if isinstance(step, GridStep):
+                    self._grid(run_id, step)
+                else:
+                    self._rotation(run_id, step)
+            blocks = {slot: r.end_run() for slot, r in self.readers.items()}
+            self.publisher.event(RunCompleted(run_id=run_id, ended_at=_utc(), segments=self._segments_done,
+                                              blocks=blocks))
+            self._publish_state(Pose(), Pose(), False, "done", force=True)
+            log.info("run %s completed: %d segments", run_id, self._segments_done)
+            return RunOutcome(run_id, True)
+        except LinecalError as exc:
+            for r in self.readers.values():
+                r.end_run()
+            reason = str(exc)
+            log.error("run %s aborted: %s", run_id, reason)
+            self.publisher.event(RunAborted(run_id=run_id, ended_at=_utc(), reason=reason))
+            return RunOutcome(run_id, False, reason)
+        finally:
+            self._run_id = None
+
+    def close(self) -> None:
+        for r in self.readers.values():
+            r.stop()
+        self.servos.close()
+        self.publisher.close()

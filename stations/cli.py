@@ -1,0 +1,141 @@
+"""Station commands: ``linecal station``, ``linecal gimbal ...``, ``linecal routine check``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def register(sub: Any) -> None:
+    st = sub.add_parser("station", help="run the station agent of one gimbal (headless)")
+    st.add_argument("--config", type=Path, required=True, help="station file (TOML)")
+    st.add_argument("--connect", action="append", metavar="ENDPOINT",
+                    help="router endpoint, e.g. tcp/10.0.0.1:7447 (overrides the file)")
+    st.add_argument("--runs", type=int, default=1, help="batches of units to run (0: until stopped)")
+    st.add_argument("--serial", action="append", default=[], metavar="SLOT=SERIAL",
+                    help="unit serial in a slot (simulated stations make their own)")
+    st.set_defaults(handler=_run_station)
+
+    gim = sub.add_parser("gimbal", help="manual control of a gimbal (move, home, status)")
+    acts = gim.add_subparsers(dest="action", required=True, metavar="ACTION")
+    for name, text in (("move", "move to angles"), ("home", "Go Home"), ("status", "positions and errors")):
+        p = acts.add_parser(name, help=text)
+        p.add_argument("--port", help="Maestro command port (device path or URL)")
+        p.add_argument("--config", type=Path, help="station file for the gimbal mapping and port")
+        p.add_argument("--device", type=int, help="Pololu protocol device number (compact protocol if unset)")
+        if name == "move":
+            for ax in ("pan", "roll", "tilt"):
+                p.add_argument(f"--{ax}", type=float, default=0.0, help=f"{ax} angle in degrees (default 0)")
+            p.add_argument("--no-wait", action="store_true", help="send the targets and return")
+        p.set_defaults(handler=_run_gimbal)
+
+    rt = sub.add_parser("routine", help="calibration routine files")
+    racts = rt.add_subparsers(dest="action", required=True, metavar="ACTION")
+    ck = racts.add_parser("check", help="validate a routine against the gimbal limits")
+    ck.add_argument("file", type=Path, nargs="?", help="routine TOML (default: the report's routine)")
+    ck.add_argument("--config", type=Path, help="station file whose gimbal limits apply")
+    ck.add_argument("--json", action="store_true")
+    ck.set_defaults(handler=_run_routine_check)
+
+
+def _parse_serials(items: list[str]) -> dict[int, str] | None:
+    from shared.errors import ConfigError
+
+    if not items:
+        return None
+    out = {}
+    for item in items:
+        slot, sep, serial = item.partition("=")
+        if not sep or not slot.isdigit() or not serial:
+            raise ConfigError(f"--serial {item!r}: expected SLOT=SERIAL, e.g. 0=IMU-00042")
+        out[int(slot)] = serial
+    return out
+
+
+def _run_station(args: argparse.Namespace) -> int:
+    import logging
+
+    from stations.config import load_station
+    from stations.runner import build_station
+
+    config = load_station(args.config)
+    if args.connect:
+        config = config.model_copy(update={"bus": config.bus.model_copy(update={"connect": args.connect})})
+    station = build_station(config)
+    log = logging.getLogger("linecal.station")
+    failures = 0
+    try:
+        i = 0
+        while args.runs == 0 or i < args.runs:
+            outcome = station.run(i, _parse_serials(args.serial))
+            failures += not outcome.completed
+            i += 1
+    except KeyboardInterrupt:
+        station.agent.abort("stopped by the operator")
+        log.info("stopping")
+    finally:
+        station.close()
+    return 1 if failures else 0
+
+
+def _gimbal(args: argparse.Namespace) -> Any:
+    from shared.errors import ConfigError
+    from stations.clock import ScaledClock
+    from stations.config import load_station
+    from stations.gimbal import Gimbal, GimbalConfig
+    from stations.maestro.driver import MaestroDriver
+
+    gimbal_cfg = GimbalConfig()
+    port, device = args.port, args.device
+    if args.config is not None:
+        cfg = load_station(args.config)
+        gimbal_cfg = cfg.gimbal
+        port = port or cfg.maestro.port
+        device = device if device is not None else cfg.maestro.device
+    if port is None:
+        raise ConfigError("no Maestro port: pass --port (e.g. /dev/ttyACM0) or --config STATION.toml")
+    return Gimbal(gimbal_cfg, MaestroDriver(port, device=device), ScaledClock(1.0))
+
+
+def _run_gimbal(args: argparse.Namespace) -> int:
+    from shared.wire.messages import Pose
+
+    gimbal = _gimbal(args)
+    try:
+        if args.action == "move":
+            pose = Pose(pan_deg=args.pan, roll_deg=args.roll, tilt_deg=args.tilt)
+            targets = gimbal.command(pose) if args.no_wait else gimbal.config.targets(pose)
+            if not args.no_wait:
+                gimbal.configure()
+                gimbal.move(pose)
+            print("targets (quarter-us): " + ", ".join(f"{k} {v}" for k, v in targets.items()))
+        elif args.action == "home":
+            gimbal.home()
+            print("Go Home sent")
+        pose, errors = gimbal.status()
+        print(f"position: pan {pose.pan_deg:.2f} deg, roll {pose.roll_deg:.2f} deg, tilt {pose.tilt_deg:.2f} deg")
+        print("errors: " + (", ".join(errors) if errors else "none"))
+    finally:
+        gimbal.servos.close()
+    return 0
+
+
+def _run_routine_check(args: argparse.Namespace) -> int:
+    from stations.config import load_station
+    from stations.gimbal import GimbalConfig
+    from stations.routine import check_routine, default_routine, load_routine
+
+    routine = load_routine(args.file) if args.file else default_routine()
+    gimbal = load_station(args.config).gimbal if args.config else GimbalConfig()
+    report = check_routine(routine, gimbal)
+    if args.json:
+        print(json.dumps(report.model_dump()))
+    else:
+        print(f"routine {routine.name}: {report.poses} static poses, {report.rotations} gyro rotations, "
+              f"{report.segments} segments, estimated cycle time {report.cycle_time_s:.0f} s")
+        for problem in report.problems:
+            print(f"  problem: {problem}", file=sys.stderr)
+    return 1 if report.problems else 0

@@ -1,0 +1,87 @@
+"""The station file (TOML): which gimbal, which ports, which IMU slots, which routine, which bus."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from shared.bus import BusConfig
+from shared.errors import ConfigError
+from shared.wire.keys import check_chunk
+from stations.gimbal import GimbalConfig
+from stations.imu.config import AdapterConfig
+from stations.imu.line import LineFormat
+from stations.routine import Routine, default_routine, load_routine
+from stations.sim.world import SimConfig
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class MaestroConfig(_Model):
+    port: str = "/dev/ttyACM0"
+    #: Pololu protocol device number; None for the compact protocol.
+    device: int | None = Field(default=None, ge=0, le=127)
+    baudrate: int = 115200
+    timeout_s: float = Field(default=0.2, gt=0)
+
+
+class SlotConfig(_Model):
+    slot: int = Field(ge=0)
+    port: str
+    adapter: AdapterConfig = LineFormat()
+    #: ADC rails of each sensor in raw counts (a value at a rail is saturated).
+    accel_range: tuple[int, int] = (-32768, 32767)
+    gyro_range: tuple[int, int] = (-32768, 32767)
+    mag_range: tuple[int, int] = (-2048, 2047)
+    #: Samples per published block.
+    block_samples: int = Field(default=128, ge=1, le=65536)
+
+
+class StationConfig(_Model):
+    station: str
+    line: str = "line"
+    bus: BusConfig = BusConfig(connect=["tcp/127.0.0.1:7447"])
+    maestro: MaestroConfig = MaestroConfig()
+    gimbal: GimbalConfig = GimbalConfig()
+    slots: list[SlotConfig] = Field(min_length=1)
+    #: Path of a routine TOML file (relative to the station file), or the report's routine by default.
+    routine_file: Path | None = None
+    simulator: SimConfig | None = None
+
+    @field_validator("station", "line")
+    @classmethod
+    def _chunk(cls, v: str) -> str:
+        return check_chunk(v, "name")
+
+    @field_validator("slots")
+    @classmethod
+    def _unique(cls, v: list[SlotConfig]) -> list[SlotConfig]:
+        numbers = [s.slot for s in v]
+        if len(set(numbers)) != len(numbers):
+            raise ValueError(f"slot numbers must be unique, got {numbers}")
+        return v
+
+    def routine(self) -> Routine:
+        return default_routine() if self.routine_file is None else load_routine(self.routine_file)
+
+
+def load_station(path: Path) -> StationConfig:
+    try:
+        doc = tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise ConfigError(f"cannot read station file {path}: {exc.strerror}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"station file {path} is not valid TOML: {exc}") from exc
+    if isinstance(doc.get("routine_file"), str):
+        doc["routine_file"] = str((path.parent / doc["routine_file"]).resolve())
+    sim = doc.get("simulator")
+    if isinstance(sim, dict) and isinstance(sim.get("truth_out"), str):
+        sim["truth_out"] = str((path.parent / sim["truth_out"]).resolve())
+    try:
+        return StationConfig.model_validate(doc)
+    except ValidationError as exc:
+        raise ConfigError(f"station file {path} is invalid:\n{exc}") from exc

@@ -1,0 +1,58 @@
+"""What a station puts on the bus: sample blocks, events, gimbal state, and its liveliness token."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import zenoh
+
+from shared.errors import BusError
+from shared.wire.keys import LineKeys
+from shared.wire.messages import ENCODING_JSON, GimbalState, RunAborted, RunCompleted, RunStarted, Segment
+from shared.wire.samples import ENCODING as SAMPLES_ENCODING
+from shared.wire.samples import SampleBlockHeader, encode_block
+
+log = logging.getLogger("linecal.station")
+
+
+class StationPublisher:
+    def __init__(self, session: zenoh.Session, line: str, station: str) -> None:
+        keys = LineKeys(line)
+        self.station = station
+        try:
+            # Samples and events must not be dropped: block the sender instead when the link is congested.
+            self._samples = session.declare_publisher(
+                keys.station(station, "samples"), encoding=zenoh.Encoding(SAMPLES_ENCODING),
+                congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
+            self._events = session.declare_publisher(
+                keys.station(station, "events"), encoding=zenoh.Encoding(ENCODING_JSON),
+                congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
+            self._state = session.declare_publisher(
+                keys.station(station, "state"), encoding=zenoh.Encoding(ENCODING_JSON),
+                congestion_control=zenoh.CongestionControl.DROP)
+            self._token = session.liveliness().declare_token(keys.station(station, "alive"))
+        except zenoh.ZError as exc:
+            raise BusError(f"station {station}: cannot declare its publishers: {exc}") from exc
+
+    def samples(self, header: SampleBlockHeader, seq: np.ndarray, data: np.ndarray) -> None:
+        self._put(self._samples, encode_block(header, seq, data))
+
+    def event(self, event: RunStarted | Segment | RunCompleted | RunAborted) -> None:
+        self._put(self._events, event.model_dump_json().encode())
+
+    def state(self, state: GimbalState) -> None:
+        self._put(self._state, state.model_dump_json().encode())
+
+    def _put(self, pub: zenoh.Publisher, payload: bytes) -> None:
+        try:
+            pub.put(payload)
+        except zenoh.ZError as exc:
+            raise BusError(f"station {self.station}: publishing on {pub.key_expr} failed: {exc}") from exc
+
+    def close(self) -> None:
+        for entity in (self._token, self._samples, self._events, self._state):
+            try:
+                entity.undeclare()
+            except zenoh.ZError:  # the session is already closed
+                pass

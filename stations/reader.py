@@ -1,0 +1,125 @@
+"""One thread per IMU slot: reads the adapter continuously and publishes the run's samples in blocks."""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Callable
+
+import numpy as np
+
+from shared.errors import LinecalError
+from shared.wire.samples import SampleBlockHeader
+from stations.clock import Clock
+from stations.imu.base import ImuSource
+
+log = logging.getLogger("linecal.station")
+
+#: Pause of the reader between reads of the device (real seconds).
+_POLL_S = 0.002
+
+BlockSink = Callable[[SampleBlockHeader, np.ndarray, np.ndarray], None]
+
+
+class SlotReader:
+    def __init__(self, station: str, slot: int, source: ImuSource, sink: BlockSink, clock: Clock,
+                 block_samples: int, on_error: Callable[[str], None]) -> None:
+        self.station = station
+        self.slot = slot
+        self.source = source
+        self._sink = sink
+        self._clock = clock
+        self._block_samples = block_samples
+        self._on_error = on_error
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._next_seq = 0
+        self._run: tuple[str, str] | None = None  # (run id, unit serial)
+        self._blocks = 0
+        self._pending_seq: list[np.ndarray] = []
+        self._pending_data: list[np.ndarray] = []
+        self._pending_n = 0
+        self._first_seen = threading.Event()
+        self.error: str | None = None
+        self._thread = threading.Thread(target=self._loop, name=f"imu slot {slot}", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def wait_first_sample(self, timeout_s: float) -> bool:
+        return self._first_seen.wait(timeout_s)
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self._read_once()
+                # pause even when data came: a busy reader would keep mark() from the lock
+                self._stop.wait(_POLL_S)
+            except LinecalError as exc:  # device or bus: the run cannot go on, the agent aborts it
+                self.error = f"IMU slot {self.slot}: {exc}"
+                log.error("%s", self.error)
+                self._on_error(self.error)
+                return
+
+    def _read_once(self) -> bool:
+        with self._lock:
+            block = self.source.read_available()
+            if len(block) == 0:
+                return False
+            self._first_seen.set()
+            self._next_seq = int(block.seq[-1]) + 1
+            if self._run is None:
+                return True  # between runs the device keeps streaming; nothing is published
+            self._pending_seq.append(block.seq)
+            self._pending_data.append(block.data)
+            self._pending_n += len(block)
+            if self._pending_n >= self._block_samples:
+                self._flush()
+            return True
+
+    def _flush(self) -> None:
+        if not self._pending_n or self._run is None:
+            return
+        seq = np.concatenate(self._pending_seq)
+        data = np.concatenate(self._pending_data)
+        self._pending_seq, self._pending_data, self._pending_n = [], [], 0
+        run_id, serial = self._run
+        header = SampleBlockHeader(
+            station=self.station, run_id=run_id, slot=self.slot, unit_serial=serial, block=self._blocks,
+            count=len(seq), rate_hz=self.source.rate_hz,
+            t0_s=self._clock.now() - (len(seq) - 1) / self.source.rate_hz,
+        )
+        self._blocks += 1
+        self._sink(header, seq, data)
+
+    def mark(self) -> int:
+        """The device sequence number of the next sample: a segment boundary.
+
+        Everything the device has sent so far is read first, so the boundary is now, not the time of the
+        reader's last pass.
+        """
+        try:
+            self._read_once()
+        except LinecalError as exc:
+            self.error = f"IMU slot {self.slot}: {exc}"
+            self._on_error(self.error)
+        with self._lock:
+            return self._next_seq
+
+    def begin_run(self, run_id: str, serial: str) -> None:
+        with self._lock:
+            self._run = (run_id, serial)
+            self._blocks = 0
+            self._pending_seq, self._pending_data, self._pending_n = [], [], 0
+
+    def end_run(self) -> int:
+        """Publish what is pending and stop publishing; returns the number of blocks of the run."""
+        with self._lock:
+            self._flush()
+            self._run = None
+            return self._blocks
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2)
+        self.source.close()

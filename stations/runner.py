@@ -1,0 +1,75 @@
+"""Assemble a station from its configuration: bus session, simulated hardware if configured, drivers,
+agent. The same code serves ``linecal station``, the demo and the tests."""
+
+from __future__ import annotations
+
+import logging
+from contextlib import suppress
+from dataclasses import dataclass
+
+import zenoh
+
+from shared.bus import open_session
+from shared.errors import LinecalError
+from stations.agent import RunOutcome, StationAgent
+from stations.clock import Clock, ScaledClock
+from stations.config import StationConfig
+from stations.imu.config import open_imu
+from stations.maestro.driver import MaestroDriver
+from stations.publisher import StationPublisher
+from stations.sim.world import SimWorld
+
+log = logging.getLogger("linecal.station")
+
+
+@dataclass
+class Station:
+    config: StationConfig
+    agent: StationAgent
+    session: zenoh.Session
+    world: SimWorld | None
+    clock: Clock
+    owns_session: bool = True
+
+    def run(self, run_index: int, serials: dict[int, str] | None = None) -> RunOutcome:
+        if self.world is not None and run_index > 0:
+            self.world.new_units(run_index)  # the next batch of simulated units is in the slots
+        if serials is None:
+            if self.world is None:
+                raise LinecalError("no unit serials given; pass one per slot (--serial SLOT=SERIAL)")
+            serials = {s.slot: f"SIM-{self.config.station}-{run_index:03d}-{s.slot}" for s in self.config.slots}
+        return self.agent.run(serials)
+
+    def close(self) -> None:
+        self.agent.close()
+        if self.world is not None:
+            self.world.unregister()
+        if self.owns_session:
+            with suppress(zenoh.ZError):
+                self.session.close()
+
+
+def build_station(config: StationConfig, session: zenoh.Session | None = None) -> Station:
+    world = None
+    clock: Clock = ScaledClock(1.0)
+    if config.simulator is not None:
+        world = SimWorld(config.station, config.simulator, config.gimbal,
+                         {s.slot: s.adapter for s in config.slots}).register()
+        clock = world.clock
+    own = session is None
+    try:
+        if session is None:
+            log.info("station %s: connecting to the bus %s", config.station, config.bus.connect or config.bus.listen)
+            session = open_session(config.bus)
+        m = config.maestro
+        servos = MaestroDriver(m.port, device=m.device, baudrate=m.baudrate, timeout_s=m.timeout_s)
+        imus = {s.slot: open_imu(s.port, s.adapter) for s in config.slots}
+        agent = StationAgent(config, servos, imus, StationPublisher(session, config.line, config.station), clock)
+    except BaseException:
+        if world is not None:
+            world.unregister()
+        if own and session is not None:
+            session.close()
+        raise
+    log.info("station %s ready: %d slot(s), routine %s", config.station, len(config.slots), agent.routine.name)
+    return Station(config, agent, session, world, clock, own)

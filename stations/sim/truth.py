@@ -1,0 +1,89 @@
+"""The simulated units' true sensor parameters and the environment they sit in."""
+
+from __future__ import annotations
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from shared.sensor_model import FloatArray
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class SensorTruth(_Model):
+    """``c = K u - b``: the gain matrix (diagonal unless cross-axis terms are set) and bias."""
+
+    gain: list[list[float]]
+    bias: list[float]
+    noise_sd: float = Field(ge=0, description="white noise per sample, output units")
+    range: tuple[int, int]
+
+    @property
+    def K(self) -> FloatArray:
+        return np.asarray(self.gain, dtype=float)
+
+    @property
+    def b(self) -> FloatArray:
+        return np.asarray(self.bias, dtype=float)
+
+
+class UnitTruth(_Model):
+    accel: SensorTruth
+    gyro: SensorTruth
+    mag: SensorTruth
+    #: Gyro bias drift, deg/s per s (linear, as eq. 8 assumes, plus a small random walk).
+    gyro_drift_dps_per_s: list[float] = [0.0, 0.0, 0.0]
+    gyro_random_walk_dps: float = 0.0
+
+
+class Environment(_Model):
+    gravity_mps2: float = 9.81
+    #: Magnitude of the local magnetic field in the units the magnetometer is calibrated to (1 by default).
+    field_magnitude: float = 1.0
+    #: Field inclination below the horizontal (UK: about 70 deg).
+    inclination_deg: float = 70.0
+
+
+class UnitSpread(_Model):
+    """How simulated units differ from nominal (defaults near MPU-9250 accel/gyro, HMC5883L mag)."""
+
+    accel_counts_per_g: float = 16384.0  # +-2 g, 16 bit
+    gyro_counts_per_dps: float = 65.5  # +-500 deg/s, 16 bit
+    mag_counts_per_field: float = 534.0  # 0.49 G at 1090 LSB/G
+    gain_spread: float = 0.03  # relative sd of each gain
+    cross_axis: float = 0.0  # sd of off-diagonal gain terms, relative
+    accel_bias_sd_mps2: float = 0.25
+    gyro_bias_sd_dps: float = 2.0
+    mag_bias_sd: float = 0.3  # hard iron, field units
+    accel_noise_mps2: float = 0.033  # 300 ug/sqrt(Hz) at 128 Hz bandwidth
+    gyro_noise_dps: float = 0.11  # 0.01 deg/s/sqrt(Hz)
+    mag_noise: float = 0.006  # ~3 mG
+    gyro_drift_sd_dps_per_s: float = 0.005
+    gyro_random_walk_dps: float = 0.0005
+
+
+def random_unit(rng: np.random.Generator, spread: UnitSpread, env: Environment) -> UnitTruth:
+    def gain(nominal: float) -> list[list[float]]:
+        K = np.diag(nominal * (1 + spread.gain_spread * rng.standard_normal(3)))
+        if spread.cross_axis:
+            off = spread.cross_axis * nominal * rng.standard_normal((3, 3))
+            K = K + (off + off.T) / 2 * (1 - np.eye(3))
+        rows: list[list[float]] = K.tolist()
+        return rows
+
+    i16 = (-32768, 32767)
+    return UnitTruth(
+        accel=SensorTruth(gain=gain(env.gravity_mps2 / spread.accel_counts_per_g),
+                          bias=(spread.accel_bias_sd_mps2 * rng.standard_normal(3)).tolist(),
+                          noise_sd=spread.accel_noise_mps2, range=i16),
+        gyro=SensorTruth(gain=gain(1.0 / spread.gyro_counts_per_dps),
+                         bias=(spread.gyro_bias_sd_dps * rng.standard_normal(3)).tolist(),
+                         noise_sd=spread.gyro_noise_dps, range=i16),
+        mag=SensorTruth(gain=gain(env.field_magnitude / spread.mag_counts_per_field),
+                        bias=(spread.mag_bias_sd * rng.standard_normal(3)).tolist(),
+                        noise_sd=spread.mag_noise, range=(-2048, 2047)),
+        gyro_drift_dps_per_s=(spread.gyro_drift_sd_dps_per_s * rng.standard_normal(3)).tolist(),
+        gyro_random_walk_dps=spread.gyro_random_walk_dps,
+    )

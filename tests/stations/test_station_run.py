@@ -1,0 +1,112 @@
+"""A simulated station runs the report's routine end to end over a real Zenoh router; its datasets,
+fitted with the calibration core, recover the simulator's true parameters."""
+
+from __future__ import annotations
+
+import queue
+from collections.abc import Callable, Iterator
+
+import numpy as np
+import pytest
+import zenoh
+
+from services.solver.assembler import Outcome, RunFailed, RunReady
+from services.solver.fitting import BatchFitter, FitSettings
+from services.solver.intake import StationIntake
+from shared.bus import BusConfig
+from shared.records import SensorCalibration
+from shared.sensor_model import SensorKind
+from stations.config import MaestroConfig, SlotConfig, StationConfig
+from stations.imu.framed import FrameFormat
+from stations.runner import Station, build_station
+from stations.sim.world import SimConfig
+
+TIME_SCALE = 50.0
+
+
+def station_config(name: str, router: str, **sim: object) -> StationConfig:
+    return StationConfig(
+        station=name, line="test", bus=BusConfig(connect=[router]),
+        maestro=MaestroConfig(port=f"linecalsim://{name}/maestro", timeout_s=0.5),
+        slots=[SlotConfig(slot=0, port=f"linecalsim://{name}/imu0"),
+               SlotConfig(slot=1, port=f"linecalsim://{name}/imu1", adapter=FrameFormat())],
+        simulator=SimConfig(time_scale=TIME_SCALE, **sim),  # type: ignore[arg-type]
+    )
+
+
+@pytest.fixture
+def outcomes(client: Callable[[], zenoh.Session]) -> Iterator[queue.Queue[Outcome]]:
+    q: queue.Queue[Outcome] = queue.Queue()
+    intake = StationIntake(client(), "test", q.put, grace_s=2.0)
+    yield q
+    intake.close()
+
+
+@pytest.fixture
+def make_station(router: str) -> Iterator[Callable[..., Station]]:
+    made: list[Station] = []
+
+    def make(name: str, **sim: object) -> Station:
+        st = build_station(station_config(name, router, **sim))
+        made.append(st)
+        return st
+
+    yield make
+    for st in made:
+        st.close()
+
+
+def test_default_routine_recovers_the_true_parameters(make_station: Callable[..., Station],
+                                                      outcomes: queue.Queue[Outcome]) -> None:
+    station = make_station("g1", seed=11, garbage_every=400)
+    outcome = station.run(0)
+    assert outcome.completed, outcome.reason
+    ready = outcomes.get(timeout=30)
+    assert isinstance(ready, RunReady), getattr(ready, "reason", "")
+    assert [d.accel.shape for d in ready.datasets] == [(45, 3), (45, 3)]
+    assert all(sorted(d.gyro) == [0, 1, 2] for d in ready.datasets)
+    fits = BatchFitter(FitSettings(accel_field=9.81)).fit(ready.datasets)
+    assert station.world is not None
+    z: list[float] = []
+    for fit in fits:
+        truth = station.world.truth[fit.dataset.slot]
+        for kind in SensorKind:
+            result = getattr(fit, kind.value)
+            assert isinstance(result, SensorCalibration), getattr(result, "reason", "")
+            true = getattr(truth, kind.value)
+            gain = np.array(result.gain, dtype=float)
+            np.testing.assert_allclose(gain, np.diag(true.K), rtol=2e-3, err_msg=kind.value)
+            if kind is not SensorKind.GYRO:
+                z.extend((np.array(result.bias) - true.b) / np.array(result.quality.bias_std))
+    # Biases within 3 reported standard deviations: the uncertainty is honest (RMS of z near 1), and no
+    # component is far out (over many runs: RMS 1.01 accel, 1.12 mag, max 2.7).
+    z_arr = np.abs(np.array(z))
+    assert np.sqrt(np.mean(z_arr**2)) < 1.8, z_arr
+    assert np.mean(z_arr < 3.0) >= 11 / 12 and z_arr.max() < 4.0, z_arr
+    # garbage on the IMU lines was skipped and counted
+    stats = [r.source.stats for r in station.agent.readers.values()]
+    assert all(s.garbage + s.checksum_errors > 0 for s in stats)
+
+
+def test_a_maestro_that_stops_answering_aborts_the_run(make_station: Callable[..., Station],
+                                                       outcomes: queue.Queue[Outcome]) -> None:
+    station = make_station("g2")
+    assert station.world is not None
+    maestro = station.world.maestro
+    real_move = station.agent.gimbal.move
+    calls = 0
+
+    def move_then_fail(*args: object, **kwargs: object) -> object:
+        nonlocal calls
+        calls += 1
+        if calls == 5:
+            maestro.hang()
+        return real_move(*args, **kwargs)  # type: ignore[arg-type]
+
+    station.agent.gimbal.move = move_then_fail  # type: ignore[method-assign]
+    outcome = station.run(0)
+    assert not outcome.completed
+    assert "Maestro on linecalsim://g2/maestro" in outcome.reason and "Get Position" in outcome.reason
+    failed = outcomes.get(timeout=10)
+    assert isinstance(failed, RunFailed)
+    assert "aborted" in failed.reason and failed.serials
