@@ -137,7 +137,7 @@ def gyro_methods(units: list[np.ndarray], T: float = 1 / 256) -> dict[str, Calla
         return out
 
     fitter.fit(jobs[:1])
-    fitter.axis_solver(units[0].shape[0]).warm(len(units))
+    fitter.axis_solver.warm(len(units))
     return {"(a) naive nlpsol per fit": naive, "(b) linecal batched": batched, "(c) scipy least_squares": scipy_lm}
 
 

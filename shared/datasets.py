@@ -3,7 +3,8 @@
 - ``accelMagData.csv``: one row per static pose, the mean raw counts ``ax,ay,az,mx,my,mz`` (and the
   gimbal angles ``pan_deg,roll_deg,tilt_deg`` of the pose, for plots; ignored by the fit).
 - ``gyroXData.csv`` (and Y, Z): ``gx,gy,gz`` raw counts; the first and last rows are the stationary
-  means before and after the rotation, the rows between are logged during it (``t_s`` is the time).
+  means before and after the rotation, the rows between are logged during it (``t_s`` is the time,
+  ``target_deg`` the known rotation angle ``r``).
 
 Other columns are ignored, so a file may carry more than a fit needs.
 """

@@ -6,9 +6,11 @@ record cannot change after it is made, and every file carries a format version t
 
 from __future__ import annotations
 
+import math
 from enum import StrEnum
+from typing import Any
 
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, field_validator
 
 from shared.sensor_model import GainModel, SensorKind
 
@@ -34,18 +36,32 @@ class LimitCheck(Frozen):
     passed: bool
 
 
+def _nan_to_none(value: Any) -> Any:
+    if isinstance(value, float) and math.isnan(value):
+        return None
+    if isinstance(value, list):
+        return [_nan_to_none(v) for v in value]
+    return value
+
+
 class FitQuality(Frozen):
-    """How good a fit is, in the sensor's output units."""
+    """How good a fit is, in the sensor's output units. A standard deviation that cannot be estimated
+    is ``None`` (JSON null), never a made-up number."""
 
     n_samples: int
     rms: float
     max_abs_residual: float
-    gain_std: list[float] | list[list[float]]
-    bias_std: list[float]
+    gain_std: list[float | None] | list[list[float | None]]
+    bias_std: list[float | None]
     solver_status: str
     iterations: int
     residual_unit: str
     note: str = ""
+
+    @field_validator("gain_std", "bias_std", mode="before")
+    @classmethod
+    def _unknown_is_none(cls, v: Any) -> Any:
+        return _nan_to_none(v)
 
 
 class SensorCalibration(Frozen):

@@ -46,5 +46,6 @@ class UnitDataset:
         })}
         for axis, g in sorted(self.gyro.items()):
             t = np.arange(len(g.raw)) * g.period_s
-            out[GYRO_FILES[axis]] = format_csv({"t_s": t, "gx": g.raw[:, 0], "gy": g.raw[:, 1], "gz": g.raw[:, 2]})
+            out[GYRO_FILES[axis]] = format_csv({"t_s": t, "gx": g.raw[:, 0], "gy": g.raw[:, 1], "gz": g.raw[:, 2],
+                                                "target_deg": np.full(len(g.raw), g.angle_deg)})
         return out

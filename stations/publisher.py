@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+from contextlib import suppress
 
 import numpy as np
 import zenoh
@@ -52,7 +53,5 @@ class StationPublisher:
 
     def close(self) -> None:
         for entity in (self._token, self._samples, self._events, self._state):
-            try:
+            with suppress(zenoh.ZError):  # the session is already closed
                 entity.undeclare()
-            except zenoh.ZError:  # the session is already closed
-                pass

@@ -30,6 +30,7 @@ class Station:
     world: SimWorld | None
     clock: Clock
     owns_session: bool = True
+    closed: bool = False
 
     def run(self, run_index: int, serials: dict[int, str] | None = None) -> RunOutcome:
         if self.world is not None and run_index > 0:
@@ -41,6 +42,9 @@ class Station:
         return self.agent.run(serials)
 
     def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
         self.agent.close()
         if self.world is not None:
             self.world.unregister()

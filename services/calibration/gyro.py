@@ -34,10 +34,6 @@ from shared.records import FitFailure, FitQuality, SensorCalibration, Verdict
 from shared.sensor_model import OUTPUT_UNITS, FloatArray, GainModel, SensorKind
 
 
-def sample_bucket(n: int) -> int:
-    return max(64, -(-n // 64) * 64)
-
-
 @dataclass(frozen=True)
 class GyroRotation:
     """One rotation dataset: first and last rows are the stationary means, the rows between are logged
@@ -81,16 +77,16 @@ def rate_noise(raw: FloatArray) -> FloatArray:
     return np.asarray(1.4826 * mad / np.sqrt(6.0), dtype=float)
 
 
-def eq7_objective(n_samples: int) -> ca.Function:
+def eq7_objective() -> ca.Function:
     """Eq. 7 for one axis, divided by r^2, in the gain scaled by a nominal ``k_s``.
 
-    Parameters: raw rate ``u`` (n), eq. 8 raw bias ``ubar`` (n), weights (n), ``T k_s / r``.
+    With ``b_t = k ubar_t`` the sum ``sum_t (k u_t - b_t)`` is ``k sum_t (u_t - ubar_t)``, so the data
+    enter through that one sum ``D``: parameters ``D`` and ``T k_s / r``. Every rotation, whatever its
+    length, is then the same problem shape and one solver serves them all.
     """
     kt = ca.SX.sym("kt")
-    p = ca.SX.sym("p", 3 * n_samples + 1)
-    u, ubar, w = p[:n_samples], p[n_samples:2 * n_samples], p[2 * n_samples:3 * n_samples]
-    scale = p[3 * n_samples]
-    integral = scale * ca.sum1(w * (kt * u - kt * ubar))
+    p = ca.SX.sym("p", 2)
+    integral = p[1] * (kt * p[0])
     return ca.Function("eq7", [kt, p], [(1 - integral) ** 2])
 
 
@@ -121,14 +117,8 @@ class GyroFitter:
 
     def __init__(self, limits: Limits | None = None) -> None:
         self._limits = limits or Limits()
-        self._axis_solvers: dict[int, StackedSolver] = {}
+        self.axis_solver = StackedSolver(eq7_objective())
         self._full_solver: StackedSolver | None = None
-
-    def axis_solver(self, n_samples: int) -> StackedSolver:
-        n_b = sample_bucket(n_samples)
-        if n_b not in self._axis_solvers:
-            self._axis_solvers[n_b] = StackedSolver(eq7_objective(n_b))
-        return self._axis_solvers[n_b]
 
     def fit(self, jobs: Sequence[GyroJob]) -> list[SensorCalibration | FitFailure]:
         failures: dict[int, str] = {}
@@ -140,13 +130,10 @@ class GyroFitter:
                 failures[i] = str(exc)
         gains: dict[tuple[int, int], float] = {}
         converged: dict[int, bool] = {}
-        by_bucket: dict[int, list[_Axis]] = {}
-        for a in axes:
-            by_bucket.setdefault(sample_bucket(len(a.raw)), []).append(a)
         status: dict[int, tuple[str, int]] = {}
-        for n_b, group in by_bucket.items():
-            k, ok, st, it = self._solve_axes(n_b, group)
-            for a, kj, okj in zip(group, k, ok, strict=True):
+        if axes:
+            k, ok, st, it = self._solve_axes(axes)
+            for a, kj, okj in zip(axes, k, ok, strict=True):
                 gains[(a.job, a.axis)] = kj
                 converged[a.job] = converged.get(a.job, True) and bool(okj)
                 status[a.job] = (st, it)
@@ -193,20 +180,16 @@ class GyroFitter:
             out.append(_Axis(i, axis, rot, raw, ubar, integral, noise))
         return out
 
-    def _solve_axes(self, n_b: int, group: list[_Axis]) -> tuple[list[float], np.ndarray, str, int]:
+    def _solve_axes(self, group: list[_Axis]) -> tuple[list[float], np.ndarray, str, int]:
         rows, theta0, scales = [], [], []
         for a in group:
-            n = len(a.raw)
-            u = np.zeros(n_b)
-            ubar = np.zeros(n_b)
-            w = np.zeros(n_b)
-            u[:n], ubar[:n], w[:n] = a.raw[:, a.axis], a.ubar[:, a.axis], 1.0
+            d = a.raw[:, a.axis] - a.ubar[:, a.axis]
             # Nominal gain from the size of the rotation alone (no sign): the solver finds the rest.
-            k_s = abs(a.rotation.angle_deg) / (a.rotation.period_s * float(np.abs(u - ubar).sum()) or 1.0)
-            rows.append(np.r_[u, ubar, w, a.rotation.period_s * k_s / a.rotation.angle_deg])
+            k_s = abs(a.rotation.angle_deg) / (a.rotation.period_s * float(np.abs(d).sum()) or 1.0)
+            rows.append([float(d.sum()), a.rotation.period_s * k_s / a.rotation.angle_deg])
             theta0.append([1.0])
             scales.append(k_s)
-        sol = self.axis_solver(n_b).solve(np.array(theta0), np.vstack(rows))
+        sol = self.axis_solver.solve(np.array(theta0), np.array(rows))
         return (sol.theta[:, 0] * np.array(scales)).tolist(), sol.converged, sol.status, sol.iterations
 
     def _solve_full(self, jobs: list[int], axes: list[_Axis]) -> dict[int, FloatArray | None]:

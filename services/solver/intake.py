@@ -77,8 +77,10 @@ class StationIntake:
         if kind == "alive":
             if sample.kind == zenoh.SampleKind.DELETE:
                 self.stations_alive.discard(station)
-                log.warning("station %s left the bus", station)
-                return self.assembler.station_lost(station)
+                lost = self.assembler.station_lost(station)
+                (log.warning if lost else log.info)("station %s left the bus%s", station,
+                                                    " during a run" if lost else "")
+                return lost
             self.stations_alive.add(station)
             log.info("station %s is on the bus", station)
             return []

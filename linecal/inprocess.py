@@ -1,0 +1,131 @@
+"""A whole line in one process: router, results service, solver and simulated stations on loopback.
+
+Used by ``linecal demo``, the integration tests and the line benchmark; every part is the real one
+(real Zenoh sessions through a real router, the real drivers on simulated hardware).
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+from contextlib import suppress
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import zenoh
+
+from linecal.netutil import free_loopback_endpoint
+from services.results.service import ResultsConfig, ResultsService
+from services.solver.fitting import FitSettings
+from services.solver.service import SolverConfig, SolverService
+from shared.bus import BusConfig, open_session
+from shared.wire.keys import LineKeys
+from shared.wire.messages import GimbalState
+from shared.wire.results import RunReport
+from stations.agent import RunOutcome
+from stations.config import MaestroConfig, SlotConfig, StationConfig
+from stations.imu.framed import FrameFormat
+from stations.imu.line import LineFormat
+from stations.runner import Station, build_station
+from stations.sim.world import SimConfig
+
+log = logging.getLogger("linecal.demo")
+
+
+def sim_station_config(name: str, line: str, endpoint: str, slots: int, time_scale: float, seed: int) -> StationConfig:
+    """A simulated gimbal with ``slots`` IMUs, alternating line and framed adapters."""
+    return StationConfig(
+        station=name, line=line, bus=BusConfig(connect=[endpoint]),
+        maestro=MaestroConfig(port=f"linecalsim://{name}/maestro", timeout_s=1.0),
+        slots=[SlotConfig(slot=i, port=f"linecalsim://{name}/imu{i}",
+                          adapter=LineFormat() if i % 2 == 0 else FrameFormat()) for i in range(slots)],
+        simulator=SimConfig(time_scale=time_scale, seed=seed),
+    )
+
+
+@dataclass
+class LineMonitor:
+    """What an operator sees: the latest state of each station and the solver's run reports."""
+
+    states: dict[str, GimbalState] = field(default_factory=dict)
+    reports: queue.Queue[RunReport] = field(default_factory=queue.Queue)
+
+    def on_state(self, sample: zenoh.Sample) -> None:
+        with suppress(ValueError):
+            st = GimbalState.model_validate_json(sample.payload.to_bytes())
+            self.states[st.station] = st
+
+    def on_report(self, sample: zenoh.Sample) -> None:
+        with suppress(ValueError):
+            self.reports.put(RunReport.model_validate_json(sample.payload.to_bytes()))
+
+
+class InProcessLine:
+    def __init__(self, out: Path, line: str = "demo", fit: FitSettings | None = None, plots: bool = True,
+                 results: bool = True, batch_window_s: float = 0.5, grace_s: float = 3.0) -> None:
+        self.line = line
+        self.endpoint = free_loopback_endpoint()
+        self.keys = LineKeys(line)
+        self._sessions: list[zenoh.Session] = []
+        self.router = open_session(BusConfig(mode="router", listen=[self.endpoint]))
+        self.fit = fit or FitSettings()
+        self.out = out
+        self.plots = plots
+        self.results: ResultsService | None = None
+        if results:
+            self.start_results()
+        self.solver = SolverService(self.session(), SolverConfig(
+            line=line, fit=self.fit, batch_window_s=batch_window_s, grace_s=grace_s))
+        self.monitor = LineMonitor()
+        mon = self.session()
+        self._subs = [mon.declare_subscriber(self.keys.all_stations("state"), self.monitor.on_state),
+                      mon.declare_subscriber(f"{self.keys.base}/solver/reports", self.monitor.on_report)]
+        self.stations: dict[str, Station] = {}
+
+    def session(self) -> zenoh.Session:
+        s = open_session(BusConfig(connect=[self.endpoint]))
+        self._sessions.append(s)
+        return s
+
+    def start_results(self) -> ResultsService:
+        self.results = ResultsService(self.session(), ResultsConfig(
+            line=self.line, out=self.out, plots=self.plots, accel_field=self.fit.accel_field,
+            mag_field=self.fit.mag_field))
+        return self.results
+
+    def add_station(self, name: str, slots: int, time_scale: float, seed: int) -> Station:
+        st = build_station(sim_station_config(name, self.line, self.endpoint, slots, time_scale, seed))
+        self.stations[name] = st
+        return st
+
+    def run_all(self, run_index: int = 0, close_after: bool = False) -> dict[str, RunOutcome]:
+        """Run every station once, in parallel; returns each station's outcome."""
+        outcomes: dict[str, RunOutcome] = {}
+
+        def go(name: str, st: Station) -> None:
+            outcomes[name] = st.run(run_index)
+            if close_after:
+                st.close()  # a simulated IMU costs CPU while it streams; the solver has the run by now
+
+        threads = [threading.Thread(target=go, args=(n, s), name=f"station {n}") for n, s in self.stations.items()]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        return outcomes
+
+    def close(self) -> None:
+        self.solver.close()  # first, so stations leaving the bus are not reported as lost runs
+        for st in self.stations.values():
+            if not st.closed:
+                st.close()
+        if self.results is not None:
+            self.results.close()
+        for sub in self._subs:
+            with suppress(zenoh.ZError):
+                sub.undeclare()
+        for s in self._sessions:
+            with suppress(zenoh.ZError):
+                s.close()
+        self.router.close()

@@ -1,0 +1,126 @@
+"""Calibration records on disk: ``<out>/<unit serial>/<run id>/`` with ``calibration.json``, the datasets
+and plots, and a SQLite index for look-ups.
+
+A unit's directory is written complete or not at all: every file goes into a hidden temporary directory
+beside it, each is fsynced, then the directory is renamed into place. A run stored twice is recognised
+and not written again. Serials and run ids are single plain path chunks, so nothing escapes ``out``.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import sqlite3
+import tempfile
+import threading
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+
+from shared.errors import ConfigError, DataError, LinecalError
+from shared.records import CalibrationRecord, load_record
+from shared.wire.keys import check_chunk
+
+RECORD_FILE = "calibration.json"
+
+
+class StoreClosedError(LinecalError):
+    """The store is shutting down: the request is not answered, so the sender retries elsewhere or later."""
+
+
+@dataclass(frozen=True)
+class IndexRow:
+    unit_serial: str
+    run_id: str
+    station: str
+    line: str
+    verdict: str
+    ended_at: str
+    path: str
+
+
+class ResultStore:
+    def __init__(self, out: Path) -> None:
+        self.out = out.resolve()
+        self.out.mkdir(parents=True, exist_ok=True)
+        self._lock = threading.Lock()
+        self.closed = False
+        self._db = sqlite3.connect(self.out / "index.sqlite", check_same_thread=False)
+        self._db.execute("""CREATE TABLE IF NOT EXISTS calibrations (
+            unit_serial TEXT NOT NULL, run_id TEXT NOT NULL, station TEXT NOT NULL, line TEXT NOT NULL,
+            verdict TEXT NOT NULL, ended_at TEXT NOT NULL, path TEXT NOT NULL, stored_at TEXT NOT NULL,
+            PRIMARY KEY (unit_serial, run_id))""")
+        self._db.commit()
+
+    def unit_dir(self, serial: str, run_id: str) -> Path:
+        try:
+            check_chunk(serial, "unit serial")
+            check_chunk(run_id, "run id")
+        except ConfigError as exc:
+            raise DataError(str(exc)) from exc
+        path = (self.out / serial / run_id).resolve()
+        if self.out not in path.parents:
+            raise DataError(f"unit serial {serial!r} / run {run_id!r} would leave the results directory")
+        return path
+
+    def store(self, record: CalibrationRecord, files: dict[str, bytes]) -> tuple[bool, Path]:
+        """Write the unit's directory; ``(False, path)`` when this run was already stored."""
+        final = self.unit_dir(record.unit_serial, record.run_id)
+        for name in files:
+            if "/" in name or name.startswith(".") or name == RECORD_FILE:
+                raise DataError(f"file name {name!r} is not allowed in a unit directory")
+        with self._lock:
+            if self.closed:
+                raise StoreClosedError("the results store is closing; send the record again")
+            if (final / RECORD_FILE).exists():
+                self._index(record, final)  # an index lost with a crash is rebuilt from the files
+                return False, final
+            final.parent.mkdir(parents=True, exist_ok=True)
+            tmp = Path(tempfile.mkdtemp(prefix=f".{record.run_id}.", dir=final.parent))
+            try:
+                contents = {**files, RECORD_FILE: record.model_dump_json(indent=2).encode()}
+                for name, data in contents.items():
+                    with open(tmp / name, "wb") as f:
+                        f.write(data)
+                        f.flush()
+                        os.fsync(f.fileno())
+                os.rename(tmp, final)
+            except BaseException:
+                shutil.rmtree(tmp, ignore_errors=True)
+                raise
+            fd = os.open(final.parent, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+            self._index(record, final)
+        return True, final
+
+    def _index(self, record: CalibrationRecord, path: Path) -> None:
+        self._db.execute(
+            "INSERT OR REPLACE INTO calibrations VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+            (record.unit_serial, record.run_id, record.station, record.line, record.verdict.value, record.ended_at,
+             str(path.relative_to(self.out)), datetime.now(UTC).isoformat()),
+        )
+        self._db.commit()
+
+    def list(self, serial: str | None = None) -> list[IndexRow]:
+        q = "SELECT unit_serial, run_id, station, line, verdict, ended_at, path FROM calibrations"
+        args: tuple[str, ...] = ()
+        if serial is not None:
+            q += " WHERE unit_serial = ?"
+            args = (serial,)
+        with self._lock:
+            rows = self._db.execute(q + " ORDER BY ended_at, unit_serial", args).fetchall()
+        return [IndexRow(*r) for r in rows]
+
+    def latest(self, serial: str) -> CalibrationRecord | None:
+        rows = self.list(serial)
+        if not rows:
+            return None
+        return load_record((self.out / rows[-1].path / RECORD_FILE).read_text(encoding="utf-8"))
+
+    def close(self) -> None:
+        with self._lock:
+            self.closed = True
+            self._db.close()

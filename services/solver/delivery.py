@@ -1,0 +1,120 @@
+"""Hands each unit's record to the results service and retries until it is acknowledged.
+
+Pending records can be spooled to a directory (one JSON file each, written atomically, removed on
+acknowledgement) so a solver restart loses nothing; they are sent again when it starts.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from pathlib import Path
+
+import zenoh
+from pydantic import ValidationError
+
+from shared.atomic import write_text_atomic
+from shared.wire.keys import LineKeys
+from shared.wire.results import StoreAck, StoreRequest
+
+log = logging.getLogger("linecal.solver")
+
+
+class Delivery:
+    def __init__(self, session: zenoh.Session, line: str, spool: Path | None = None, timeout_s: float = 30.0,
+                 max_backoff_s: float = 5.0) -> None:
+        self._session = session
+        self._key = LineKeys(line).results_store
+        self._spool = spool
+        self._timeout_s = timeout_s
+        self._max_backoff_s = max_backoff_s
+        self._pending: deque[StoreRequest] = deque()
+        self._cv = threading.Condition()
+        self._stop = False
+        self.acked: list[StoreAck] = []
+        self.counters = {"sent": 0, "acked": 0, "retries": 0, "rejected": 0}
+        self.latency_s: list[float] = []
+        self._queued_at: dict[tuple[str, str], float] = {}
+        if spool is not None:
+            spool.mkdir(parents=True, exist_ok=True)
+            for f in sorted(spool.glob("*.json")):
+                try:
+                    self._pending.append(StoreRequest.model_validate_json(f.read_bytes()))
+                except ValidationError as exc:
+                    log.error("spooled record %s is unreadable, left in place: %s", f, exc.errors()[0]["msg"])
+            if self._pending:
+                log.info("%d record(s) from the spool are waiting for the results service", len(self._pending))
+        self._thread = threading.Thread(target=self._run, name="solver delivery", daemon=True)
+        self._thread.start()
+
+    def _spool_file(self, req: StoreRequest) -> Path | None:
+        if self._spool is None:
+            return None
+        return self._spool / f"{req.record.run_id}.{req.record.unit_serial}.json"
+
+    def submit(self, req: StoreRequest, queued_at: float | None = None) -> None:
+        f = self._spool_file(req)
+        if f is not None:
+            write_text_atomic(f, req.model_dump_json())
+        with self._cv:
+            self._queued_at[(req.record.run_id, req.record.unit_serial)] = queued_at or time.monotonic()
+            self._pending.append(req)
+            self._cv.notify()
+
+    @property
+    def pending(self) -> int:
+        with self._cv:
+            return len(self._pending)
+
+    def _send(self, req: StoreRequest) -> StoreAck | None:
+        self.counters["sent"] += 1
+        try:
+            replies = self._session.get(self._key, payload=req.model_dump_json().encode(), timeout=self._timeout_s)
+            for reply in replies:
+                if reply.ok is not None:
+                    return StoreAck.model_validate_json(reply.ok.payload.to_bytes())
+        except (zenoh.ZError, ValidationError) as exc:
+            log.warning("store request for %s failed: %s", req.record.unit_serial, exc)
+        return None
+
+    def _run(self) -> None:
+        backoff = 0.2
+        while True:
+            with self._cv:
+                while not self._pending and not self._stop:
+                    self._cv.wait()
+                if self._stop:
+                    return
+                req = self._pending[0]
+            ack = self._send(req)
+            if ack is None:
+                self.counters["retries"] += 1
+                if backoff >= self._max_backoff_s / 2:
+                    log.warning("results service does not acknowledge; %d record(s) waiting, retrying", self.pending)
+                with self._cv:
+                    self._cv.wait(backoff)
+                backoff = min(backoff * 2, self._max_backoff_s)
+                continue
+            backoff = 0.2
+            with self._cv:
+                self._pending.popleft()
+                t0 = self._queued_at.pop((req.record.run_id, req.record.unit_serial), None)
+            if t0 is not None:
+                self.latency_s.append(time.monotonic() - t0)
+            f = self._spool_file(req)
+            if f is not None:
+                f.unlink(missing_ok=True)
+            if ack.status == "rejected":
+                self.counters["rejected"] += 1
+                log.error("results service rejected %s %s: %s", req.record.unit_serial, req.record.run_id, ack.reason)
+            else:
+                self.counters["acked"] += 1
+            self.acked.append(ack)
+
+    def close(self) -> None:
+        with self._cv:
+            self._stop = True
+            self._cv.notify_all()
+        self._thread.join(timeout=5)
