@@ -24,7 +24,7 @@ def register(sub: Any) -> None:
 
 
 def _bar(frac: float, width: int = 24) -> str:
-    n = int(round(frac * width))
+    n = round(frac * width)
     return "#" * n + "." * (width - n)
 
 
@@ -86,9 +86,9 @@ def _run_demo(args: argparse.Namespace) -> int:
                 continue
             reports[rep.station] = rep
         n_units = sum(len(r.units) for r in reports.values())
-        while (len(line.solver.delivery.acked) < n_units or line.solver.delivery.pending) \
-                and time.monotonic() < deadline:
-            time.sleep(0.05)  # the results service writes the last files
+        delivery = line.solver.delivery
+        delivery.wait_until(lambda: len(delivery.acked) >= n_units and not delivery.pending,
+                            max(1.0, deadline - time.monotonic()))
         done.set()
         prog.join()
         ok = _summary(line, names, outcomes, reports)

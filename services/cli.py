@@ -91,16 +91,18 @@ def _bus_override(cfg: Any, args: argparse.Namespace) -> Any:
 def _run_solver(args: argparse.Namespace) -> int:
     from services.config_files import load_toml
     from services.solver.service import SolverConfig, SolverService
-    from shared.bus import open_session
+    from shared.bus import open_session, watch_bus
 
     cfg = load_toml(args.config, SolverConfig, ("spool",)) if args.config else SolverConfig()
     cfg = _bus_override(cfg, args)
     session = open_session(cfg.bus)
+    watch = watch_bus(session, "solver")
     service = SolverService(session, cfg)
     try:
         _wait_for_signal()
     finally:
         service.close()
+        del watch
         session.close()
     return 0
 
@@ -108,16 +110,18 @@ def _run_solver(args: argparse.Namespace) -> int:
 def _run_results(args: argparse.Namespace) -> int:
     from services.config_files import load_toml
     from services.results.service import ResultsConfig, ResultsService
-    from shared.bus import open_session
+    from shared.bus import open_session, watch_bus
 
     cfg = load_toml(args.config, ResultsConfig, ("out",)) if args.config else ResultsConfig()
     cfg = _bus_override(cfg, args)
     session = open_session(cfg.bus)
+    watch = watch_bus(session, "results service")
     service = ResultsService(session, cfg)
     try:
         _wait_for_signal()
     finally:
         service.close()
+        del watch
         session.close()
     return 0
 
@@ -150,7 +154,7 @@ def _results_show(args: argparse.Namespace) -> int:
             for reply in session.get(LineKeys(args.line).results_latest(args.serial), timeout=5.0):
                 if reply.ok is not None:
                     record = load_record(reply.ok.payload.to_bytes())
-                else:
+                elif reply.err is not None:
                     raise DataError(reply.err.payload.to_string())
         finally:
             session.close()

@@ -9,6 +9,7 @@ from typing import TypeVar
 from pydantic import BaseModel, ValidationError
 
 from shared.errors import ConfigError
+from shared.fileconfig import resolve_relative
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -20,9 +21,7 @@ def load_toml(path: Path, model: type[M], relative_paths: tuple[str, ...] = ()) 
         raise ConfigError(f"cannot read {path}: {exc.strerror}") from exc
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path} is not valid TOML: {exc}") from exc
-    for key in relative_paths:  # paths in a file are relative to the file
-        if isinstance(doc.get(key), str):
-            doc[key] = str((path.parent / doc[key]).resolve())
+    resolve_relative(doc, path.parent, relative_paths)
     try:
         return model.model_validate(doc)
     except ValidationError as exc:

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
-from typing import Literal
+import logging
+from pathlib import Path
+from typing import Any, Literal
 
 import zenoh
 from pydantic import BaseModel, ConfigDict
@@ -21,9 +23,17 @@ class BusConfig(BaseModel):
     multicast_scouting: bool = False
     #: Client/peer: keep retrying the connect endpoints so a process may start before the router.
     connect_retry: bool = True
+    #: A Zenoh configuration file (json5) read first; the fields above are applied on top of it.
+    config_file: Path | None = None
 
     def zenoh_config(self) -> zenoh.Config:
-        conf = zenoh.Config()
+        if self.config_file is not None:
+            try:
+                conf = zenoh.Config.from_file(str(self.config_file))
+            except zenoh.ZError as exc:
+                raise BusError(f"Zenoh configuration file {self.config_file} is invalid: {exc}") from exc
+        else:
+            conf = zenoh.Config()
         conf.insert_json5("mode", json.dumps(self.mode))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
         if self.connect:
@@ -45,3 +55,22 @@ def open_session(config: BusConfig) -> zenoh.Session:
             f"cannot open a Zenoh {config.mode} session (connect {config.connect or '-'}, listen "
             f"{config.listen or '-'}): {exc}. Check that the endpoints are free / reachable."
         ) from exc
+
+
+log = logging.getLogger("linecal.bus")
+
+
+def watch_bus(session: zenoh.Session, who: str) -> Any:
+    """Log one line when the process loses its router and one when it has it again (Zenoh reconnects by
+    itself). Returns the listener; keep it as long as the session."""
+
+    def on_event(event: Any) -> None:
+        transport = getattr(event, "transport", None)
+        if transport is None or str(getattr(transport, "whatami", "")).lower().find("router") < 0:
+            return
+        if event.kind == zenoh.SampleKind.DELETE:
+            log.warning("%s lost the bus (router %s gone); waiting for it to come back", who, transport.zid)
+        else:
+            log.info("%s is on the bus (router %s)", who, transport.zid)
+
+    return session.info.declare_transport_events_listener(on_event)

@@ -182,6 +182,17 @@ class StationAgent:
         self._wait(step.still_s)
         self._segment(run_id, SegmentKind.STILL_AFTER, end, first, rotation)
 
+    def _wait_for_solver(self) -> None:
+        waited = 0.0
+        while not self.publisher.solver_present():
+            if waited == 0.0 or waited >= 10.0:
+                log.warning("no solver on the bus of line %s: waiting before starting the run (start the solver "
+                            "service, or check the station's line name and router)", self.config.line)
+                waited = 0.0
+            if self._abort.wait(1.0):
+                self._check_abort()
+            waited += 1.0
+
     # -- run -----------------------------------------------------------------------------------------
     def run(self, serials: dict[int, str]) -> RunOutcome:
         """Run the routine once for the units in the slots (slot -> unit serial)."""
@@ -200,6 +211,7 @@ class StationAgent:
                 self._abort.set()
         try:
             self._check_abort()
+            self._wait_for_solver()
             for slot, r in self.readers.items():
                 if not r.wait_first_sample(max(self.clock.real_seconds(5.0), 2.0)):
                     raise DeviceError(f"IMU slot {slot} sends no samples; check its port and that it streams")
@@ -233,7 +245,10 @@ class StationAgent:
                 r.end_run()
             reason = str(exc)
             log.error("run %s aborted: %s", run_id, reason)
-            self.publisher.event(RunAborted(run_id=run_id, ended_at=_utc(), reason=reason))
+            try:
+                self.publisher.event(RunAborted(run_id=run_id, ended_at=_utc(), reason=reason))
+            except LinecalError as bus_exc:  # the bus itself is gone: the solver sees the token vanish
+                log.error("could not report the abort: %s", bus_exc)
             return RunOutcome(run_id, False, reason)
         finally:
             self._run_id = None

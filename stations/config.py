@@ -9,6 +9,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from shared.bus import BusConfig
 from shared.errors import ConfigError
+from shared.fileconfig import resolve_relative
 from shared.wire.keys import check_chunk
 from stations.gimbal import GimbalConfig
 from stations.imu.config import AdapterConfig
@@ -76,11 +77,10 @@ def load_station(path: Path) -> StationConfig:
         raise ConfigError(f"cannot read station file {path}: {exc.strerror}") from exc
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"station file {path} is not valid TOML: {exc}") from exc
-    if isinstance(doc.get("routine_file"), str):
-        doc["routine_file"] = str((path.parent / doc["routine_file"]).resolve())
+    resolve_relative(doc, path.parent, ("routine_file",))
     sim = doc.get("simulator")
-    if isinstance(sim, dict) and isinstance(sim.get("truth_out"), str):
-        sim["truth_out"] = str((path.parent / sim["truth_out"]).resolve())
+    if isinstance(sim, dict):
+        resolve_relative(sim, path.parent, ("truth_out",))
     try:
         return StationConfig.model_validate(doc)
     except ValidationError as exc:

@@ -20,6 +20,8 @@ log = logging.getLogger("linecal.station")
 class StationPublisher:
     def __init__(self, session: zenoh.Session, line: str, station: str) -> None:
         keys = LineKeys(line)
+        self.keys = keys
+        self._session = session
         self.station = station
         try:
             # Samples and events must not be dropped: block the sender instead when the link is congested.
@@ -35,6 +37,14 @@ class StationPublisher:
             self._token = session.liveliness().declare_token(keys.station(station, "alive"))
         except zenoh.ZError as exc:
             raise BusError(f"station {station}: cannot declare its publishers: {exc}") from exc
+
+    def solver_present(self, timeout_s: float = 2.0) -> bool:
+        """Is a solver on the bus? A run published to nobody would be lost."""
+        try:
+            replies = self._session.liveliness().get(self.keys.solvers_alive, timeout=timeout_s)
+            return any(r.ok is not None for r in replies)
+        except zenoh.ZError:
+            return False
 
     def samples(self, header: SampleBlockHeader, seq: np.ndarray, data: np.ndarray) -> None:
         self._put(self._samples, encode_block(header, seq, data))

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import zenoh
 
-from shared.bus import open_session
+from shared.bus import open_session, watch_bus
 from shared.errors import LinecalError
 from stations.agent import RunOutcome, StationAgent
 from stations.clock import Clock, ScaledClock
@@ -31,6 +31,7 @@ class Station:
     clock: Clock
     owns_session: bool = True
     closed: bool = False
+    bus_watch: object = None
 
     def run(self, run_index: int, serials: dict[int, str] | None = None) -> RunOutcome:
         if self.world is not None and run_index > 0:
@@ -61,10 +62,12 @@ def build_station(config: StationConfig, session: zenoh.Session | None = None) -
                          {s.slot: s.adapter for s in config.slots}).register()
         clock = world.clock
     own = session is None
+    watch = None
     try:
         if session is None:
             log.info("station %s: connecting to the bus %s", config.station, config.bus.connect or config.bus.listen)
             session = open_session(config.bus)
+            watch = watch_bus(session, f"station {config.station}")
         m = config.maestro
         servos = MaestroDriver(m.port, device=m.device, baudrate=m.baudrate, timeout_s=m.timeout_s)
         imus = {s.slot: open_imu(s.port, s.adapter) for s in config.slots}
@@ -76,4 +79,7 @@ def build_station(config: StationConfig, session: zenoh.Session | None = None) -
             session.close()
         raise
     log.info("station %s ready: %d slot(s), routine %s", config.station, len(config.slots), agent.routine.name)
-    return Station(config, agent, session, world, clock, own)
+    station = Station(config, agent, session, world, clock, own)
+    if own:
+        station.bus_watch = watch
+    return station

@@ -239,7 +239,7 @@ class FieldFitter:
         limits = getattr(self._limits, job.sensor.value)
         checks = limits.evaluate(np.diag(K).tolist(), b.tolist(), rms, max_abs)
         gain: list[float | None] | list[list[float]]
-        gain_std: list[float] | list[list[float]]
+        gain_std: list[float | None] | list[list[float | None]]
         if model is GainModel.DIAGONAL:
             gain, gain_std = np.diag(K).tolist(), std[:3].tolist()
         else:

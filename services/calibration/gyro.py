@@ -217,11 +217,11 @@ class GyroFitter:
         stationary = np.vstack([np.vstack([a.raw[0], a.raw[-1]]) for a in mine])
         bias_raw = stationary.mean(axis=0)
         gain: list[float | None] | list[list[float]]
-        gain_std: list[float] | list[list[float]]
+        gain_std: list[float | None] | list[list[float | None]]
         if K is None:
             diag: list[float | None] = [gains.get((mine[0].job, ax)) for ax in range(3)]
             residuals = []
-            stds = [float("nan")] * 3
+            stds: list[float | None] = [float("nan")] * 3
             for a in mine:
                 k = gains[(a.job, a.axis)]
                 residuals.append(k * a.integral[a.axis] - a.rotation.angle_deg)  # final angle minus r

@@ -7,22 +7,23 @@
 from __future__ import annotations
 
 import io
+from typing import Any
 
 import matplotlib
 
 matplotlib.use("Agg")  # headless: no display on a line server
 
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from shared.datasets import ACCEL_MAG_FILE, COLUMNS, GYRO_FILES, parse_columns  # noqa: E402
-from shared.records import CalibrationRecord, SensorCalibration  # noqa: E402
-from shared.sensor_model import SensorKind, calibrate  # noqa: E402
+from shared.datasets import ACCEL_MAG_FILE, COLUMNS, GYRO_FILES, parse_columns
+from shared.records import CalibrationRecord, SensorCalibration
+from shared.sensor_model import SensorKind, calibrate
 
 _COLORS = ("tab:red", "tab:green", "tab:blue")
 
 
-def _png(fig: plt.Figure) -> bytes:
+def _png(fig: Any) -> bytes:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=90)
     plt.close(fig)
@@ -36,7 +37,7 @@ def _gain(cal: SensorCalibration) -> np.ndarray:
 
 
 def field_plot(cal: SensorCalibration, raw: np.ndarray, field: float, title: str) -> bytes:
-    c = calibrate(raw, _gain(cal), cal.bias)
+    c = calibrate(raw, _gain(cal), np.array([np.nan if b is None else b for b in cal.bias], dtype=float))
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
     idx = np.arange(1, len(c) + 1)
     for a, name in enumerate("xyz"):

@@ -7,6 +7,7 @@ import threading
 from collections import Counter
 from contextlib import suppress
 from pathlib import Path
+from typing import Any
 
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -39,7 +40,7 @@ class ResultsService:
         self.store = ResultStore(config.out)
         self.counters: Counter[str] = Counter()
         self._plot_lock = threading.Lock()  # matplotlib is not thread-safe
-        self._entities = [
+        self._entities: list[Any] = [
             session.declare_queryable(self.keys.results_store, self._on_store),
             session.declare_queryable(self.keys.results_latest_all, self._on_latest),
             session.liveliness().declare_token(self.keys.results_alive),

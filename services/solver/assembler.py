@@ -50,7 +50,7 @@ class _Run:
     blocks: dict[int, dict[int, tuple[np.ndarray, np.ndarray]]] = field(default_factory=dict)
     completed: RunCompleted | None = None
     completed_at: float = 0.0
-    duplicates: int = 0
+    lost_at: float | None = None
 
 
 class RunAssembler:
@@ -96,19 +96,27 @@ class RunAssembler:
             return [self._fail(event.run_id, f"the station aborted the run: {event.reason}")]
         return self._try_finish(event.run_id)
 
-    def station_lost(self, station: str) -> list[Outcome]:
-        """The station's liveliness token went away: its unfinished runs will never complete."""
-        return [self._fail(rid, f"station {station} left the bus before the run completed (crashed or "
-                                "disconnected); nothing is fitted for it. Run the units again.")
-                for rid, run in list(self._runs.items()) if run.station == station and run.completed is None]
+    def station_lost(self, station: str) -> bool:
+        """The station's liveliness token went away. Its unfinished runs are failed by ``poll`` unless their
+        last messages, which may still be on their way, arrive within the grace period. True if it had any."""
+        now = time.monotonic()
+        lost = False
+        for run in self._runs.values():
+            if run.station == station and run.completed is None:
+                run.lost_at = now
+                lost = True
+        return lost
 
     def poll(self) -> list[Outcome]:
-        """Fail completed runs whose missing blocks did not arrive within the grace period."""
+        """Fail runs whose missing blocks, or whose end after their station left, did not come in time."""
         now = time.monotonic()
         out: list[Outcome] = []
         for rid, run in list(self._runs.items()):
             if run.completed is not None and now - run.completed_at > self.grace_s:
                 out.append(self._fail(rid, self._missing(run) or "the run's events are incomplete"))
+            elif run.completed is None and run.lost_at is not None and now - run.lost_at > self.grace_s:
+                out.append(self._fail(rid, f"station {run.station} left the bus before the run completed "
+                                           "(crashed or disconnected); nothing is fitted for it. Run the units again."))
         return out
 
     def _fail(self, run_id: str, reason: str) -> RunFailed:

@@ -10,6 +10,7 @@ import logging
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from pathlib import Path
 
 import zenoh
@@ -63,6 +64,11 @@ class Delivery:
             self._pending.append(req)
             self._cv.notify()
 
+    def wait_until(self, predicate: Callable[[], bool], timeout_s: float) -> bool:
+        """Block until ``predicate()`` holds (checked at every send, retry and acknowledgement)."""
+        with self._cv:
+            return self._cv.wait_for(predicate, timeout_s)
+
     @property
     def pending(self) -> int:
         with self._cv:
@@ -90,7 +96,9 @@ class Delivery:
                 req = self._pending[0]
             ack = self._send(req)
             if ack is None:
-                self.counters["retries"] += 1
+                with self._cv:
+                    self.counters["retries"] += 1
+                    self._cv.notify_all()
                 if backoff >= self._max_backoff_s / 2:
                     log.warning("results service does not acknowledge; %d record(s) waiting, retrying", self.pending)
                 with self._cv:
@@ -107,11 +115,11 @@ class Delivery:
             if f is not None:
                 f.unlink(missing_ok=True)
             if ack.status == "rejected":
-                self.counters["rejected"] += 1
                 log.error("results service rejected %s %s: %s", req.record.unit_serial, req.record.run_id, ack.reason)
-            else:
-                self.counters["acked"] += 1
-            self.acked.append(ack)
+            with self._cv:
+                self.counters["rejected" if ack.status == "rejected" else "acked"] += 1
+                self.acked.append(ack)
+                self._cv.notify_all()
 
     def close(self) -> None:
         with self._cv:

@@ -37,6 +37,7 @@ class StationIntake:
         self.stations_alive: set[str] = set()
         self._on_outcome = on_outcome
         self._queue: queue.Queue[object] = queue.Queue()
+        self._handled = threading.Condition()
         self._worker = threading.Thread(target=self._work, name="solver intake", daemon=True)
         self._worker.start()
         self._subs = [
@@ -45,6 +46,11 @@ class StationIntake:
             session.liveliness().declare_subscriber(self.keys.all_stations("alive"),
                                                     lambda s: self._queue.put(("alive", s)), history=True),
         ]
+
+    def wait_until(self, predicate: Callable[[], bool], timeout_s: float) -> bool:
+        """Block until ``predicate()`` holds (checked after every message the intake handles)."""
+        with self._handled:
+            return self._handled.wait_for(predicate, timeout_s)
 
     def _reject(self, kind: str, key: str, reason: str) -> None:
         self.rejected[kind] += 1
@@ -62,6 +68,8 @@ class StationIntake:
             if isinstance(item, tuple):
                 outcomes = self._handle(*item)
             outcomes += self.assembler.poll()
+            with self._handled:
+                self._handled.notify_all()
             for outcome in outcomes:
                 try:
                     self._on_outcome(outcome)
@@ -80,7 +88,7 @@ class StationIntake:
                 lost = self.assembler.station_lost(station)
                 (log.warning if lost else log.info)("station %s left the bus%s", station,
                                                     " during a run" if lost else "")
-                return lost
+                return []
             self.stations_alive.add(station)
             log.info("station %s is on the bus", station)
             return []

@@ -71,10 +71,11 @@ class SolverService:
                                                   encoding=zenoh.Encoding(ENCODING_JSON),
                                                   congestion_control=zenoh.CongestionControl.BLOCK)
         self._status = session.declare_queryable(self.keys.solver_status, self._on_status)
-        self._token = session.liveliness().declare_token(self.keys.solver_alive(config.worker))
         self._worker = threading.Thread(target=self._batches, name="solver batches", daemon=True)
         self._worker.start()
         self.intake = StationIntake(session, config.line, self._on_outcome, config.grace_s)
+        # announced last: a station that sees the token can rely on the subscriptions being there
+        self._token = session.liveliness().declare_token(self.keys.solver_alive(config.worker))
         log.info("solver %s ready: line %s", config.worker, config.line)
 
     def status(self) -> dict[str, object]:

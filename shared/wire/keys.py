@@ -53,6 +53,10 @@ class LineKeys:
         return f"{self.base}/solver/{check_chunk(wid, 'solver id')}/alive"
 
     @property
+    def solvers_alive(self) -> str:
+        return f"{self.base}/solver/*/alive"
+
+    @property
     def solver_status(self) -> str:
         return f"{self.base}/solver/status"
 

@@ -55,8 +55,7 @@ class FakeImu:
         end = self.physics.advance() + 1
         if self._next is None:
             self._next = end - 1
-        angles, rates = self.physics.window(self._next, end)
-        first = self._next
+        first, angles, rates = self.physics.window(self._next, end)
         self._next = end
         n = len(angles)
         if n == 0:

@@ -63,7 +63,7 @@ class History:
 
 class GimbalPhysics:
     def __init__(self, clock: Clock, gimbal: GimbalConfig, rate_hz: float,
-                 servos: dict[str, ServoModel] | None = None, keep_s: float = 30.0) -> None:
+                 servos: dict[str, ServoModel] | None = None, keep_s: float = 120.0) -> None:
         self.clock = clock
         self.dt = 1.0 / rate_hz
         self.rate_hz = rate_hz
@@ -117,14 +117,17 @@ class GimbalPhysics:
                 self._step()
             return self.step_index
 
-    def window(self, first: int, end: int) -> tuple[np.ndarray, np.ndarray]:
-        """Angles and rates (n, 3) of steps ``first .. end-1`` (deg, deg/s: pan, roll, tilt)."""
+    def window(self, first: int, end: int) -> tuple[int, np.ndarray, np.ndarray]:
+        """Angles and rates (n, 3) of steps ``first .. end-1`` (deg, deg/s: pan, roll, tilt), and the index of
+        the first step returned: later than ``first`` when those steps are no longer kept (a reader that fell
+        that far behind sees a gap, as with a real device whose buffer overflowed)."""
         self.advance()
         with self._lock:
             h = self.history
             lo = max(first, h.first) - h.first
             hi = min(end, h.first + len(h.angles)) - h.first
-            return np.asarray(h.angles[lo:hi], dtype=float), np.asarray(h.rates[lo:hi], dtype=float)
+            return (h.first + lo, np.asarray(h.angles[lo:hi], dtype=float),
+                    np.asarray(h.rates[lo:hi], dtype=float))
 
     # Maestro-side state, used by the fake Maestro -------------------------------------------------
     def set_target(self, channel: int, qus: int) -> None:

@@ -15,7 +15,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from shared.atomic import write_text_atomic
-from stations.clock import ScaledClock
+from stations.clock import Clock, ScaledClock
 from stations.gimbal import GimbalConfig
 from stations.imu.framed import FrameFormat
 from stations.imu.line import LineFormat
@@ -55,10 +55,10 @@ _LOCK = threading.Lock()
 
 class SimWorld:
     def __init__(self, name: str, config: SimConfig, gimbal: GimbalConfig,
-                 slots: dict[int, LineFormat | FrameFormat]) -> None:
+                 slots: dict[int, LineFormat | FrameFormat], clock: Clock | None = None) -> None:
         self.name = name
         self.config = config
-        self.clock = ScaledClock(config.time_scale)
+        self.clock = clock or ScaledClock(config.time_scale)
         self.physics = GimbalPhysics(self.clock, gimbal, config.rate_hz)
         self.maestro = FakeMaestro(self.physics, config.maestro_device)
         self.imus: dict[int, FakeImu] = {}

@@ -11,6 +11,7 @@ from stations.imu.config import open_imu
 from stations.imu.framed import FRAME_BYTES, FrameDecoder, FrameFormat, crc16, encode_frame
 from stations.imu.line import LineFormat, parse_line
 from stations.sim.world import SimConfig, SimWorld
+from tests.stations.conftest import ManualClock
 
 VALUES = [100, -200, 16384, 5, -6, 7, 300, -400, 500]
 
@@ -57,17 +58,16 @@ def test_frame_decoder_resyncs_over_garbage_and_bad_crc() -> None:
 
 
 @pytest.mark.parametrize("adapter", [LineFormat(), FrameFormat()], ids=["line", "framed"])
-def test_garbage_is_counted_and_skipped(adapter: LineFormat | FrameFormat) -> None:
-    world = SimWorld("adapters", SimConfig(time_scale=40, garbage_every=50), GimbalConfig(), {0: adapter}).register()
+def test_garbage_is_counted_and_skipped(adapter: LineFormat | FrameFormat, manual_clock: ManualClock) -> None:
+    world = SimWorld("adapters", SimConfig(garbage_every=50), GimbalConfig(), {0: adapter}, manual_clock).register()
     try:
         imu = open_imu("linecalsim://adapters/imu0", adapter)
+        imu.read_available()  # the device starts streaming
         seen: list[int] = []
-        t_end = world.clock.now() + 4.0
-        while world.clock.now() < t_end:  # 4 s of device time
-            block = imu.read_available()
-            seen.extend(block.seq.tolist())
-            world.clock.sleep(0.05)
-        assert len(seen) > 500
+        for _ in range(40):  # 4 s of device time, read every 0.1 s
+            manual_clock.advance(0.1)
+            seen.extend(imu.read_available().seq.tolist())
+        assert len(seen) == 4 * 256
         assert seen == list(range(seen[0], seen[0] + len(seen)))  # no good sample lost
         bad = imu.stats.garbage + imu.stats.checksum_errors
         assert bad >= len(seen) // 50 - 1

@@ -16,6 +16,7 @@ from services.solver.intake import StationIntake
 from shared.bus import BusConfig
 from shared.records import SensorCalibration
 from shared.sensor_model import SensorKind
+from shared.wire.keys import LineKeys
 from stations.config import MaestroConfig, SlotConfig, StationConfig
 from stations.imu.framed import FrameFormat
 from stations.runner import Station, build_station
@@ -37,8 +38,12 @@ def station_config(name: str, router: str, **sim: object) -> StationConfig:
 @pytest.fixture
 def outcomes(client: Callable[[], zenoh.Session]) -> Iterator[queue.Queue[Outcome]]:
     q: queue.Queue[Outcome] = queue.Queue()
-    intake = StationIntake(client(), "test", q.put, grace_s=2.0)
+    session = client()
+    intake = StationIntake(session, "test", q.put, grace_s=2.0)
+    # the station starts a run only when a solver is on the bus: this intake is the solver's ears
+    token = session.liveliness().declare_token(LineKeys("test").solver_alive("test-intake"))
     yield q
+    token.undeclare()
     intake.close()
 
 

@@ -1,0 +1,5 @@
+import sys
+
+from linecal.cli import main
+
+sys.exit(main())

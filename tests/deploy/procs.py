@@ -1,0 +1,75 @@
+"""Start linecal commands as separate OS processes from the shipped deploy/ files (ports rewritten)."""
+
+from __future__ import annotations
+
+import queue
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+DEPLOY = Path(__file__).parents[2] / "deploy"
+
+
+def copy_deploy(tmp: Path, port: int) -> Path:
+    """The deploy files in ``tmp``, every 7447 replaced by ``port``, state paths moved into ``tmp``."""
+    out = tmp / "deploy"
+    shutil.copytree(DEPLOY, out)
+    for f in out.glob("*"):
+        if f.suffix in (".toml", ".json5"):
+            text = f.read_text().replace("7447", str(port)).replace("tcp/linecal-server:", "tcp/127.0.0.1:")
+            text = text.replace("/var/lib/linecal/", f"{tmp}/state/")
+            f.write_text(text)
+    return out
+
+
+def sim_station(deploy: Path, name: str, seed: int) -> Path:
+    text = (deploy / "station-sim.toml").read_text().replace("sim-01", name)
+    text = re.sub(r"seed = \d+", f"seed = {seed}", text)
+    path = deploy / f"station-{name}.toml"
+    path.write_text(text)
+    return path
+
+
+class Proc:
+    """A child process whose output lines are collected on a queue (and kept for failure messages)."""
+
+    def __init__(self, *args: str, name: str) -> None:
+        self.name = name
+        self.lines: list[str] = []
+        self._q: queue.Queue[str] = queue.Queue()
+        self.p = subprocess.Popen([sys.executable, "-m", "linecal", *args], stdout=subprocess.PIPE,
+                                  stderr=subprocess.STDOUT, text=True)
+        threading.Thread(target=self._pump, daemon=True).start()
+
+    def _pump(self) -> None:
+        assert self.p.stdout is not None
+        for line in self.p.stdout:
+            self.lines.append(line.rstrip())
+            self._q.put(line)
+
+    def wait_for(self, pattern: str, timeout_s: float = 60.0) -> str:
+        rx = re.compile(pattern)
+        for line in self.lines:
+            if rx.search(line):
+                return line
+        while True:
+            try:
+                line = self._q.get(timeout=timeout_s)
+            except queue.Empty:
+                raise AssertionError(f"{self.name}: no line matching {pattern!r} within {timeout_s} s:\n"
+                                     + "\n".join(self.lines[-30:])) from None
+            if rx.search(line):
+                return line
+
+    def stop(self) -> int:
+        if self.p.poll() is None:
+            self.p.send_signal(signal.SIGTERM)
+        try:
+            return self.p.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            self.p.kill()
+            return self.p.wait()

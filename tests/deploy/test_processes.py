@@ -1,0 +1,79 @@
+"""The line as separate OS processes, started from the very files in deploy/."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from shared.records import SensorCalibration, Verdict, load_record
+from tests.conftest import free_port
+from tests.deploy.procs import Proc, copy_deploy, sim_station
+
+
+def _check_against_truth(results: Path, truth_file: Path, station: str) -> None:
+    truth = json.loads(truth_file.read_text())["units"]
+    recs = [load_record(p.read_text()) for p in results.glob("*/*/calibration.json")]
+    mine = [r for r in recs if r.station == station]
+    assert len(mine) == 2
+    for rec in mine:
+        assert rec.verdict is Verdict.PASS
+        for kind in ("accel", "gyro", "mag"):
+            cal = getattr(rec, kind)
+            assert isinstance(cal, SensorCalibration)
+            true_gain = np.diag(np.array(truth[str(rec.slot)][kind]["gain"]))
+            np.testing.assert_allclose(np.array(cal.gain, dtype=float), true_gain, rtol=2e-3)
+
+
+def test_router_services_and_two_stations_as_processes(tmp_path: Path) -> None:
+    d = copy_deploy(tmp_path, free_port())
+    procs: list[Proc] = []
+    try:
+        router = Proc("router", "--config", str(d / "router.json5"), name="router")
+        procs.append(router)
+        router.wait_for("router ready")
+        results = Proc("results", "--config", str(d / "results.toml"), name="results")
+        solver = Proc("solver", "--config", str(d / "solver.toml"), name="solver")
+        procs += [results, solver]
+        results.wait_for("results service ready")
+        solver.wait_for("solver solver-1 ready")
+        stations = [Proc("station", "--config", str(sim_station(d, n, seed)), "--runs", "1", name=n)
+                    for n, seed in (("sim-01", 1), ("sim-02", 2))]
+        procs += stations
+        for st in stations:
+            st.wait_for(r"station sim-0\d ready")
+        for st in stations:
+            assert st.p.wait(timeout=120) == 0, "\n".join(st.lines[-20:])
+        out = tmp_path / "state" / "results"
+        for name in ("sim-01", "sim-02"):
+            for slot in (0, 1):
+                results.wait_for(rf"stored SIM-{name}-000-{slot} ")
+        for name in ("sim-01", "sim-02"):
+            _check_against_truth(out, d / f"{name}-truth.json", name)
+    finally:
+        codes = {p.name: p.stop() for p in reversed(procs)}
+    assert all(code == 0 for name, code in codes.items() if not name.startswith("sim")), codes
+
+
+def test_a_station_started_before_the_router_completes_once_it_starts(tmp_path: Path) -> None:
+    d = copy_deploy(tmp_path, free_port())
+    procs: list[Proc] = []
+    try:
+        station = Proc("station", "--config", str(sim_station(d, "early", 3)), "--runs", "1", name="early")
+        procs.append(station)
+        station.wait_for("connecting to the bus")
+        assert station.p.poll() is None  # waiting, not failed
+        router = Proc("router", "--config", str(d / "router.json5"), name="router")
+        solver = Proc("solver", "--config", str(d / "solver.toml"), name="solver")
+        results = Proc("results", "--config", str(d / "results.toml"), name="results")
+        procs += [router, solver, results]
+        station.wait_for("station early ready")
+        assert station.p.wait(timeout=120) == 0, "\n".join(station.lines[-20:])
+        for slot in (0, 1):
+            results.wait_for(rf"stored SIM-early-000-{slot} ")
+        out = tmp_path / "state" / "results"
+        assert len(list(out.glob("*/*/calibration.json"))) == 2
+    finally:
+        for p in reversed(procs):
+            p.stop()

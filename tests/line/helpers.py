@@ -1,0 +1,52 @@
+"""Waiting on the line without sleeping: on its report queue and on conditions with a deadline."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from linecal.inprocess import InProcessLine
+from shared.records import CalibrationRecord, SensorCalibration, load_record
+from shared.wire.results import RunReport
+
+
+def reports(line: InProcessLine, n: int, timeout_s: float = 60.0) -> dict[str, RunReport]:
+    out: dict[str, RunReport] = {}
+    deadline = time.monotonic() + timeout_s
+    while len(out) < n:
+        rep = line.monitor.reports.get(timeout=max(0.01, deadline - time.monotonic()))
+        out[rep.station] = rep
+    return out
+
+
+def acked(line: InProcessLine, n: int, timeout_s: float = 60.0) -> None:
+    """Wait until the results service acknowledged ``n`` records and none is pending."""
+    d = line.solver.delivery
+    assert d.wait_until(lambda: d.counters["acked"] >= n and d.pending == 0, timeout_s), d.counters
+
+
+def records(out: Path) -> list[CalibrationRecord]:
+    return [load_record(p.read_text()) for p in sorted(out.glob("*/*/calibration.json"))]
+
+
+def assert_matches_truth(line: InProcessLine, record: CalibrationRecord, rtol: float = 2e-3) -> None:
+    world = line.stations[record.station].world
+    assert world is not None
+    truth = world.truth[record.slot]
+    for kind in ("accel", "mag", "gyro"):
+        cal = getattr(record, kind)
+        assert isinstance(cal, SensorCalibration), getattr(cal, "reason", "")
+        np.testing.assert_allclose(np.array(cal.gain, dtype=float), np.diag(getattr(truth, kind).K), rtol=rtol,
+                                   err_msg=f"{record.unit_serial} {kind}")
+
+
+def unit_dirs(out: Path) -> list[Path]:
+    return sorted(p.parent for p in out.glob("*/*/calibration.json"))
+
+
+def read_json(path: Path) -> dict[str, object]:
+    doc: dict[str, object] = json.loads(path.read_text())
+    return doc
