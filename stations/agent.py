@@ -242,7 +242,7 @@ class StationAgent:
             return RunOutcome(run_id, True)
         except LinecalError as exc:
             for r in self.readers.values():
-                r.end_run()
+                r.end_run(publish=False)  # the run is void: its last samples are not needed
             reason = str(exc)
             log.error("run %s aborted: %s", run_id, reason)
             try:

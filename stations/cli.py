@@ -17,6 +17,9 @@ def register(sub: Any) -> None:
     st.add_argument("--runs", type=int, default=1, help="batches of units to run (0: until stopped)")
     st.add_argument("--serial", action="append", default=[], metavar="SLOT=SERIAL",
                     help="unit serial in a slot (simulated stations make their own)")
+    st.add_argument("--serials-file", type=Path, metavar="FILE",
+                    help="before each run, wait for FILE (lines SLOT=SERIAL, e.g. written by a barcode scanner), "
+                         "read it and remove it")
     st.set_defaults(handler=_run_station)
 
     gim = sub.add_parser("gimbal", help="manual control of a gimbal (move, home, status)")
@@ -31,6 +34,13 @@ def register(sub: Any) -> None:
                 p.add_argument(f"--{ax}", type=float, default=0.0, help=f"{ax} angle in degrees (default 0)")
             p.add_argument("--no-wait", action="store_true", help="send the targets and return")
         p.set_defaults(handler=_run_gimbal)
+
+    sim = sub.add_parser("sim", help="simulated hardware for a station, served on pseudo-terminals")
+    sacts = sim.add_subparsers(dest="action", required=True, metavar="ACTION")
+    serve = sacts.add_parser("serve", help="serve a station file's fake Maestro and IMUs on ptys (real time)")
+    serve.add_argument("--config", type=Path, required=True, help="station file with a [simulator] section")
+    serve.add_argument("--ports-out", type=Path, help="write the pty paths here (JSON) once they are up")
+    serve.set_defaults(handler=_run_sim_serve)
 
     rt = sub.add_parser("routine", help="calibration routine files")
     racts = rt.add_subparsers(dest="action", required=True, metavar="ACTION")
@@ -55,6 +65,18 @@ def _parse_serials(items: list[str]) -> dict[int, str] | None:
     return out
 
 
+def _next_batch(path: Path, log: Any) -> dict[int, str] | None:
+    """Wait for the operator's batch file, read it, remove it (so each batch runs once)."""
+    import time
+
+    log.info("waiting for the next batch of units in %s (lines SLOT=SERIAL)", path)
+    while not path.exists():
+        time.sleep(0.5)  # a file appears: polling is the portable way to notice it
+    items = [ln.strip() for ln in path.read_text(encoding="utf-8").splitlines() if ln.strip()]
+    path.unlink()
+    return _parse_serials(items)
+
+
 def _run_station(args: argparse.Namespace) -> int:
     import logging
 
@@ -70,7 +92,8 @@ def _run_station(args: argparse.Namespace) -> int:
     try:
         i = 0
         while args.runs == 0 or i < args.runs:
-            outcome = station.run(i, _parse_serials(args.serial))
+            serials = _next_batch(args.serials_file, log) if args.serials_file else _parse_serials(args.serial)
+            outcome = station.run(i, serials)
             failures += not outcome.completed
             i += 1
     except KeyboardInterrupt:
@@ -139,3 +162,34 @@ def _run_routine_check(args: argparse.Namespace) -> int:
         for problem in report.problems:
             print(f"  problem: {problem}", file=sys.stderr)
     return 1 if report.problems else 0
+
+
+def _run_sim_serve(args: argparse.Namespace) -> int:
+    import logging
+    import signal
+    import threading
+
+    from shared.atomic import write_text_atomic
+    from shared.errors import ConfigError
+    from stations.config import load_station
+    from stations.sim.pty_server import PtyServer
+    from stations.sim.world import SimWorld
+
+    cfg = load_station(args.config)
+    if cfg.simulator is None:
+        raise ConfigError(f"{args.config} has no [simulator] section: nothing to simulate")
+    world = SimWorld(cfg.station, cfg.simulator, cfg.gimbal, {s.slot: s.adapter for s in cfg.slots})
+    servers = {"maestro": PtyServer(world.maestro)}
+    for s in cfg.slots:
+        servers[f"imu{s.slot}"] = PtyServer(world.device(f"imu{s.slot}"))
+    ports = {name: srv.path for name, srv in servers.items()}
+    if args.ports_out:
+        write_text_atomic(args.ports_out, json.dumps(ports))
+    logging.getLogger("linecal.sim").info("simulated %s ready on %s", cfg.station, ports)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    stop.wait()
+    for srv in servers.values():
+        srv.close()
+    return 0

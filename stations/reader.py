@@ -112,11 +112,16 @@ class SlotReader:
             self._blocks = 0
             self._pending_seq, self._pending_data, self._pending_n = [], [], 0
 
-    def end_run(self) -> int:
-        """Publish what is pending and stop publishing; returns the number of blocks of the run."""
+    def end_run(self, publish: bool = True) -> int:
+        """Publish what is pending (or, for an aborted run, drop it) and stop publishing; returns the number
+        of blocks of the run."""
         with self._lock:
-            self._flush()
-            self._run = None
+            try:
+                if publish:
+                    self._flush()
+            finally:
+                self._run = None
+                self._pending_seq, self._pending_data, self._pending_n = [], [], 0
             return self._blocks
 
     def stop(self) -> None:

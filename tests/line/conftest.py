@@ -7,7 +7,8 @@ import pytest
 
 from linecal.inprocess import InProcessLine
 
-TIME_SCALE = 50.0
+# 50x with several stations on 2 cores starves the agents (stretching every segment); 25x keeps them on time.
+TIME_SCALE = 25.0
 
 
 @pytest.fixture

@@ -5,11 +5,13 @@ from __future__ import annotations
 
 import queue
 from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
 import zenoh
 
+from linecal.cli import main
 from services.solver.assembler import Outcome, RunFailed, RunReady
 from services.solver.fitting import BatchFitter, FitSettings
 from services.solver.intake import StationIntake
@@ -115,3 +117,27 @@ def test_a_maestro_that_stops_answering_aborts_the_run(make_station: Callable[..
     failed = outcomes.get(timeout=10)
     assert isinstance(failed, RunFailed)
     assert "aborted" in failed.reason and failed.serials
+
+
+def test_cli_station_takes_its_batch_from_a_serials_file(router: str, outcomes: queue.Queue[Outcome],
+                                                         tmp_path: Path) -> None:
+    station_file = tmp_path / "station.toml"
+    station_file.write_text(f"""
+station = "cli1"
+line = "test"
+[bus]
+connect = ["{router}"]
+[maestro]
+port = "linecalsim://cli1/maestro"
+[[slots]]
+slot = 0
+port = "linecalsim://cli1/imu0"
+[simulator]
+time_scale = {TIME_SCALE}
+""")
+    batch = tmp_path / "next-batch"
+    batch.write_text("0=IMU-0042\n")
+    assert main(["station", "--config", str(station_file), "--runs", "1", "--serials-file", str(batch)]) == 0
+    assert not batch.exists()  # consumed: the next batch needs a new file
+    ready = outcomes.get(timeout=30)
+    assert isinstance(ready, RunReady) and [d.unit_serial for d in ready.datasets] == ["IMU-0042"]
