@@ -70,7 +70,10 @@ def record_run(time_scale: float) -> list[tuple[float, str, bytes]]:
     return out
 
 
-def retarget(rec: list[tuple[float, str, bytes]], station: str, run_id: str, serial: str) -> list[tuple[float, str, bytes]]:
+Recording = list[tuple[float, str, bytes]]
+
+
+def retarget(rec: Recording, station: str, run_id: str, serial: str) -> Recording:
     """The recorded run as if station ``station`` had made it for unit ``serial``."""
     out = []
     for t, kind, payload in rec:
@@ -147,7 +150,8 @@ def run_n(n: int, rec: list[tuple[float, str, bytes]], time_scale: float, tmp: P
     done: dict[str, float] = {}
     counts: list[int] = []
     start = time.monotonic() + 0.5
-    threads = [threading.Thread(target=replay, args=(session, s, m, time_scale, start, done, counts)) for s, m in runs.items()]
+    threads = [threading.Thread(target=replay, args=(session, s, m, time_scale, start, done, counts))
+               for s, m in runs.items()]
     for t in threads:
         t.start()
     for t in threads:
@@ -176,7 +180,8 @@ def run_n(n: int, rec: list[tuple[float, str, bytes]], time_scale: float, tmp: P
     if pending:
         print("  not written:", len(pending), "; solver log tail:\n" + "".join(LOGS[solver.pid][-8:]))
     return {
-        "n": n, "samples_per_s": sum(counts) / t_pub, "runs_written": len(latencies), "runs_failed": status.get("runs_failed"),
+        "n": n, "samples_per_s": sum(counts) / t_pub, "runs_written": len(latencies),
+        "runs_failed": status.get("runs_failed"),
         "duplicate_blocks": status.get("assembler", {}).get("duplicate_blocks"),
         "lat_median": latencies[len(latencies) // 2] if latencies else float("nan"),
         "lat_p99": latencies[min(len(latencies) - 1, int(0.99 * len(latencies)))] if latencies else float("nan"),

@@ -38,7 +38,8 @@ def test_station_profile_in_a_fresh_virtualenv(tmp_path: Path, router: str,
                                       lambda s: reports.put(RunReport.model_validate_json(s.payload.to_bytes())))
     station_file = tmp_path / "station.toml"
     text = (DEPLOY / "station-sim.toml").read_text().replace("tcp/127.0.0.1:7447", router)
-    station_file.write_text(text.replace('routine_file = "routine.toml"', f'routine_file = "{DEPLOY / "routine.toml"}"'))
+    routine = DEPLOY / "routine.toml"
+    station_file.write_text(text.replace('routine_file = "routine.toml"', f'routine_file = "{routine}"'))
     try:
         run = subprocess.run([str(env / "bin" / "linecal"), "station", "--config", str(station_file), "--runs", "1"],
                              capture_output=True, text=True, timeout=300, cwd=tmp_path)
