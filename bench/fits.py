@@ -2,7 +2,9 @@
 
 (a) naive: build a CasADi/Ipopt NLP with the data inside and solve it, for every fit;
 (b) linecal: the batched path the solver service uses (one stacked NLP per batch, built once);
-(c) scipy.optimize.least_squares (Levenberg-Marquardt) on the same residuals, one fit at a time.
+(c) scipy.optimize.least_squares (Levenberg-Marquardt) on the same residuals, one fit at a time;
+(d) one Ipopt solver for one unit, built once with the data as parameters, called once per unit;
+(e) the same one-unit solver mapped over the batch on 2 threads (CasADi ``map``, one call per batch).
 All three start from the same closed-form guess and solve the same normalised problem, so their answers
 should agree; the largest relative difference of the parameters is printed beside the rates.
 
@@ -104,10 +106,22 @@ def field_methods(units: list[np.ndarray]) -> dict[str, Callable[[], list[np.nda
             out.append(least_squares(resid, theta0[j], method="lm", xtol=1e-14, ftol=1e-14, gtol=1e-14).x)
         return physical(np.vstack(out))
 
+    p_sym = ca.SX.sym("p", params.shape[1])
+    one = ca.nlpsol("one", "ipopt", {"x": theta, "p": p_sym, "f": f(theta, p_sym)}, IPOPT)
+    mapped = one.map(len(units), "thread", 2)
+
+    def reused() -> list[np.ndarray]:
+        return physical(np.vstack([np.asarray(one(x0=theta0[j], p=params[j])["x"]).ravel()
+                                   for j in range(len(units))]))
+
+    def mapped_threads() -> list[np.ndarray]:
+        return physical(np.asarray(mapped(x0=theta0.T, p=params.T)["x"]).T)
+
     t0 = time.perf_counter()
     fitter.solver(model, n).warm(len(units))
     print(f"    (batched solver for {len(units)} x {n} poses built once in {time.perf_counter() - t0:.2f} s)")
-    return {"(a) naive nlpsol per fit": naive, "(b) linecal batched": batched, "(c) scipy least_squares": scipy_lm}
+    return {"(a) naive nlpsol per fit": naive, "(b) linecal batched": batched, "(c) scipy least_squares": scipy_lm,
+            "(d) one-unit Ipopt re-used": reused, "(e) (d) mapped, 2 threads": mapped_threads}
 
 
 def gyro_methods(units: list[np.ndarray], T: float = 1 / 256) -> dict[str, Callable[[], list[np.ndarray]]]:
@@ -146,10 +160,10 @@ def report(title: str, methods: dict[str, Callable[[], list[np.ndarray]]], n_fit
     base_name = next(iter(results))
     base_t, base_x = results[base_name]
     print(f"  {title}")
-    print(f"    {'method':<28}{'fits/s':>10}{'vs (a)':>9}{'max rel diff vs (a)':>22}")
+    print(f"    {'method':<30}{'fits/s':>10}{'vs (a)':>9}{'max rel diff vs (a)':>22}")
     for name, (t, x) in results.items():
         diff = max(float(np.max(np.abs(a - b) / np.maximum(np.abs(a), 1e-300))) for a, b in zip(base_x, x, strict=True))
-        print(f"    {name:<28}{n_fits / t:>10.0f}{base_t / t:>8.1f}x{diff:>22.1e}")
+        print(f"    {name:<30}{n_fits / t:>10.0f}{base_t / t:>8.1f}x{diff:>22.1e}")
 
 
 def main() -> None:

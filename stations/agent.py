@@ -15,8 +15,6 @@ import uuid
 from dataclasses import dataclass
 from datetime import UTC, datetime
 
-import numpy as np
-
 from linecal import __version__
 from shared.errors import DeviceError, LinecalError
 from shared.wire.messages import (
@@ -34,16 +32,12 @@ from stations.clock import Clock
 from stations.config import StationConfig
 from stations.gimbal import Gimbal
 from stations.imu.base import ImuSource
-from stations.kinematics import mounting_matrix, rot_x, rot_z, sensor_to_world
 from stations.maestro.driver import ServoController
 from stations.publisher import StationPublisher
 from stations.reader import SlotReader
-from stations.routine import GridStep, RotationStep, Routine
+from stations.routine import GridStep, RotationStep, Routine, rotation_sign
 
 log = logging.getLogger("linecal.station")
-
-_AXIS_INDEX = {"x": 0, "y": 1, "z": 2}
-
 
 def _utc() -> str:
     return datetime.now(UTC).isoformat(timespec="milliseconds")
@@ -54,22 +48,6 @@ class RunOutcome:
     run_id: str
     completed: bool
     reason: str = ""
-
-
-def rotation_sign(step: RotationStep, mounting_deg: tuple[float, float, float]) -> float:
-    """+1 or -1: how a positive turn of the gimbal axis turns the sensor about ``step.axis``."""
-    p = step.pose
-    joint_world = {"pan": np.array([0.0, 0.0, 1.0]), "roll": rot_z(p.pan_deg) @ np.array([1.0, 0, 0]),
-                   "tilt": rot_z(p.pan_deg) @ rot_x(p.roll_deg) @ np.array([0.0, 1.0, 0])}[step.gimbal_axis]
-    # the joint axis is fixed in the frames after it, so the pose along the joint does not matter
-    R = sensor_to_world(p.pan_deg, p.roll_deg, p.tilt_deg, mounting_matrix(*mounting_deg))
-    along = float((R.T @ joint_world)[_AXIS_INDEX[step.axis]])
-    if abs(along) < 0.99:
-        raise LinecalError(
-            f"rotation about sensor {step.axis} by the {step.gimbal_axis} axis at {p} does not turn the sensor "
-            f"about {step.axis} (alignment {along:+.2f}); pick the gimbal axis and pose that do."
-        )
-    return 1.0 if along > 0 else -1.0
 
 
 class StationAgent:

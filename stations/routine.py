@@ -16,9 +16,10 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from shared.errors import ConfigError
+from shared.errors import ConfigError, LinecalError
 from shared.wire.messages import Pose
 from stations.gimbal import AXIS_NAMES, AngleOutOfRangeError, GimbalConfig
+from stations.kinematics import mounting_matrix, rot_x, rot_z, sensor_to_world
 
 
 class _Model(BaseModel):
@@ -115,6 +116,25 @@ def load_routine(path: Path) -> Routine:
         raise ConfigError(f"routine file {path} is invalid:\n{exc}") from exc
 
 
+_AXIS_INDEX = {"x": 0, "y": 1, "z": 2}
+
+
+def rotation_sign(step: RotationStep, mounting_deg: tuple[float, float, float]) -> float:
+    """+1 or -1: how a positive turn of the gimbal axis turns the sensor about ``step.axis``."""
+    p = step.pose
+    joint_world = {"pan": np.array([0.0, 0.0, 1.0]), "roll": rot_z(p.pan_deg) @ np.array([1.0, 0, 0]),
+                   "tilt": rot_z(p.pan_deg) @ rot_x(p.roll_deg) @ np.array([0.0, 1.0, 0])}[step.gimbal_axis]
+    # the joint axis is fixed in the frames after it, so the pose along the joint does not matter
+    R = sensor_to_world(p.pan_deg, p.roll_deg, p.tilt_deg, mounting_matrix(*mounting_deg))
+    along = float((R.T @ joint_world)[_AXIS_INDEX[step.axis]])
+    if abs(along) < 0.99:
+        raise LinecalError(
+            f"rotation about sensor {step.axis} by the {step.gimbal_axis} axis at {p} does not turn the sensor "
+            f"about {step.axis} (alignment {along:+.2f}); pick the gimbal axis and pose that do."
+        )
+    return 1.0 if along > 0 else -1.0
+
+
 class RoutineCheck(_Model):
     poses: int
     rotations: int
@@ -148,6 +168,9 @@ def check_routine(routine: Routine, gimbal: GimbalConfig) -> RoutineCheck:
         here = to
         return max(times) + gimbal.settle_s
 
+    directions: list[np.ndarray] = []
+    M = mounting_matrix(*gimbal.mounting_deg)
+
     def check(p: Pose, where: str) -> None:
         try:
             gimbal.targets(p)
@@ -158,14 +181,28 @@ def check_routine(routine: Routine, gimbal: GimbalConfig) -> RoutineCheck:
         if isinstance(step, GridStep):
             for p in step.poses():
                 check(p, f"step {i} (grid)")
+                R = sensor_to_world(p.pan_deg, p.roll_deg, p.tilt_deg, M)
+                directions.append(R.T @ np.array([0.0, 0.0, 1.0]))
                 t += move(p) + step.dwell_s
                 poses += 1
         else:
             rotations += 1
+            try:
+                rotation_sign(step, gimbal.mounting_deg)
+            except LinecalError as exc:
+                problems.append(f"step {i}: {exc}")
             check(step.start_pose(), f"step {i} (rotation {step.axis})")
             check(step.end_pose(), f"step {i} (rotation {step.axis})")
             if step.start_deg == step.end_deg:
                 problems.append(f"step {i} (rotation {step.axis}): start and end angle are equal")
             t += move(step.start_pose()) + step.still_s + move(step.end_pose()) + step.still_s
+    if directions:
+        # Eq. 6 needs every sensor axis turned towards and away from gravity (coverage of the sphere).
+        d = np.asarray(directions)
+        for a, name in enumerate("xyz"):
+            if d[:, a].max() < 0.5 or d[:, a].min() > -0.5:
+                problems.append(f"coverage: the grid never turns sensor {name} towards and away from gravity "
+                                f"(its component spans {d[:, a].min():+.2f}..{d[:, a].max():+.2f} g); the "
+                                f"{name} gain and bias would be poorly determined. Add poses.")
     return RoutineCheck(poses=poses, rotations=rotations, segments=routine.segments_expected(),
                         cycle_time_s=round(t, 1), problems=problems)

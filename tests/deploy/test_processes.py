@@ -77,3 +77,32 @@ def test_a_station_started_before_the_router_completes_once_it_starts(tmp_path: 
     finally:
         for p in reversed(procs):
             p.stop()
+
+
+def test_services_carry_on_when_the_router_restarts(tmp_path: Path) -> None:
+    port = free_port()
+    d = copy_deploy(tmp_path, port)
+    procs: list[Proc] = []
+    try:
+        router = Proc("router", "--config", str(d / "router.json5"), name="router")
+        router.wait_for("router ready")
+        solver = Proc("solver", "--config", str(d / "solver.toml"), name="solver")
+        results = Proc("results", "--config", str(d / "results.toml"), name="results")
+        procs += [solver, results]
+        solver.wait_for("solver solver-1 ready")
+        results.wait_for("results service ready")
+        assert router.stop() == 0
+        solver.wait_for("solver lost the bus")
+        results.wait_for("results service lost the bus")
+        router = Proc("router", "--config", str(d / "router.json5"), name="router again")
+        procs.append(router)
+        solver.wait_for("solver is on the bus")
+        results.wait_for("results service is on the bus")
+        station = Proc("station", "--config", str(sim_station(d, "after", 4)), "--runs", "1", name="after")
+        procs.append(station)
+        assert station.p.wait(timeout=120) == 0, "\n".join(station.lines[-20:])
+        for slot in (0, 1):
+            results.wait_for(rf"stored SIM-after-000-{slot} ")
+    finally:
+        for p in reversed(procs):
+            p.stop()

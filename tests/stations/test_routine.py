@@ -52,3 +52,13 @@ def test_invalid_routine_is_a_clear_error(tmp_path: Path) -> None:
     f.write_text('[[steps]]\nkind = "spin"\n')
     with pytest.raises(ConfigError, match="invalid"):
         load_routine(f)
+
+
+def test_check_flags_poor_coverage_and_a_rotation_about_the_wrong_axis() -> None:
+    from stations.routine import RotationStep, Routine
+
+    r = Routine(steps=[GridStep(roll_deg=[0, 90, 180, -90], tilt_deg=[0]),
+                       RotationStep(axis="z", gimbal_axis="roll", start_deg=-90, end_deg=90)])
+    problems = check_routine(r, GimbalConfig()).problems
+    assert any("does not turn the sensor about z" in p for p in problems)
+    assert any("never turns sensor x towards and away from gravity" in p for p in problems)
