@@ -88,16 +88,13 @@ def _bus_override(cfg: Any, args: argparse.Namespace) -> Any:
     return cfg.model_copy(update=update) if update else cfg
 
 
-def _run_solver(args: argparse.Namespace) -> int:
-    from services.config_files import load_toml
-    from services.solver.service import SolverConfig, SolverService
+def _serve(cfg: Any, make: Any, who: str) -> int:
+    """Run a service on its own session until SIGINT or SIGTERM."""
     from shared.bus import open_session, watch_bus
 
-    cfg = load_toml(args.config, SolverConfig, ("spool",)) if args.config else SolverConfig()
-    cfg = _bus_override(cfg, args)
     session = open_session(cfg.bus)
-    watch = watch_bus(session, "solver")
-    service = SolverService(session, cfg)
+    watch = watch_bus(session, who)
+    service = make(session, cfg)
     try:
         _wait_for_signal()
     finally:
@@ -105,25 +102,22 @@ def _run_solver(args: argparse.Namespace) -> int:
         del watch
         session.close()
     return 0
+
+
+def _run_solver(args: argparse.Namespace) -> int:
+    from services.solver.service import SolverConfig, SolverService
+    from shared.fileconfig import load_toml
+
+    cfg = load_toml(args.config, SolverConfig, ("spool",)) if args.config else SolverConfig()
+    return _serve(_bus_override(cfg, args), SolverService, "solver")
 
 
 def _run_results(args: argparse.Namespace) -> int:
-    from services.config_files import load_toml
     from services.results.service import ResultsConfig, ResultsService
-    from shared.bus import open_session, watch_bus
+    from shared.fileconfig import load_toml
 
     cfg = load_toml(args.config, ResultsConfig, ("out",)) if args.config else ResultsConfig()
-    cfg = _bus_override(cfg, args)
-    session = open_session(cfg.bus)
-    watch = watch_bus(session, "results service")
-    service = ResultsService(session, cfg)
-    try:
-        _wait_for_signal()
-    finally:
-        service.close()
-        del watch
-        session.close()
-    return 0
+    return _serve(_bus_override(cfg, args), ResultsService, "results service")
 
 
 def _results_list(args: argparse.Namespace) -> int:

@@ -1,9 +1,16 @@
-"""Paths inside configuration files are relative to the file that names them."""
+"""Configuration files: TOML into frozen models, paths inside a file relative to the file."""
 
 from __future__ import annotations
 
+import tomllib
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
+
+from pydantic import BaseModel, ValidationError
+
+from shared.errors import ConfigError
+
+M = TypeVar("M", bound=BaseModel)
 
 
 def resolve_relative(doc: dict[str, Any], base: Path, keys: tuple[str, ...]) -> None:
@@ -14,3 +21,22 @@ def resolve_relative(doc: dict[str, Any], base: Path, keys: tuple[str, ...]) -> 
     bus = doc.get("bus")
     if isinstance(bus, dict) and isinstance(bus.get("config_file"), str):
         bus["config_file"] = str((base / bus["config_file"]).resolve())
+
+
+def load_toml(path: Path, model: type[M], relative_paths: tuple[str, ...] = (),
+              nested: dict[str, tuple[str, ...]] | None = None) -> M:
+    """Read and validate a TOML file; ``nested`` names tables whose own keys hold relative paths."""
+    try:
+        doc = tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise ConfigError(f"cannot read {path}: {exc.strerror}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path} is not valid TOML: {exc}") from exc
+    resolve_relative(doc, path.parent, relative_paths)
+    for table, keys in (nested or {}).items():
+        if isinstance(doc.get(table), dict):
+            resolve_relative(doc[table], path.parent, keys)
+    try:
+        return model.model_validate(doc)
+    except ValidationError as exc:
+        raise ConfigError(f"{path} is invalid:\n{exc}") from exc

@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from shared.bus import BusConfig
-from shared.errors import ConfigError
-from shared.fileconfig import resolve_relative
+from shared.fileconfig import load_toml
 from shared.wire.keys import check_chunk
 from stations.gimbal import GimbalConfig
 from stations.imu.config import AdapterConfig
@@ -71,17 +69,4 @@ class StationConfig(_Model):
 
 
 def load_station(path: Path) -> StationConfig:
-    try:
-        doc = tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise ConfigError(f"cannot read station file {path}: {exc.strerror}") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"station file {path} is not valid TOML: {exc}") from exc
-    resolve_relative(doc, path.parent, ("routine_file",))
-    sim = doc.get("simulator")
-    if isinstance(sim, dict):
-        resolve_relative(sim, path.parent, ("truth_out",))
-    try:
-        return StationConfig.model_validate(doc)
-    except ValidationError as exc:
-        raise ConfigError(f"station file {path} is invalid:\n{exc}") from exc
+    return load_toml(path, StationConfig, ("routine_file",), nested={"simulator": ("truth_out",)})

@@ -20,3 +20,12 @@ def open_port(url: str, *, baudrate: int, timeout_s: float, what: str) -> serial
             f"cannot open the {what} port {url!r}: {exc}. Check the device is plugged in, the path (or URL) is "
             "right and this user may use it (the dialout group)."
         ) from exc
+
+
+def read_waiting(port: serial.SerialBase, url: str) -> bytes:
+    """Everything the port has buffered, without waiting; a failing port is a DeviceError."""
+    try:
+        waiting = port.in_waiting
+        return bytes(port.read(waiting)) if waiting else b""
+    except serial.SerialException as exc:
+        raise DeviceError(f"IMU on {url} stopped answering: {exc}") from exc

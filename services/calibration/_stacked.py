@@ -3,9 +3,11 @@
 The per-unit objective ``f(theta, p)`` is a CasADi function; a batch of ``B`` units is the block-sparse
 NLP ``min sum_j f(theta_j, p_j)`` whose data ``p_j`` enter as NLP parameters, so the solver is built once
 per (objective, batch size) and every later batch only passes numbers. Measured in ``bench/fits.py``:
-this beats a re-used one-unit solver because Ipopt's fixed cost per call (~300 us) is paid once per
-batch. Batch sizes are rounded up to powers of two (padding repeats the first unit) so a service sees
-only a handful of shapes.
+for the routine's 45 poses this beats a re-used one-unit solver (also mapped on two threads) because
+Ipopt's fixed cost per call (~300 us) is paid once per batch. For large problems (hundreds of poses)
+the stacked NLP is slow to build, and one unit's solver mapped over the batch on two threads wins.
+Batch sizes are rounded up to powers of two (padding repeats the first unit) so a service sees only a
+handful of shapes.
 
 A stacked NLP couples its units through the common convergence test, so every unit's own gradient is
 checked afterwards and a unit that did not converge is solved again alone.
@@ -26,7 +28,7 @@ from shared.sensor_model import FloatArray
 _CONVERGED = {"Solve_Succeeded", "Solved_To_Acceptable_Level", "Search_Direction_Becomes_Too_Small"}
 
 
-#: Largest batch (parameters x units) built as an expanded SX graph; larger ones use MX.
+#: Largest batch (parameters x units) built as one stacked NLP; larger ones map a one-unit solver.
 _SX_LIMIT = 50_000
 
 
@@ -61,6 +63,7 @@ class StackedSolver:
         self._max_batch = max_batch
         self._max_iter = max_iter
         self._solvers: dict[int, ca.Function] = {}
+        self._mapped: set[int] = set()
 
     @property
     def shapes_built(self) -> list[int]:
@@ -68,12 +71,6 @@ class StackedSolver:
 
     def _solver(self, batch: int) -> ca.Function:
         if batch not in self._solvers:
-            # SX (expanded) solves about twice as fast as MX, but its build time grows steeply with size:
-            # 1.3 s vs 0.2 s at 128 x 48 poses, 18 s vs 1.7 s at 128 x 416 (measured with bench/fits.py).
-            sym: Any = ca.SX if self.n_param * batch <= _SX_LIMIT else ca.MX
-            X = sym.sym("X", self.n_theta, batch)
-            P = sym.sym("P", self.n_param, batch)
-            f = ca.sum2(self._f.map(batch)(X, P))
             opts: dict[str, Any] = {
                 "print_time": False,
                 "ipopt.print_level": 0,
@@ -82,8 +79,20 @@ class StackedSolver:
                 "ipopt.max_iter": self._max_iter,
             }
             try:
-                self._solvers[batch] = ca.nlpsol(f"stacked{batch}", "ipopt",
-                                                 {"x": ca.vec(X), "p": ca.vec(P), "f": f}, opts)
+                if self.n_param * batch <= _SX_LIMIT:
+                    X = ca.SX.sym("X", self.n_theta, batch)
+                    P = ca.SX.sym("P", self.n_param, batch)
+                    f = ca.sum2(self._f.map(batch)(X, P))
+                    self._solvers[batch] = ca.nlpsol(f"stacked{batch}", "ipopt",
+                                                     {"x": ca.vec(X), "p": ca.vec(P), "f": f}, opts)
+                else:
+                    # A stacked NLP this large is slow to build (18 s at 128 x 416 poses as SX) or slow to
+                    # solve (as MX); one unit's solver mapped over the batch on two threads is faster here.
+                    theta = ca.SX.sym("theta", self.n_theta)
+                    p = ca.SX.sym("p", self.n_param)
+                    one = ca.nlpsol("unit", "ipopt", {"x": theta, "p": p, "f": self._f(theta, p)}, opts)
+                    self._solvers[batch] = one.map(batch, "thread", 2)
+                    self._mapped.add(batch)
             except RuntimeError as exc:
                 raise SolverError(f"could not build the Ipopt solver for a batch of {batch}: {exc}") from exc
         return self._solvers[batch]
@@ -115,10 +124,14 @@ class StackedSolver:
             theta0 = np.vstack([theta0, np.repeat(theta0[:1], pad, axis=0)])
             params = np.vstack([params, np.repeat(params[:1], pad, axis=0)])
         solver = self._solver(batch)
+        mapped = batch in self._mapped
         try:
-            sol = solver(x0=theta0.ravel(), p=params.ravel())
+            sol = solver(x0=theta0.T, p=params.T) if mapped else solver(x0=theta0.ravel(), p=params.ravel())
         except RuntimeError as exc:
             raise SolverError(f"Ipopt failed on a batch of {n}: {exc}") from exc
+        if mapped:  # per-unit statuses are not returned through a map: the gradient test decides
+            theta = np.asarray(sol["x"], dtype=float).T[:n]
+            return theta, "Solve_Succeeded", -1
         stats = solver.stats()
         theta = np.asarray(sol["x"], dtype=float).reshape(batch, self.n_theta)[:n]
         return theta, str(stats.get("return_status", "unknown")), int(stats.get("iter_count", -1))

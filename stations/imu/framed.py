@@ -11,12 +11,10 @@ import struct
 from typing import Literal
 
 import numpy as np
-import serial
 from pydantic import BaseModel, ConfigDict, Field
 
-from shared.errors import DeviceError
 from stations.imu.base import AdapterStats, RawBlock
-from stations.serialport import open_port
+from stations.serialport import open_port, read_waiting
 
 HEADER = b"\xa5\x5a"
 PAYLOAD = struct.Struct("<I9h")
@@ -86,11 +84,7 @@ class FramedImu:
         self._last = -1
 
     def read_available(self) -> RawBlock:
-        try:
-            waiting = self._serial.in_waiting
-            chunk = self._serial.read(waiting) if waiting else b""
-        except serial.SerialException as exc:
-            raise DeviceError(f"IMU on {self.port} stopped answering: {exc}") from exc
+        chunk = read_waiting(self._serial, self.port)
         seqs, rows = self._decoder.feed(chunk)
         self.stats.checksum_errors = self._decoder.bad_crc
         self.stats.garbage = self._decoder.resyncs

@@ -5,12 +5,10 @@ from __future__ import annotations
 from typing import Literal
 
 import numpy as np
-import serial
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from shared.errors import DeviceError
 from stations.imu.base import N_VALUES, AdapterStats, RawBlock
-from stations.serialport import open_port
+from stations.serialport import open_port, read_waiting
 
 VALUE_COLUMNS = ("ax", "ay", "az", "gx", "gy", "gz", "mx", "my", "mz")
 
@@ -79,11 +77,7 @@ class LineImu:
         self._next_seq = 0
 
     def read_available(self) -> RawBlock:
-        try:
-            waiting = self._serial.in_waiting
-            chunk = self._serial.read(waiting) if waiting else b""
-        except serial.SerialException as exc:
-            raise DeviceError(f"IMU on {self.port} stopped answering: {exc}") from exc
+        chunk = read_waiting(self._serial, self.port)
         self._buffer += chunk
         *lines, self._buffer = self._buffer.split(b"\n")
         if len(self._buffer) > 4096:  # a line that never ends is garbage too

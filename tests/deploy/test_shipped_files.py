@@ -10,9 +10,9 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from services.config_files import load_toml
 from services.results.service import ResultsConfig
 from services.solver.service import SolverConfig
+from shared.fileconfig import load_toml
 from stations.config import load_station
 from stations.gimbal import GimbalConfig
 from stations.routine import check_routine, load_routine
