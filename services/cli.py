@@ -23,6 +23,8 @@ def register(sub: Any) -> None:
     s.add_argument("--config", type=Path, help="solver configuration (TOML)")
     s.add_argument("--connect", action="append", metavar="ENDPOINT", help="router endpoint")
     s.add_argument("--line", help="line name")
+    s.add_argument("--status", action="store_true",
+                   help="print the counters of the running solver (runs, fits, batch sizes, rejects, latency)")
     s.set_defaults(handler=_run_solver)
 
     res = sub.add_parser("results", help="the results service, and look-ups of stored calibrations")
@@ -108,8 +110,28 @@ def _run_solver(args: argparse.Namespace) -> int:
     from services.solver.service import SolverConfig, SolverService
     from shared.fileconfig import load_toml
 
-    cfg = load_toml(args.config, SolverConfig, ("spool",)) if args.config else SolverConfig()
-    return _serve(_bus_override(cfg, args), SolverService, "solver")
+    cfg = _bus_override(load_toml(args.config, SolverConfig, ("spool",)) if args.config else SolverConfig(), args)
+    if args.status:
+        return _solver_status(cfg)
+    return _serve(cfg, SolverService, "solver")
+
+
+def _solver_status(cfg: Any) -> int:
+    from shared.bus import open_session
+    from shared.errors import BusError
+    from shared.wire.keys import LineKeys
+
+    session = open_session(cfg.bus.model_copy(update={"connect_retry": False}))
+    try:
+        answers = [r.ok.payload.to_bytes() for r in session.get(LineKeys(cfg.line).solver_status, timeout=5.0)
+                   if r.ok is not None]
+    finally:
+        session.close()
+    if not answers:
+        raise BusError(f"no solver of line {cfg.line!r} answered on {cfg.bus.connect}; is it running?")
+    for answer in answers:
+        print(json.dumps(json.loads(answer), indent=2))
+    return 0
 
 
 def _run_results(args: argparse.Namespace) -> int:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 from pathlib import Path
 from typing import Any
@@ -89,9 +90,17 @@ def _run_station(args: argparse.Namespace) -> int:
     station = build_station(config)
     log = logging.getLogger("linecal.station")
     failures = 0
+    stopping = False
+
+    def on_term(*_: object) -> None:  # systemd stop: end the run cleanly, with its reason on the bus
+        nonlocal stopping
+        stopping = True
+        station.agent.abort("the station was stopped (SIGTERM) during the run")
+
+    signal.signal(signal.SIGTERM, on_term)
     try:
         i = 0
-        while args.runs == 0 or i < args.runs:
+        while (args.runs == 0 or i < args.runs) and not stopping:
             serials = _next_batch(args.serials_file, log) if args.serials_file else _parse_serials(args.serial)
             outcome = station.run(i, serials)
             failures += not outcome.completed

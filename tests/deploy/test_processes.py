@@ -51,6 +51,11 @@ def test_router_services_and_two_stations_as_processes(tmp_path: Path) -> None:
                 results.wait_for(rf"stored SIM-{name}-000-{slot} ")
         for name in ("sim-01", "sim-02"):
             _check_against_truth(out, d / f"{name}-truth.json", name)
+        status = Proc("solver", "--config", str(d / "solver.toml"), "--status", name="status")
+        assert status.p.wait(timeout=30) == 0, status.lines
+        counters = json.loads("\n".join(status.lines[status.lines.index("{"):]))
+        assert counters["runs_fitted"] == 2 and counters["units_fitted"] == 4
+        assert counters["deliveries"]["acked"] == 4 and counters["rejected_messages"] == {}
     finally:
         codes = {p.name: p.stop() for p in reversed(procs)}
     assert all(code == 0 for name, code in codes.items() if not name.startswith("sim")), codes
