@@ -1,0 +1,57 @@
+"""The results store: atomic unit directories, idempotent, nothing outside the results directory."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+from services.results.store import ResultStore
+from shared.errors import DataError
+from tests.shared.test_records import _record
+
+
+def test_store_is_atomic_and_idempotent(tmp_path: Path) -> None:
+    store = ResultStore(tmp_path)
+    rec = _record()
+    written, path = store.store(rec, {"accelMagData.csv": b"ax,ay,az\n1,2,3\n"})
+    assert written and path == tmp_path / "U1" / "r1"
+    assert (path / "calibration.json").exists() and (path / "accelMagData.csv").read_bytes().startswith(b"ax")
+    again, _ = store.store(rec, {"accelMagData.csv": b"different"})
+    assert not again and (path / "accelMagData.csv").read_bytes().startswith(b"ax")  # not written twice
+    assert [r.run_id for r in store.list("U1")] == ["r1"]
+    assert store.latest("U1") == rec
+    assert store.latest("nobody") is None
+
+
+def test_a_failed_write_leaves_no_half_directory(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    store = ResultStore(tmp_path)
+    calls = 0
+    real_fsync = os.fsync
+
+    def failing_fsync(fd: int) -> None:
+        nonlocal calls
+        calls += 1
+        if calls == 2:
+            raise OSError(28, "No space left on device")
+        real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", failing_fsync)
+    with pytest.raises(OSError):
+        store.store(_record(), {"a.csv": b"1", "b.csv": b"2"})
+    assert list((tmp_path / "U1").iterdir()) == []  # neither the unit directory nor a temporary one
+    assert store.list() == []
+
+
+@pytest.mark.parametrize("serial", ["../escape", "..", "a/b", "/abs", ".hidden"])
+def test_serials_cannot_leave_the_results_directory(tmp_path: Path, serial: str) -> None:
+    store = ResultStore(tmp_path / "out")
+    with pytest.raises(DataError):
+        store.store(_record(unit_serial=serial), {})
+    assert not (tmp_path / "escape").exists()
+
+
+def test_file_names_are_checked(tmp_path: Path) -> None:
+    with pytest.raises(DataError, match="not allowed"):
+        ResultStore(tmp_path).store(_record(), {"../x.csv": b""})
