@@ -21,7 +21,7 @@ over the rotation, ``sd(S) = T sd(u) sqrt(n)``, propagated to the gains.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
@@ -53,7 +53,6 @@ class GyroJob:
     rotations: Mapping[int, GyroRotation]
     model: GainModel = GainModel.DIAGONAL
     raw_range: tuple[float, float] | None = None
-    limits_key: str = field(default="gyro")
 
 
 def interpolated_bias(raw: FloatArray) -> FloatArray:
@@ -246,7 +245,7 @@ class GyroFitter:
         res = np.asarray(residuals, dtype=float)
         rms = float(np.sqrt(np.mean(res**2)))
         max_abs = float(np.max(np.abs(res)))
-        limits = getattr(self._limits, job.limits_key)
+        limits = self._limits.gyro
         checks = limits.evaluate(gain_diag, [0.0 if b is None else b for b in bias], rms, max_abs)
         quality = FitQuality(
             n_samples=int(sum(len(a.raw) for a in mine)), rms=rms, max_abs_residual=max_abs,
