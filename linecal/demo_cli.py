@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import queue
 import sys
 import threading
 import time
@@ -82,7 +83,7 @@ def _run_demo(args: argparse.Namespace) -> int:
         while len(reports) < len(names) and time.monotonic() < deadline:
             try:
                 rep = line.monitor.reports.get(timeout=1.0)
-            except Exception:
+            except queue.Empty:
                 continue
             reports[rep.station] = rep
         n_units = sum(len(r.units) for r in reports.values())

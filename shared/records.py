@@ -6,12 +6,14 @@ record cannot change after it is made, and every file carries a format version t
 
 from __future__ import annotations
 
+import json
 import math
 from enum import StrEnum
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, field_validator
 
+from shared.errors import DataError
 from shared.sensor_model import GainModel, SensorKind
 
 
@@ -127,10 +129,6 @@ class CalibrationRecord(Frozen):
 
 def load_record(text: str | bytes) -> CalibrationRecord:
     """Parse a ``calibration.json``; refuses a file of another format or an unknown version."""
-    import json
-
-    from shared.errors import DataError
-
     try:
         doc = json.loads(text)
     except json.JSONDecodeError as exc:
