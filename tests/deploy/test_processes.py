@@ -26,18 +26,24 @@ def _check_against_truth(results: Path, truth_file: Path, station: str) -> None:
             np.testing.assert_allclose(np.array(cal.gain, dtype=float), true_gain, rtol=2e-3)
 
 
+def start_line_server(d: Path, procs: list[Proc]) -> tuple[Proc, Proc, Proc]:
+    """Router, then results and solver, from the deploy files; each waited for until ready."""
+    router = Proc("router", "--config", str(d / "router.json5"), name="router")
+    procs.append(router)
+    router.wait_for("router ready")
+    results = Proc("results", "--config", str(d / "results.toml"), name="results")
+    solver = Proc("solver", "--config", str(d / "solver.toml"), name="solver")
+    procs += [results, solver]
+    results.wait_for("results service ready")
+    solver.wait_for("solver solver-1 ready")
+    return router, results, solver
+
+
 def test_router_services_and_two_stations_as_processes(tmp_path: Path) -> None:
     d = copy_deploy(tmp_path, free_port())
     procs: list[Proc] = []
     try:
-        router = Proc("router", "--config", str(d / "router.json5"), name="router")
-        procs.append(router)
-        router.wait_for("router ready")
-        results = Proc("results", "--config", str(d / "results.toml"), name="results")
-        solver = Proc("solver", "--config", str(d / "solver.toml"), name="solver")
-        procs += [results, solver]
-        results.wait_for("results service ready")
-        solver.wait_for("solver solver-1 ready")
+        _, results, _ = start_line_server(d, procs)
         stations = [Proc("station", "--config", str(sim_station(d, n, seed)), "--runs", "1", name=n)
                     for n, seed in (("sim-01", 1), ("sim-02", 2))]
         procs += stations
@@ -85,17 +91,10 @@ def test_a_station_started_before_the_router_completes_once_it_starts(tmp_path: 
 
 
 def test_services_carry_on_when_the_router_restarts(tmp_path: Path) -> None:
-    port = free_port()
-    d = copy_deploy(tmp_path, port)
+    d = copy_deploy(tmp_path, free_port())
     procs: list[Proc] = []
     try:
-        router = Proc("router", "--config", str(d / "router.json5"), name="router")
-        router.wait_for("router ready")
-        solver = Proc("solver", "--config", str(d / "solver.toml"), name="solver")
-        results = Proc("results", "--config", str(d / "results.toml"), name="results")
-        procs += [solver, results]
-        solver.wait_for("solver solver-1 ready")
-        results.wait_for("results service ready")
+        router, results, solver = start_line_server(d, procs)
         assert router.stop() == 0
         solver.wait_for("solver lost the bus")
         results.wait_for("results service lost the bus")
