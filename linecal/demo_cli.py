@@ -32,7 +32,9 @@ def _bar(frac: float, width: int = 24) -> str:
 def _progress(line: Any, names: list[str], done: threading.Event, tty: bool) -> None:
     last_printed: dict[str, int] = {}
     drawn = 0
-    while not done.wait(0.25):
+    finished = False
+    while not finished:
+        finished = done.wait(0.25)  # one last drawing after the runs ended
         rows = []
         for n in names:
             st = line.monitor.states.get(n)
@@ -78,6 +80,10 @@ def _run_demo(args: argparse.Namespace) -> int:
         prog = threading.Thread(target=_progress, args=(line, names, done, sys.stdout.isatty()), daemon=True)
         prog.start()
         outcomes = line.run_all(close_after=True)
+        done.set()
+        prog.join()
+        print("routines done; the solver fits the units, the results service writes records and plots ...",
+              flush=True)
         reports: dict[str, RunReport] = {}
         deadline = time.monotonic() + 60
         while len(reports) < len(names) and time.monotonic() < deadline:
@@ -90,8 +96,6 @@ def _run_demo(args: argparse.Namespace) -> int:
         delivery = line.solver.delivery
         delivery.wait_until(lambda: len(delivery.acked) >= n_units and not delivery.pending,
                             max(1.0, deadline - time.monotonic()))
-        done.set()
-        prog.join()
         ok = _summary(line, names, outcomes, reports)
         acked = len([a for a in line.solver.delivery.acked if a.status in ("stored", "duplicate")])
         print(f"\n{acked} calibration record(s) written under {args.out}; "
