@@ -38,11 +38,12 @@ class LimitCheck(Frozen):
     passed: bool
 
 
-def _nan_to_none(value: Any) -> Any:
-    if isinstance(value, float) and math.isnan(value):
+def nan_to_none(value: Any) -> Any:
+    """A number that is not finite becomes ``None`` (JSON null), in nested lists too."""
+    if isinstance(value, float) and not math.isfinite(value):
         return None
     if isinstance(value, list):
-        return [_nan_to_none(v) for v in value]
+        return [nan_to_none(v) for v in value]
     return value
 
 
@@ -63,7 +64,7 @@ class FitQuality(Frozen):
     @field_validator("gain_std", "bias_std", mode="before")
     @classmethod
     def _unknown_is_none(cls, v: Any) -> Any:
-        return _nan_to_none(v)
+        return nan_to_none(v)
 
 
 class SensorCalibration(Frozen):

@@ -65,10 +65,6 @@ class StackedSolver:
         self._solvers: dict[int, ca.Function] = {}
         self._mapped: set[int] = set()
 
-    @property
-    def shapes_built(self) -> list[int]:
-        return sorted(self._solvers)
-
     def _solver(self, batch: int) -> ca.Function:
         if batch not in self._solvers:
             opts: dict[str, Any] = {

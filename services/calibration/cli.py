@@ -103,16 +103,8 @@ def _run_gyro(args: argparse.Namespace) -> int:
     return _report(GyroFitter(_limits(args.limits)).fit([job])[0], args.json)
 
 
-def _num(v: Any) -> Any:
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    if isinstance(v, list):
-        return [_num(x) for x in v]
-    return v
-
-
 def _report(result: Any, as_json: bool) -> int:
-    from shared.records import FitFailure
+    from shared.records import FitFailure, nan_to_none
 
     if isinstance(result, FitFailure):
         if as_json:
@@ -124,10 +116,11 @@ def _report(result: Any, as_json: bool) -> int:
     if as_json:
         doc = {
             "sensor": result.sensor.value, "model": result.model.value,
-            "gain": _num(result.gain), "bias": _num(result.bias), "bias_raw": _num(result.bias_raw),
+            "gain": nan_to_none(result.gain), "bias": nan_to_none(result.bias),
+            "bias_raw": nan_to_none(result.bias_raw),
             "output_unit": result.output_unit,
             "rms": q.rms, "max_abs_residual": q.max_abs_residual, "residual_unit": q.residual_unit,
-            "gain_std": _num(q.gain_std), "bias_std": _num(q.bias_std),
+            "gain_std": nan_to_none(q.gain_std), "bias_std": nan_to_none(q.bias_std),
             "status": q.solver_status, "iterations": q.iterations, "n_samples": q.n_samples,
             "verdict": result.verdict.value, "checks": [c.model_dump() for c in result.checks],
             "note": q.note,

@@ -146,10 +146,13 @@ class RunAssembler:
 
     def _try_finish(self, run_id: str) -> list[Outcome]:
         run = self._runs[run_id]
-        if run.started is None or run.completed is None or self._missing(run):
-            if run.completed is not None and run.started is not None and \
-                    run.completed.segments != run.started.segments_expected:
-                return [self._fail(run_id, self._missing(run))]
+        if run.started is None or run.completed is None:
+            return []
+        missing = self._missing(run)
+        if missing:
+            # segments the station never measured will not come: fail now; lost blocks may still arrive
+            if run.completed.segments != run.started.segments_expected:
+                return [self._fail(run_id, missing)]
             return []
         datasets = [self._dataset(run, slot.slot) for slot in run.started.slots]
         del self._runs[run_id]

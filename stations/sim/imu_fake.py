@@ -46,7 +46,6 @@ class FakeImu:
         self._next: int | None = None  # the device starts streaming when its port is first read
         self._gyro_bias_walk = np.zeros(3)
         self._lock = threading.Lock()
-        self.samples_made = 0
         I = np.radians(env.inclination_deg)
         self._g_world = np.array([0.0, 0.0, env.gravity_mps2])  # specific force of a still sensor: up
         self._B_world = env.field_magnitude * np.array([np.cos(I), 0.0, -np.sin(I)])
@@ -82,7 +81,6 @@ class FakeImu:
             noisy = c + sensor.b + extra + self._rng.standard_normal((n, 3)) * sensor.noise_sd
             raw = np.linalg.solve(sensor.K, noisy.T).T
             out.append(np.clip(np.rint(raw), *sensor.range))
-        self.samples_made += n
         return first + np.arange(n, dtype=np.int64), np.hstack(out).astype(np.int64)
 
     def _encode(self, seq: np.ndarray, data: np.ndarray) -> bytes:
