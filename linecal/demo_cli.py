@@ -94,10 +94,11 @@ def _run_demo(args: argparse.Namespace) -> int:
             reports[rep.station] = rep
         n_units = sum(len(r.units) for r in reports.values())
         delivery = line.solver.delivery
-        delivery.wait_until(lambda: len(delivery.acked) >= n_units and not delivery.pending,
+        answered = ("acked", "rejected")
+        delivery.wait_until(lambda: sum(delivery.counters[k] for k in answered) >= n_units and not delivery.pending,
                             max(1.0, deadline - time.monotonic()))
         ok = _summary(line, names, outcomes, reports)
-        acked = len([a for a in line.solver.delivery.acked if a.status in ("stored", "duplicate")])
+        acked = delivery.counters["acked"]  # stored or duplicate
         print(f"\n{acked} calibration record(s) written under {args.out}; "
               f"`linecal results list --out {args.out}` lists them. Took {time.monotonic() - t_start:.1f} s.")
         all_pass = ok and acked == args.stations * args.slots and all(

@@ -34,9 +34,9 @@ class Delivery:
         self._pending: deque[StoreRequest] = deque()
         self._cv = threading.Condition()
         self._stop = False
-        self.acked: list[StoreAck] = []
         self.counters = {"sent": 0, "acked": 0, "retries": 0, "rejected": 0}
-        self.latency_s: list[float] = []
+        #: Queue-to-acknowledgement times of the latest records (bounded: the service runs for months).
+        self.latency_s: deque[float] = deque(maxlen=10_000)
         self._queued_at: dict[tuple[str, str], float] = {}
         if spool is not None:
             spool.mkdir(parents=True, exist_ok=True)
@@ -118,7 +118,6 @@ class Delivery:
                 log.error("results service rejected %s %s: %s", req.record.unit_serial, req.record.run_id, ack.reason)
             with self._cv:
                 self.counters["rejected" if ack.status == "rejected" else "acked"] += 1
-                self.acked.append(ack)
                 self._cv.notify_all()
 
     def close(self) -> None:

@@ -8,6 +8,7 @@ import logging
 import queue
 import threading
 import time
+from collections import deque
 from contextlib import suppress
 from pathlib import Path
 
@@ -64,8 +65,7 @@ class SolverService:
         log.info("solvers built in %.1f s", time.monotonic() - t0)
         self.delivery = Delivery(session, config.line, config.spool)
         self.counters: dict[str, int] = {"runs_fitted": 0, "runs_failed": 0, "units_fitted": 0, "batches": 0}
-        self.batch_sizes: list[int] = []
-        self.fit_seconds: list[float] = []
+        self.batch_sizes: deque[int] = deque(maxlen=50)  # the latest batches, for the status
         self._ready: queue.Queue[RunReady | None] = queue.Queue()
         self._reports = session.declare_publisher(f"{self.keys.base}/solver/reports",
                                                   encoding=zenoh.Encoding(ENCODING_JSON),
@@ -86,7 +86,7 @@ class SolverService:
             "assembler": dict(self.intake.assembler.counters),
             "runs_in_progress": self.intake.assembler.in_progress(),
             "stations_alive": sorted(self.intake.stations_alive),
-            "batch_sizes": self.batch_sizes[-50:],
+            "batch_sizes": list(self.batch_sizes),
             "deliveries": {**self.delivery.counters, "pending": self.delivery.pending},
             "latency_ready_to_ack_s": {"median": lat[len(lat) // 2] if lat else None,
                                        "p99": lat[min(len(lat) - 1, int(0.99 * len(lat)))] if lat else None},
@@ -140,7 +140,6 @@ class SolverService:
         datasets = [d for run in batch for d in run.datasets]
         t0 = time.monotonic()
         fits = self.fitter.fit(datasets)
-        self.fit_seconds.append(time.monotonic() - t0)
         self.batch_sizes.append(len(datasets))
         self.counters["batches"] += 1
         self.counters["units_fitted"] += len(fits)
