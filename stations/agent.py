@@ -121,7 +121,8 @@ class StationAgent:
         return {slot: r.mark() for slot, r in self.readers.items()}
 
     def _segment(self, run_id: str, kind: SegmentKind, pose: Pose, first: dict[int, int],
-                 rotation: tuple[str, float] | None = None) -> None:
+                 rotation: tuple[str, float] | None = None) -> dict[int, int]:
+        """Publish the segment from ``first`` to now; returns its end, where a following segment starts."""
         end = self._marks()
         for slot in first:
             if end[slot] <= first[slot]:
@@ -134,6 +135,7 @@ class StationAgent:
             ranges=[SlotRange(slot=s, first_seq=first[s], end_seq=end[s]) for s in sorted(first)],
         ))
         self._segments_done += 1
+        return end
 
     def _grid(self, run_id: str, step: GridStep) -> None:
         for pose in step.poses():
@@ -152,11 +154,10 @@ class StationAgent:
         start = self._move(step.start_pose(), "still")
         first = self._marks()
         self._wait(step.still_s)
-        self._segment(run_id, SegmentKind.STILL_BEFORE, start, first, rotation)
-        first = self._marks()
+        # the three segments are contiguous: each starts where the one before it ended
+        first = self._segment(run_id, SegmentKind.STILL_BEFORE, start, first, rotation)
         end = self._move(step.end_pose(), f"rotation {step.axis}")
-        self._segment(run_id, SegmentKind.ROTATION, end, first, rotation)
-        first = self._marks()
+        first = self._segment(run_id, SegmentKind.ROTATION, end, first, rotation)
         self._wait(step.still_s)
         self._segment(run_id, SegmentKind.STILL_AFTER, end, first, rotation)
 
