@@ -74,6 +74,13 @@ class Segment(Frozen):
     rotation_axis: Literal["x", "y", "z"] | None = None
     rotation_angle_deg: float | None = None
     ranges: list[SlotRange]
+    #: Station clock (s) at the segment's first and end marks, for the timing checks (sample rate against
+    #: the station's clock); ``None`` from a station that does not send them.
+    t_first_s: float | None = None
+    t_end_s: float | None = None
+    #: How long the station expected the segment to last (s): the dwell or still time, or the servo move
+    #: time predicted from the axis speed; ``None`` if not predicted.
+    expected_s: float | None = None
 
 
 class RunCompleted(Frozen):

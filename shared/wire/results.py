@@ -40,6 +40,8 @@ class UnitReport(_Frozen):
     accel_rms: float | None = None
     mag_rms: float | None = None
     reasons: list[str] = []
+    #: Names of the checks that failed, as ``sensor.check`` (e.g. ``gyro.rotation_angle_x``).
+    failed_checks: list[str] = []
 
 
 class RunReport(_Frozen):
