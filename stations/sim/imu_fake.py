@@ -14,7 +14,7 @@ import numpy as np
 
 from stations.imu.framed import encode_frame
 from stations.imu.line import VALUE_COLUMNS, LineFormat
-from stations.kinematics import mounting_matrix
+from shared.kinematics import mounting_matrix
 from stations.sim.physics import GimbalPhysics
 from stations.sim.truth import Environment, UnitTruth
 
