@@ -20,6 +20,7 @@ from services.results.service import ResultsConfig, ResultsService
 from services.solver.fitting import FitSettings
 from services.solver.service import SolverConfig, SolverService
 from shared.bus import BusConfig, open_session
+from shared.product import builtin_path
 from shared.wire.keys import LineKeys
 from shared.wire.messages import GimbalState
 from shared.wire.results import RunReport
@@ -40,7 +41,7 @@ def sim_station_config(name: str, line: str, endpoint: str, slots: int, time_sca
         maestro=MaestroConfig(port=f"linecalsim://{name}/maestro", timeout_s=1.0),
         slots=[SlotConfig(slot=i, port=f"linecalsim://{name}/imu{i}",
                           adapter=LineFormat() if i % 2 == 0 else FrameFormat()) for i in range(slots)],
-        simulator=SimConfig(time_scale=time_scale, seed=seed),
+        simulator=SimConfig(time_scale=time_scale, seed=seed), product_file=builtin_path("sim-imu"),
     )
 
 

@@ -110,7 +110,8 @@ def _run_solver(args: argparse.Namespace) -> int:
     from services.solver.service import SolverConfig, SolverService
     from shared.fileconfig import load_toml
 
-    cfg = _bus_override(load_toml(args.config, SolverConfig, ("spool",)) if args.config else SolverConfig(), args)
+    cfg = SolverConfig() if args.config is None else load_toml(args.config, SolverConfig, ("spool", "product_file"))
+    cfg = _bus_override(cfg, args)
     if args.status:
         return _solver_status(cfg)
     return _serve(cfg, SolverService, "solver")

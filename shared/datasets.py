@@ -30,43 +30,64 @@ ACCEL_MAG_FILE = "accelMagData.csv"
 GYRO_FILES = {0: "gyroXData.csv", 1: "gyroYData.csv", 2: "gyroZData.csv"}
 
 
-def parse_columns(text: str, columns: Sequence[str], source: str) -> FloatArray:
-    """The named columns of a CSV text as a float array (rows, len(columns))."""
+def parse_table(text: str, required: Sequence[str], optional: Sequence[str], source: str) -> dict[str, FloatArray]:
+    """The named columns of a CSV text (``required`` must be there; ``optional`` where present).
+
+    Rows are counted as data rows, 1 = the first row after the header, in every message about this file.
+    """
     reader = csv.reader(io.StringIO(text))
     try:
         header = [h.strip() for h in next(reader)]
     except StopIteration:
-        raise DataError(f"{source}: the file is empty; expected a header row naming {', '.join(columns)}") \
+        raise DataError(f"{source}: the file is empty; expected a header row naming {', '.join(required)}") \
             from None
-    missing = [c for c in columns if c not in header]
+    missing = [c for c in required if c not in header]
     if missing:
         raise DataError(
             f"{source}: no column {', '.join(missing)} in the header ({', '.join(header)}); expected "
-            f"columns {', '.join(columns)}. Rename the columns or pick the right sensor."
+            f"columns {', '.join(required)}. Rename the columns or pick the right sensor."
         )
-    idx = [header.index(c) for c in columns]
+    names = [*required, *(c for c in optional if c in header)]
+    idx = [header.index(c) for c in names]
     rows: list[list[float]] = []
-    for line_no, row in enumerate(reader, start=2):
+    for row in reader:
         if not row or all(not cell.strip() for cell in row):
             continue
         try:
             rows.append([float(row[i]) for i in idx])
         except (ValueError, IndexError):
             raise DataError(
-                f"{source}: line {line_no} has no number in column(s) {', '.join(columns)}: {row!r}; expected "
-                "numbers (NaN is allowed and refused later with its row)."
+                f"{source}: data row {len(rows) + 1} has no number in column(s) {', '.join(names)}: {row!r}; "
+                "expected numbers (NaN is allowed and refused later with its row)."
             ) from None
     if not rows:
         raise DataError(f"{source}: the file has a header but no data rows")
-    return np.asarray(rows, dtype=float)
+    table = np.asarray(rows, dtype=float)
+    return {name: table[:, i] for i, name in enumerate(names)}
+
+
+def parse_columns(text: str, columns: Sequence[str], source: str) -> FloatArray:
+    """The named columns of a CSV text as a float array (rows, len(columns))."""
+    table = parse_table(text, columns, (), source)
+    return np.column_stack([table[c] for c in columns])
+
+
+def _read_text(path: Path) -> str:
+    try:
+        return path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise DataError(f"cannot read {path}: {exc.strerror}") from exc
+    except UnicodeDecodeError as exc:
+        raise DataError(f"{path} is not UTF-8 text (byte {exc.start}); expected a CSV file with a header "
+                        "row") from None
 
 
 def read_columns(path: Path, columns: Sequence[str]) -> FloatArray:
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise DataError(f"cannot read {path}: {exc.strerror}") from exc
-    return parse_columns(text, columns, str(path))
+    return parse_columns(_read_text(path), columns, str(path))
+
+
+def read_optional_columns(path: Path, required: Sequence[str], optional: Sequence[str]) -> dict[str, FloatArray]:
+    return parse_table(_read_text(path), required, optional, str(path))
 
 
 def format_csv(columns: Mapping[str, np.ndarray | Sequence[float]]) -> str:

@@ -13,6 +13,19 @@ from shared.errors import ConfigError
 M = TypeVar("M", bound=BaseModel)
 
 
+def describe_validation_error(exc: ValidationError) -> str:
+    """A pydantic error as one line per field: ``field a.b: message (got value)``, without web links."""
+    parts = []
+    for err in exc.errors(include_url=False):
+        where = ".".join(str(p) for p in err["loc"]) or "(top level)"
+        got = err.get("input")
+        shown = repr(got) if not isinstance(got, dict | list) else type(got).__name__
+        if len(shown) > 60:
+            shown = shown[:57] + "..."
+        parts.append(f"field {where}: {err['msg']} (got {shown})")
+    return "; ".join(parts)
+
+
 def resolve_relative(doc: dict[str, Any], base: Path, keys: tuple[str, ...]) -> None:
     """Make ``doc[key]`` (and ``doc["bus"]["config_file"]``) absolute against ``base``, in place."""
     for key in keys:
@@ -39,4 +52,4 @@ def load_toml(path: Path, model: type[M], relative_paths: tuple[str, ...] = (),
     try:
         return model.model_validate(doc)
     except ValidationError as exc:
-        raise ConfigError(f"{path} is invalid:\n{exc}") from exc
+        raise ConfigError(f"{path} is invalid: {describe_validation_error(exc)}") from exc

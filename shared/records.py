@@ -26,16 +26,25 @@ class Verdict(StrEnum):
     FAIL = "FAIL"
     #: No numbers: the data were refused or the solver did not converge.
     ERROR = "ERROR"
+    #: Fitted and every check met, but no product limits were given: not a PASS against nothing.
+    UNRATED = "UNRATED"
 
 
 class LimitCheck(Frozen):
-    """One measured figure against its window, OpenHTF style."""
+    """One measured figure against its window, OpenHTF style. ``passed`` is ``None`` for a check that could
+    not be made from the data (``detail`` says why); a figure that could not be measured is ``None``."""
 
     name: str
-    value: float
+    value: float | None
     low: float | None = None
     high: float | None = None
-    passed: bool
+    passed: bool | None
+    unit: str = ""
+    detail: str = ""
+
+    @property
+    def failed(self) -> bool:
+        return self.passed is False
 
 
 def nan_to_none(value: Any) -> Any:
@@ -83,6 +92,18 @@ class SensorCalibration(Frozen):
     verdict: Verdict
     checks: list[LimitCheck] = []
 
+    def gain_diagonal(self) -> list[float | None]:
+        """The diagonal gains (the full model's diagonal), ``None`` for an axis not fitted."""
+        if self.model is GainModel.FULL:
+            return [float(row[i]) for i, row in enumerate(self.gain)]  # type: ignore[index]
+        return [None if g is None else float(g) for g in self.gain]  # type: ignore[arg-type]
+
+    def gain_std_diagonal(self) -> list[float | None]:
+        sd = self.quality.gain_std
+        if self.model is GainModel.FULL:
+            return [row[i] for i, row in enumerate(sd)]  # type: ignore[index]
+        return list(sd)  # type: ignore[arg-type]
+
 
 class FitFailure(Frozen):
     """A fit that gave no numbers: the data were refused or the solver failed."""
@@ -94,7 +115,10 @@ class FitFailure(Frozen):
 
 
 FORMAT = "linecal.calibration"
-FORMAT_VERSION = 1
+#: 2 added the product, the unit-level independent checks and the UNRATED verdict; version 1 records
+#: (no product, no unit checks) still load.
+FORMAT_VERSION = 2
+KNOWN_VERSIONS = (1, 2)
 
 SensorResult = SensorCalibration | FitFailure
 
@@ -119,13 +143,31 @@ class CalibrationRecord(Frozen):
     mag: SensorResult
     gyro: SensorResult
     verdict: Verdict
+    #: The product whose limits gave the verdict (name and digest of its limits); ``None``: no product.
+    product_name: str | None = None
+    product_hash: str | None = None
+    #: Unit-level independent checks: pose consistency with the gimbal's kinematics, the sample period
+    #: against the station's clock, segment timing, stillness of every pose and still window.
+    checks: list[LimitCheck] = []
 
     @staticmethod
-    def overall(results: list[SensorResult]) -> Verdict:
+    def overall(results: list[SensorResult], checks: list[LimitCheck] | None = None,
+                rated: bool = True) -> Verdict:
+        """ERROR if a sensor erred; FAIL if a sensor or a unit check failed; UNRATED without product limits."""
         verdicts = {r.verdict for r in results}
         if Verdict.ERROR in verdicts:
             return Verdict.ERROR
-        return Verdict.FAIL if Verdict.FAIL in verdicts else Verdict.PASS
+        if Verdict.FAIL in verdicts or any(c.failed for c in checks or []):
+            return Verdict.FAIL
+        return Verdict.PASS if rated else Verdict.UNRATED
+
+    def failed_checks(self) -> list[str]:
+        """Names of every failed check as ``sensor.check`` or ``unit.check``."""
+        out = [f"unit.{c.name}" for c in self.checks if c.failed]
+        for r in (self.accel, self.mag, self.gyro):
+            if isinstance(r, SensorCalibration):
+                out.extend(f"{r.sensor.value}.{c.name}" for c in r.checks if c.failed)
+        return out
 
 
 def load_record(text: str | bytes) -> CalibrationRecord:
@@ -137,9 +179,9 @@ def load_record(text: str | bytes) -> CalibrationRecord:
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         found = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
         raise DataError(f"not a linecal calibration record (format {found!r}, expected {FORMAT!r})")
-    if doc.get("format_version") != FORMAT_VERSION:
+    if doc.get("format_version") not in KNOWN_VERSIONS:
         raise DataError(
             f"calibration record format version {doc.get('format_version')!r} is not known to this linecal "
-            f"(it reads version {FORMAT_VERSION}); upgrade linecal to read it."
+            f"(it reads versions {', '.join(map(str, KNOWN_VERSIONS))}); upgrade linecal to read it."
         )
     return CalibrationRecord.model_validate(doc)

@@ -2,7 +2,9 @@
 
 - static poses: the mean raw accelerometer and magnetometer counts at each orientation (``accelMagData.csv``)
 - one rotation per gyro axis: stationary mean, the samples logged during the rotation, stationary mean
-  (``gyroXData.csv``, ``gyroYData.csv``, ``gyroZData.csv``)
+  (``gyroXData.csv``, ``gyroYData.csv``, ``gyroZData.csv``), with the accelerometer and magnetometer
+  columns of the same rows (the rotation cross-check) and ``n_averaged``, the samples behind each row;
+  ``t_s`` runs at eq. 7's period (measured against the station's clock where it was)
 """
 
 from __future__ import annotations
@@ -20,8 +22,52 @@ class GyroDataset:
     axis: int
     raw: FloatArray  # (n + 1, 3): first and last rows are the stationary means
     angle_deg: float
+    #: Eq. 7's ``T``: the period measured against the station's clock where it was, else the configured one.
     period_s: float
     noise_sd: FloatArray  # (3,) sd of the raw rate on the stationary samples
+    #: Raw accelerometer and magnetometer counts of the same rows (n + 1, 6), for the rotation cross-check.
+    field_raw: FloatArray | None = None
+    #: Samples averaged into the first and last rows.
+    still_counts: tuple[int, int] | None = None
+    period_sd_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class Stillness:
+    """Raw-count statistics of one static pose or still window, to show the unit was still."""
+
+    segment: int
+    kind: str  # "static", "still_before", "still_after"
+    mid_seq: float  # middle sample number, for trends over the run
+    gyro_mean: FloatArray  # (3,)
+    gyro_sd: FloatArray  # (3,)
+    accel_sd: FloatArray  # (3,)
+
+
+@dataclass(frozen=True)
+class SegmentTime:
+    """One segment's duration from its sample count, and what the station expected."""
+
+    segment: int
+    kind: str
+    samples: int
+    expected_s: float | None
+
+
+@dataclass(frozen=True)
+class Timing:
+    """The run's clock evidence for one slot: the configured sample period, the period measured from the
+    device's sequence numbers against the station's clock (None when the station sent no clock marks)."""
+
+    nominal_period_s: float
+    measured_period_s: float | None = None
+    measured_sd_s: float | None = None
+    marks: int = 0
+    segments: tuple[SegmentTime, ...] = ()
+
+    @property
+    def period_s(self) -> float:
+        return self.measured_period_s if self.measured_period_s is not None else self.nominal_period_s
 
 
 @dataclass(frozen=True)
@@ -36,6 +82,10 @@ class UnitDataset:
     ranges: dict[SensorKind, tuple[int, int] | None]
     #: Sensors that cannot be fitted from these data, with the reason (e.g. saturated at a pose).
     problems: dict[SensorKind, str] = field(default_factory=dict)
+    #: The sensor's mounting on the gimbal as the station is configured (fixed-axis angles x, y, z, deg).
+    mounting_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    stillness: tuple[Stillness, ...] = ()
+    timing: Timing | None = None
 
     def files(self) -> dict[str, str]:
         """The report's dataset files: name -> CSV text."""
@@ -46,6 +96,13 @@ class UnitDataset:
         })}
         for axis, g in sorted(self.gyro.items()):
             t = np.arange(len(g.raw)) * g.period_s
-            out[GYRO_FILES[axis]] = format_csv({"t_s": t, "gx": g.raw[:, 0], "gy": g.raw[:, 1], "gz": g.raw[:, 2],
-                                                "target_deg": np.full(len(g.raw), g.angle_deg)})
+            cols = {"t_s": t, "gx": g.raw[:, 0], "gy": g.raw[:, 1], "gz": g.raw[:, 2]}
+            if g.field_raw is not None:
+                cols.update({name: g.field_raw[:, i] for i, name in enumerate(("ax", "ay", "az", "mx", "my", "mz"))})
+            if g.still_counts is not None:
+                n = np.ones(len(g.raw))
+                n[0], n[-1] = g.still_counts
+                cols["n_averaged"] = n
+            cols["target_deg"] = np.full(len(g.raw), g.angle_deg)
+            out[GYRO_FILES[axis]] = format_csv(cols)
         return out

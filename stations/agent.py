@@ -17,6 +17,7 @@ from datetime import UTC, datetime
 
 from linecal import __version__
 from shared.errors import DeviceError, LinecalError
+from shared.product import load_product
 from shared.wire.messages import (
     GimbalState,
     Pose,
@@ -59,6 +60,7 @@ class StationAgent:
         self.servos = servos
         self.publisher = publisher
         self.routine = routine or config.routine()
+        self.product = load_product(config.product_file) if config.product_file is not None else None
         self._abort = threading.Event()
         self._abort_reason = ""
         self.readers = {
@@ -204,7 +206,8 @@ class StationAgent:
                 slots=[SlotInfo(slot=s.slot, unit_serial=serials[s.slot], rate_hz=self.readers[s.slot].source.rate_hz,
                                 accel_range=s.accel_range, gyro_range=s.gyro_range, mag_range=s.mag_range)
                        for s in cfg.slots],
-                segments_expected=self.routine.segments_expected(),
+                segments_expected=self.routine.segments_expected(), mounting_deg=cfg.gimbal.mounting_deg,
+                product=self.product.model_dump(mode="json") if self.product is not None else None,
             ))
             log.info("run %s started: units %s", run_id, ", ".join(serials[s] for s in sorted(serials)))
             for i, step in enumerate(self.routine.steps):

@@ -49,6 +49,9 @@ class StationConfig(_Model):
     slots: list[SlotConfig] = Field(min_length=1)
     #: Path of a routine TOML file (relative to the station file), or the report's routine by default.
     routine_file: Path | None = None
+    #: The product the station's units are rated against (a product TOML file, relative to the station file;
+    #: see shared/products/); without one the solver's default applies, and with neither a unit is UNRATED.
+    product_file: Path | None = None
     simulator: SimConfig | None = None
 
     @field_validator("station", "line")
@@ -69,4 +72,4 @@ class StationConfig(_Model):
 
 
 def load_station(path: Path) -> StationConfig:
-    return load_toml(path, StationConfig, ("routine_file",), nested={"simulator": ("truth_out",)})
+    return load_toml(path, StationConfig, ("routine_file", "product_file"), nested={"simulator": ("truth_out",)})

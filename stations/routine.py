@@ -17,9 +17,9 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from shared.errors import ConfigError, LinecalError
+from shared.kinematics import mounting_matrix, rot_x, rot_z, sensor_to_world
 from shared.wire.messages import Pose
 from stations.gimbal import AXIS_NAMES, AngleOutOfRangeError, GimbalConfig
-from shared.kinematics import mounting_matrix, rot_x, rot_z, sensor_to_world
 
 
 class _Model(BaseModel):

@@ -16,7 +16,8 @@ MIN_EXCITATION_RATIO = 0.15
 
 
 def _rows(mask: np.ndarray, limit: int = 8) -> str:
-    idx = np.flatnonzero(mask)
+    """Data rows, 1 = the first row after a file's header (as the file readers count them)."""
+    idx = np.flatnonzero(mask) + 1
     shown = ", ".join(str(i) for i in idx[:limit])
     return shown + (f" and {len(idx) - limit} more" if len(idx) > limit else "")
 
@@ -28,7 +29,7 @@ def check_samples(raw: FloatArray, what: str, raw_range: tuple[float, float] | N
     bad = ~np.all(np.isfinite(raw), axis=1)
     if bad.any():
         raise FitRefusedError(
-            f"{what}: {int(bad.sum())} row(s) hold NaN or infinite values (rows {_rows(bad)}); "
+            f"{what}: {int(bad.sum())} row(s) hold NaN or infinite values (data rows {_rows(bad)}); "
             "expected finite raw counts. Remove those rows or repeat the measurement."
         )
     if raw_range is not None:
@@ -38,7 +39,7 @@ def check_samples(raw: FloatArray, what: str, raw_range: tuple[float, float] | N
             if sat.any():
                 raise FitRefusedError(
                     f"{what}: axis {AXES[a]} is saturated at the ADC rails [{low:g}, {high:g}] in "
-                    f"{int(sat.sum())} row(s) (rows {_rows(sat)}); a clipped value carries no gain "
+                    f"{int(sat.sum())} row(s) (data rows {_rows(sat)}); a clipped value carries no gain "
                     "information. Lower the sensor range setting or the rotation rate."
                 )
 
@@ -84,6 +85,16 @@ def check_gyro_rotation(raw: FloatArray, axis: int, what: str) -> None:
         raise FitRefusedError(
             f"{what}: {raw.shape[0]} row(s); expected a stationary mean, the rotation samples and a "
             "stationary mean (at least 3 rows)."
+        )
+    # The axis that turned most, by the bias-free integral of each axis: a file of another axis's rotation
+    # would otherwise give a meaningless gain (e.g. -594 for a y fit of an x rotation).
+    turned = np.abs((raw[1:-1] - 0.5 * (raw[0] + raw[-1])).sum(axis=0))
+    biggest = int(np.argmax(turned))
+    if biggest != axis and turned[biggest] > 3 * turned[axis]:
+        raise FitRefusedError(
+            f"{what}: the file rotates about {AXES[biggest]}, not {AXES[axis]} (the {AXES[biggest]} rate integrates "
+            f"to {turned[biggest] / max(turned[axis], 1e-12):.0f}x the {AXES[axis]} one); give the axis it turned "
+            f"about (--axis {AXES[biggest]}) or the file of the {AXES[axis]} rotation."
         )
     u = raw[:, axis]
     start, end = u[0], u[-1]

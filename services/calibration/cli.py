@@ -1,6 +1,7 @@
 """``linecal fit``: the report's MATLAB functions (calibrateAccelMag, calibrateGyro) as a command on files.
 
-Exit status: 0 PASS, 1 FAIL (the fit worked, a limit was not met), 2 refused or failed (reason on stderr).
+Exit status: 0 PASS, 1 FAIL (the fit worked, a limit or check was not met), 2 refused or invalid input
+(reason on stderr), 3 UNRATED (fitted and every check met, but no product limits were given: ``--limits``).
 """
 
 from __future__ import annotations
@@ -9,7 +10,6 @@ import argparse
 import json
 import math
 import sys
-import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +35,9 @@ def register(sub: Any) -> None:
         g.add_argument(f"--{a}", type=Path, metavar="FILE", dest=f"file_{a}", help=f"rotation about {a}")
     g.add_argument("--angle-deg", type=float, default=180.0,
                    help="known rotation angle r, signed by the rotation direction (default 180)")
-    g.add_argument("--period-s", type=float, required=True, help="sampling period T in seconds")
+    g.add_argument("--period-s", type=float,
+                   help="sampling period T in seconds (default: from the file's t_s column; refused if the two "
+                        "disagree by more than 1 %%)")
     _common(g)
     g.set_defaults(handler=_run_gyro)
 
@@ -45,21 +47,15 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="diagonal gain (eq. 4) or full 3x3 gain with cross-axis terms")
     p.add_argument("--range", dest="raw_range", metavar="LOW:HIGH",
                    help="ADC rails in raw counts; samples at a rail are refused as saturated")
-    p.add_argument("--limits", type=Path, help="TOML file of PASS/FAIL limits ([accel], [mag], [gyro])")
+    p.add_argument("--limits", type=Path, metavar="PRODUCT.toml",
+                   help="product file of PASS/FAIL limits (see shared/products/); without it the verdict is UNRATED")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
-def _limits(path: Path | None) -> Any:
-    from pydantic import ValidationError
+def _product(path: Path | None) -> Any:
+    from shared.product import load_product
 
-    from shared.limits import Limits
-
-    if path is None:
-        return Limits()
-    try:
-        return Limits.model_validate(tomllib.loads(path.read_text(encoding="utf-8")))
-    except (OSError, tomllib.TOMLDecodeError, ValidationError) as exc:
-        raise ConfigError(f"limits file {path}: {exc}") from exc
+    return None if path is None else load_product(path)
 
 
 def _raw_range(text: str | None) -> tuple[float, float] | None:
@@ -69,23 +65,65 @@ def _raw_range(text: str | None) -> tuple[float, float] | None:
         low, high = (float(v) for v in text.split(":"))
     except ValueError:
         raise ConfigError(f"--range {text!r}: expected LOW:HIGH in raw counts, e.g. -32768:32767") from None
+    if not low < high:
+        raise ConfigError(f"--range {text!r}: LOW must be below HIGH, e.g. -32768:32767")
     return low, high
+
+
+def _rated(result: Any, sensor_limits: Any, extra: list[Any] | None = None) -> Any:
+    from shared.limits import rate
+    from shared.records import SensorCalibration
+
+    return rate(result, sensor_limits, extra or []) if isinstance(result, SensorCalibration) else result
 
 
 def _run_field(args: argparse.Namespace) -> int:
     from services.calibration.field import FieldFitter, FieldJob
     from shared.datasets import COLUMNS, read_columns
+    from shared.limits import Limits
     from shared.sensor_model import GainModel, SensorKind
 
+    if not (math.isfinite(args.field) and args.field > 0):
+        raise ConfigError(f"--field {args.field:g}: the field magnitude m of eq. 5 must be a positive number "
+                          "(local gravity in m/s^2 for the accelerometer, e.g. 9.81; 1 for the magnetometer)")
     kind = SensorKind(args.sensor)
+    product = _product(args.limits)
     raw = read_columns(args.file, COLUMNS[kind])
     job = FieldJob(kind, raw, field=args.field, model=GainModel(args.model), raw_range=_raw_range(args.raw_range))
-    return _report(FieldFitter(_limits(args.limits)).fit([job])[0], args.json)
+    limits = product.limits() if product is not None else Limits()
+    return _report(_rated(FieldFitter().fit([job])[0], limits.sensor(kind)), args.json, product)
+
+
+def _period(path: Path, t_s: Any, given: float | None) -> float:
+    """Eq. 7's ``T``: ``--period-s``, checked against the file's ``t_s`` column when it has one."""
+    import numpy as np
+
+    from_file = None
+    if t_s is not None and len(t_s) > 2:
+        steps = np.diff(np.asarray(t_s, dtype=float))
+        from_file = float(np.median(steps))
+        if not (math.isfinite(from_file) and from_file > 0):
+            raise ConfigError(f"{path}: the t_s column does not increase; expected times in seconds")
+    if given is None:
+        if from_file is None:
+            raise ConfigError(f"{path} has no t_s column: give the sampling period with --period-s")
+        return from_file
+    if not (math.isfinite(given) and given > 0):
+        raise ConfigError(f"--period-s {given:g}: expected a positive sampling period in seconds")
+    if from_file is not None and abs(given / from_file - 1) > 0.01:
+        raise ConfigError(f"--period-s {given:g} disagrees with the t_s column of {path} ({from_file:.9g} s "
+                          f"between samples, {abs(given / from_file - 1) * 100:.1f} % apart); a wrong T scales "
+                          "every gain. Drop --period-s to use the file's, or check the file.")
+    return given
 
 
 def _run_gyro(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from services.calibration.evidence import rotation_checks
     from services.calibration.gyro import GyroFitter, GyroJob, GyroRotation
-    from shared.datasets import COLUMNS, read_columns
+    from shared.datasets import COLUMNS, read_optional_columns
+    from shared.limits import Limits
     from shared.sensor_model import GainModel, SensorKind
 
     files: dict[int, Path] = {ax: f for a, ax in _AXES.items() if (f := getattr(args, f"file_{a}"))}
@@ -95,16 +133,31 @@ def _run_gyro(args: argparse.Namespace) -> int:
         files[_AXES[args.axis]] = args.file
     if not files:
         raise ConfigError("no gyro dataset given: pass FILE --axis A, or --x/--y/--z FILE")
-    rotations = {
-        ax: GyroRotation(read_columns(f, COLUMNS[SensorKind.GYRO]), args.angle_deg, args.period_s)
-        for ax, f in files.items()
-    }
+    if not (math.isfinite(args.angle_deg) and args.angle_deg != 0):
+        raise ConfigError(f"--angle-deg {args.angle_deg:g}: expected the non-zero angle the rotation turned")
+    product = _product(args.limits)
+    limits = product.limits() if product is not None else Limits()
+    rotations = {}
+    fields: dict[int, tuple[Any, float]] = {}
+    for ax, f in files.items():
+        table = read_optional_columns(f, COLUMNS[SensorKind.GYRO],
+                                      ("t_s", "n_averaged", "ax", "ay", "az", "mx", "my", "mz"))
+        gyro = np.column_stack([table[c] for c in COLUMNS[SensorKind.GYRO]])
+        counts = table.get("n_averaged")
+        still = (int(counts[0]), int(counts[-1])) if counts is not None and counts[0] > 1 else None
+        rotations[ax] = GyroRotation(gyro, args.angle_deg, _period(f, table.get("t_s"), args.period_s),
+                                     still_counts=still)
+        names = ("ax", "ay", "az", "mx", "my", "mz")
+        fields[ax] = (np.column_stack([table[c] for c in names]) if all(c in table for c in names) else None,
+                      args.angle_deg)
     job = GyroJob(rotations, model=GainModel(args.model), raw_range=_raw_range(args.raw_range))
-    return _report(GyroFitter(_limits(args.limits)).fit([job])[0], args.json)
+    result = GyroFitter().fit([job])[0]
+    checks = rotation_checks(fields, None, None, limits.checks)
+    return _report(_rated(result, limits.gyro, checks), args.json, product)
 
 
-def _report(result: Any, as_json: bool) -> int:
-    from shared.records import FitFailure, nan_to_none
+def _report(result: Any, as_json: bool, product: Any) -> int:
+    from shared.records import FitFailure, Verdict, nan_to_none
 
     if isinstance(result, FitFailure):
         if as_json:
@@ -113,6 +166,7 @@ def _report(result: Any, as_json: bool) -> int:
         print(f"refused: {result.reason}", file=sys.stderr)
         return 2
     q = result.quality
+    verdict = result.verdict if product is not None or result.verdict is not Verdict.PASS else Verdict.UNRATED
     if as_json:
         doc = {
             "sensor": result.sensor.value, "model": result.model.value,
@@ -122,22 +176,26 @@ def _report(result: Any, as_json: bool) -> int:
             "rms": q.rms, "max_abs_residual": q.max_abs_residual, "residual_unit": q.residual_unit,
             "gain_std": nan_to_none(q.gain_std), "bias_std": nan_to_none(q.bias_std),
             "status": q.solver_status, "iterations": q.iterations, "n_samples": q.n_samples,
-            "verdict": result.verdict.value, "checks": [c.model_dump() for c in result.checks],
+            "verdict": verdict.value, "checks": [c.model_dump() for c in result.checks],
+            "product": product.name if product is not None else None,
+            "product_hash": product.digest() if product is not None else None,
             "note": q.note,
         }
         print(json.dumps(doc))
     else:
-        print(_table(result))
-    return 0 if result.verdict.value == "PASS" else 1
+        print(_table(result, verdict, product))
+    return {Verdict.PASS: 0, Verdict.FAIL: 1, Verdict.UNRATED: 3}.get(verdict, 2)
 
 
 def _fmt(v: Any) -> str:
     return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.6g}"
 
 
-def _table(result: Any) -> str:
+def _table(result: Any, verdict: Any, product: Any) -> str:
     q = result.quality
-    lines = [f"{result.sensor.value} calibration, {result.model.value} model: {result.verdict.value}"]
+    against = f"against product {product.name}" if product is not None else \
+        "no product limits given (--limits PRODUCT.toml), so not a PASS"
+    lines = [f"{result.sensor.value} calibration, {result.model.value} model: {verdict.value} ({against})"]
     lines.append(f"  {'axis':<5}{'gain':>14}{'gain sd':>12}{'bias':>14}{'bias sd':>12}{'bias raw':>14}")
     for a, axis in enumerate("xyz"):
         gain = result.gain[a][a] if result.model.value == "full" else result.gain[a]
@@ -151,8 +209,11 @@ def _table(result: Any) -> str:
     lines.append(f"  residual rms {_fmt(q.rms)}, max {_fmt(q.max_abs_residual)} {q.residual_unit}; "
                  f"{q.n_samples} samples; Ipopt {q.solver_status} in {q.iterations} iteration(s)")
     for c in result.checks:
-        if not c.passed:
-            lines.append(f"  FAIL {c.name} = {_fmt(c.value)} outside [{_fmt(c.low)}, {_fmt(c.high)}]")
+        if c.name.startswith("rotation_angle") or c.failed or c.passed is None:
+            state = {True: "ok  ", False: "FAIL", None: "not done"}[c.passed]
+            limits = f" in [{_fmt(c.low)}, {_fmt(c.high)}]" if c.passed is not None else ""
+            detail = f": {c.detail}" if c.detail else ""
+            lines.append(f"  {state} {c.name} = {_fmt(c.value)} {c.unit}{limits}{detail}")
     if q.note:
         lines.append(f"  note: {q.note}")
     return "\n".join(lines)

@@ -24,7 +24,7 @@ from services.calibration._ellipsoid import ellipsoid_guess
 from services.calibration._stacked import StackedSolver
 from services.calibration._uncertainty import field_jacobian, field_residuals, parameter_std
 from shared.errors import FitRefusedError
-from shared.limits import Limits
+from shared.limits import Limits, rate
 from shared.records import FitFailure, FitQuality, SensorCalibration, Verdict
 from shared.sensor_model import (
     DEFAULT_FIELD,
@@ -236,8 +236,6 @@ class FieldFitter:
         model = job.model
         rms = float(np.sqrt(np.mean(residuals**2)))
         max_abs = float(np.max(np.abs(residuals)))
-        limits = getattr(self._limits, job.sensor.value)
-        checks = limits.evaluate(np.diag(K).tolist(), b.tolist(), rms, max_abs)
         gain: list[float | None] | list[list[float]]
         gain_std: list[float | None] | list[list[float | None]]
         if model is GainModel.DIAGONAL:
@@ -251,8 +249,7 @@ class FieldFitter:
             note="" if len(residuals) > N_PARAMS[model]
             else "as many poses as parameters: the uncertainty cannot be estimated (NaN)",
         )
-        return SensorCalibration(
+        return rate(SensorCalibration(
             sensor=job.sensor, model=model, gain=gain, bias=b.tolist(), bias_raw=bias_raw(K, b).tolist(),
-            output_unit=OUTPUT_UNITS[job.sensor], quality=quality,
-            verdict=Verdict.PASS if all(c.passed for c in checks) else Verdict.FAIL, checks=checks,
-        )
+            output_unit=OUTPUT_UNITS[job.sensor], quality=quality, verdict=Verdict.PASS,
+        ), self._limits.sensor(job.sensor))

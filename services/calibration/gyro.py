@@ -29,7 +29,7 @@ import numpy as np
 from services.calibration._checks import AXES, check_gyro_rotation, check_samples
 from services.calibration._stacked import StackedSolver
 from shared.errors import FitRefusedError
-from shared.limits import Limits
+from shared.limits import Limits, rate
 from shared.records import FitFailure, FitQuality, SensorCalibration, Verdict
 from shared.sensor_model import OUTPUT_UNITS, FloatArray, GainModel, SensorKind
 
@@ -44,6 +44,10 @@ class GyroRotation:
     period_s: float = 1.0 / 256.0
     #: Standard deviation of the raw rate per axis, measured on the stationary samples, if known.
     noise_sd: FloatArray | None = None
+    #: Samples averaged into the first and last rows (the stationary means), if known.
+    still_counts: tuple[int, int] | None = None
+    #: 1-sigma uncertainty of ``period_s`` where it was measured.
+    period_sd_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -229,7 +233,6 @@ class GyroFitter:
                 stds[a.axis] = abs(k) * sd_S / abs(a.integral[a.axis])
             gain, gain_std = diag, stds
             bias = [None if d is None else d * bias_raw[ax] for ax, d in enumerate(diag)]
-            gain_diag = diag
         else:
             S = np.column_stack([a.integral for a in mine])
             r = np.array([a.rotation.angle_deg for a in mine])
@@ -241,20 +244,16 @@ class GyroFitter:
             var = np.einsum("ik,lj,kl->ij", K**2, S_inv**2, sd_S**2)
             gain, gain_std = K.tolist(), np.sqrt(var).tolist()
             bias = (K @ bias_raw).tolist()
-            gain_diag = list(np.diag(K))
         res = np.asarray(residuals, dtype=float)
         rms = float(np.sqrt(np.mean(res**2)))
         max_abs = float(np.max(np.abs(res)))
-        limits = self._limits.gyro
-        checks = limits.evaluate(gain_diag, [0.0 if b is None else b for b in bias], rms, max_abs)
         quality = FitQuality(
             n_samples=int(sum(len(a.raw) for a in mine)), rms=rms, max_abs_residual=max_abs,
             gain_std=gain_std, bias_std=[float("nan")] * 3, solver_status=status, iterations=iterations,
             residual_unit="deg (final integrated angle minus target)",
             note="bias from the stationary means; it drifts, so its uncertainty is not estimated (NaN)",
         )
-        return SensorCalibration(
+        return rate(SensorCalibration(
             sensor=SensorKind.GYRO, model=job.model, gain=gain, bias=bias, bias_raw=bias_raw.tolist(),
-            output_unit=OUTPUT_UNITS[SensorKind.GYRO], quality=quality,
-            verdict=Verdict.PASS if all(c.passed for c in checks) else Verdict.FAIL, checks=checks,
-        )
+            output_unit=OUTPUT_UNITS[SensorKind.GYRO], quality=quality, verdict=Verdict.PASS,
+        ), self._limits.gyro)

@@ -13,8 +13,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from services.calibration.crosscheck import sample_period
 from shared.sensor_model import SensorKind
-from shared.unit_dataset import GyroDataset, UnitDataset
+from shared.unit_dataset import GyroDataset, SegmentTime, Stillness, Timing, UnitDataset
 from shared.wire.messages import RunAborted, RunCompleted, RunStarted, Segment, SegmentKind
 from shared.wire.samples import SampleBlockHeader
 
@@ -192,6 +193,17 @@ class RunAssembler:
                                       "or the rotation speed.")
 
         segs = [run.segments[i] for i in sorted(run.segments)]
+        timing = _timing(segs, slot, 1.0 / info.rate_hz)
+        period_s = timing.period_s
+        still: list[Stillness] = []  # every static pose and still window
+
+        def stillness(seg: Segment, x: np.ndarray) -> None:
+            r = next(r for r in seg.ranges if r.slot == slot)
+            if len(x) >= 2:
+                still.append(Stillness(segment=seg.index, kind=seg.kind.value, mid_seq=(r.first_seq + r.end_seq) / 2,
+                                       gyro_mean=x[:, 3:6].mean(axis=0), gyro_sd=x[:, 3:6].std(axis=0, ddof=1),
+                                       accel_sd=x[:, 0:3].std(axis=0, ddof=1)))
+
         poses, accel, mag = [], [], []
         for seg in segs:
             if seg.kind is not SegmentKind.STATIC:
@@ -203,6 +215,7 @@ class RunAssembler:
                 continue
             saturated(SensorKind.ACCEL, x, f"at pose {seg.index}")
             saturated(SensorKind.MAG, x, f"at pose {seg.index}")
+            stillness(seg, x)
             poses.append([seg.pose.pan_deg, seg.pose.roll_deg, seg.pose.tilt_deg])
             accel.append(x[:, 0:3].mean(axis=0))
             mag.append(x[:, 6:9].mean(axis=0))
@@ -227,15 +240,42 @@ class RunAssembler:
                 problems[SensorKind.GYRO] = f"rotation {rot.rotation_axis}: no stationary samples before or after"
                 continue
             saturated(SensorKind.GYRO, xr, f"during rotation {rot.rotation_axis}")
+            stillness(before, xb)
+            stillness(after, xa)
             g = slice(3, 6)
-            still = np.vstack([xb[:, g] - xb[:, g].mean(axis=0), xa[:, g] - xa[:, g].mean(axis=0)])
+            f = np.r_[0:3, 6:9]  # accelerometer and magnetometer columns
+            still_dev = np.vstack([xb[:, g] - xb[:, g].mean(axis=0), xa[:, g] - xa[:, g].mean(axis=0)])
             gyro[axis] = GyroDataset(
                 axis=axis, raw=np.vstack([xb[:, g].mean(axis=0), xr[:, g], xa[:, g].mean(axis=0)]).astype(float),
-                angle_deg=float(rot.rotation_angle_deg or 0.0), period_s=1.0 / info.rate_hz,
-                noise_sd=still.std(axis=0, ddof=1),
+                angle_deg=float(rot.rotation_angle_deg or 0.0), period_s=period_s,
+                noise_sd=still_dev.std(axis=0, ddof=1),
+                field_raw=np.vstack([xb[:, f].mean(axis=0), xr[:, f], xa[:, f].mean(axis=0)]).astype(float),
+                still_counts=(len(xb), len(xa)), period_sd_s=timing.measured_sd_s or 0.0,
             )
         return UnitDataset(
             unit_serial=info.unit_serial, slot=slot, poses_deg=np.asarray(poses, dtype=float).reshape(-1, 3),
             accel=np.asarray(accel, dtype=float).reshape(-1, 3), mag=np.asarray(mag, dtype=float).reshape(-1, 3),
             gyro=gyro, rate_hz=info.rate_hz, ranges=ranges, problems=problems,
+            mounting_deg=run.started.mounting_deg, stillness=tuple(still), timing=timing,
         )
+
+
+def _timing(segs: list[Segment], slot: int, nominal_period_s: float) -> Timing:
+    """The slot's sample period from the segments' clock marks, and every segment's duration."""
+    seq: list[float] = []
+    t: list[float] = []
+    times = []
+    for seg in segs:
+        r = next((r for r in seg.ranges if r.slot == slot), None)
+        if r is None:
+            continue
+        times.append(SegmentTime(segment=seg.index, kind=seg.kind.value, samples=r.end_seq - r.first_seq,
+                                 expected_s=seg.expected_s))
+        if seg.t_first_s is not None and seg.t_end_s is not None:
+            seq += [r.first_seq, r.end_seq]
+            t += [seg.t_first_s, seg.t_end_s]
+    est = sample_period(np.asarray(seq), np.asarray(t)) if seq else None
+    if est is None:
+        return Timing(nominal_period_s=nominal_period_s, segments=tuple(times))
+    return Timing(nominal_period_s=nominal_period_s, measured_period_s=est.period_s, measured_sd_s=est.sd_s,
+                  marks=est.marks, segments=tuple(times))

@@ -6,10 +6,11 @@ from dataclasses import dataclass
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from services.calibration.evidence import calibration_of, rotation_checks, unit_checks
 from services.calibration.field import FieldFitter, FieldJob
 from services.calibration.gyro import GyroFitter, GyroJob, GyroRotation
-from shared.limits import Limits
-from shared.records import FitFailure, SensorResult
+from shared.limits import Limits, rate
+from shared.records import FitFailure, LimitCheck, SensorCalibration, SensorResult
 from shared.sensor_model import GainModel, SensorKind
 from shared.unit_dataset import UnitDataset
 
@@ -24,7 +25,6 @@ class FitSettings(BaseModel):
     accel_model: GainModel = GainModel.DIAGONAL
     mag_model: GainModel = GainModel.DIAGONAL
     gyro_model: GainModel = GainModel.DIAGONAL
-    limits: Limits = Limits()
 
 
 @dataclass(frozen=True)
@@ -33,21 +33,25 @@ class UnitFit:
     accel: SensorResult
     mag: SensorResult
     gyro: SensorResult
+    #: Unit-level independent checks (pose consistency, timing, stillness).
+    checks: list[LimitCheck]
 
 
 class BatchFitter:
     def __init__(self, settings: FitSettings) -> None:
         self.settings = settings
-        self.field = FieldFitter(settings.limits)
-        self.gyro = GyroFitter(settings.limits)
+        self.field = FieldFitter()
+        self.gyro = GyroFitter()
 
     def warm(self, n_poses: int, batch: int) -> None:
         """Build the solvers for the routine's shape before the first run arrives."""
         for model in {self.settings.accel_model, self.settings.mag_model}:
             self.field.solver(model, n_poses).warm(batch)
 
-    def fit(self, datasets: list[UnitDataset]) -> list[UnitFit]:
+    def fit(self, datasets: list[UnitDataset], limits: list[Limits] | None = None) -> list[UnitFit]:
+        """Fit every unit; ``limits[i]`` rates unit ``i`` (its product), the sanity defaults without."""
         s = self.settings
+        rating = limits or [Limits()] * len(datasets)
         results: dict[SensorKind, list[SensorResult | None]] = {k: [None] * len(datasets) for k in SensorKind}
         field_jobs: list[tuple[int, FieldJob]] = []
         gyro_jobs: list[tuple[int, GyroJob]] = []
@@ -62,7 +66,8 @@ class BatchFitter:
                 results[SensorKind.GYRO][i] = FitFailure(sensor=SensorKind.GYRO, model=s.gyro_model,
                                                          reason=d.problems[SensorKind.GYRO])
             else:
-                rotations = {a: GyroRotation(g.raw, g.angle_deg, g.period_s, g.noise_sd) for a, g in d.gyro.items()}
+                rotations = {a: GyroRotation(g.raw, g.angle_deg, g.period_s, g.noise_sd, still_counts=g.still_counts,
+                                             period_sd_s=g.period_sd_s) for a, g in d.gyro.items()}
                 gyro_jobs.append((i, GyroJob(rotations, model=s.gyro_model)))
         for (i, job), res in zip(field_jobs, self.field.fit([j for _, j in field_jobs]), strict=True):
             results[job.sensor][i] = res
@@ -72,5 +77,14 @@ class BatchFitter:
         for i, d in enumerate(datasets):
             acc, mag, gyr = (results[k][i] for k in (SensorKind.ACCEL, SensorKind.MAG, SensorKind.GYRO))
             assert acc is not None and mag is not None and gyr is not None
-            out.append(UnitFit(d, acc, mag, gyr))
+            lim = rating[i]
+            if isinstance(acc, SensorCalibration):
+                acc = rate(acc, lim.accel)
+            if isinstance(mag, SensorCalibration):
+                mag = rate(mag, lim.mag)
+            if isinstance(gyr, SensorCalibration):
+                fields = {a: (g.field_raw, g.angle_deg) for a, g in d.gyro.items()}
+                gyr = rate(gyr, lim.gyro, rotation_checks(fields, calibration_of(acc), calibration_of(mag),
+                                                          lim.checks))
+            out.append(UnitFit(d, acc, mag, gyr, unit_checks(d, acc, gyr, lim.checks)))
         return out

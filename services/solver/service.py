@@ -13,7 +13,7 @@ from contextlib import suppress
 from pathlib import Path
 
 import zenoh
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from linecal import __version__
 from services.solver.assembler import Outcome, RunFailed, RunReady
@@ -21,6 +21,10 @@ from services.solver.delivery import Delivery
 from services.solver.fitting import BatchFitter, FitSettings, UnitFit
 from services.solver.intake import StationIntake
 from shared.bus import BusConfig
+from shared.errors import DataError
+from shared.fileconfig import describe_validation_error
+from shared.limits import Limits
+from shared.product import Product, load_product
 from shared.records import CalibrationRecord, FitFailure, SensorCalibration
 from shared.wire.keys import LineKeys
 from shared.wire.messages import ENCODING_JSON
@@ -44,6 +48,9 @@ class SolverConfig(BaseModel):
     spool: Path | None = None
     #: Build the solvers for this many poses at start-up (the routine's static pose count).
     warm_poses: int = 45
+    #: The line's default product (a product TOML file) for runs whose station names none; without it such
+    #: runs are UNRATED, never PASS.
+    product_file: Path | None = None
 
 
 def _diag(cal: SensorCalibration | FitFailure) -> list[float | None] | None:
@@ -59,6 +66,7 @@ class SolverService:
         self.config = config
         self.keys = LineKeys(config.line)
         self.fitter = BatchFitter(config.fit)
+        self.default_product = load_product(config.product_file) if config.product_file else None
         t0 = time.monotonic()
         self.fitter.warm(config.warm_poses, 1)
         self.fitter.warm(config.warm_poses, 8)
@@ -136,21 +144,45 @@ class SolverService:
             if stop:
                 return
 
+    def _product(self, run: RunReady) -> Product | None:
+        """The run's product: the one its station named, else the line's default; None: unrated."""
+        if run.started.product is None:
+            return self.default_product
+        try:
+            return Product.model_validate(run.started.product)
+        except ValidationError as exc:
+            raise DataError(f"the product sent by station {run.started.station} is invalid: "
+                            f"{describe_validation_error(exc)}") from exc
+
     def _fit(self, batch: list[RunReady]) -> None:
+        products: list[Product | None] = []
+        good: list[RunReady] = []
+        for run in batch:
+            try:
+                products.append(self._product(run))
+                good.append(run)
+            except DataError as exc:  # that run only: the others of the batch are fitted
+                self.counters["runs_failed"] += 1
+                log.warning("run %s not fitted: %s", run.started.run_id, exc)
+                self._report(RunReport(station=run.started.station, run_id=run.started.run_id, status="failed",
+                                       reason=str(exc), serials=[d.unit_serial for d in run.datasets]))
+        batch = good
         datasets = [d for run in batch for d in run.datasets]
+        limits = [p.limits() if p is not None else Limits() for run, p in zip(batch, products, strict=True)
+                  for _ in run.datasets]
         t0 = time.monotonic()
-        fits = self.fitter.fit(datasets)
+        fits = self.fitter.fit(datasets, limits)
         self.batch_sizes.append(len(datasets))
         self.counters["batches"] += 1
         self.counters["units_fitted"] += len(fits)
         log.info("fitted %d unit(s) from %d run(s) in %.3f s", len(fits), len(batch), time.monotonic() - t0)
         i = 0
-        for run in batch:
+        for run, product in zip(batch, products, strict=True):
             mine: list[UnitFit] = fits[i:i + len(run.datasets)]
             i += len(run.datasets)
             units = []
             for fit in mine:
-                record = self._record(run, fit)
+                record = self._record(run, fit, product)
                 self.delivery.submit(StoreRequest(record=record, files=fit.dataset.files()), run.ready_at)
                 units.append(UnitReport(
                     unit_serial=record.unit_serial, slot=record.slot, verdict=record.verdict,
@@ -159,12 +191,13 @@ class SolverService:
                     mag_rms=fit.mag.quality.rms if isinstance(fit.mag, SensorCalibration) else None,
                     reasons=[f"{r.sensor.value}: {r.reason}" for r in (fit.accel, fit.mag, fit.gyro)
                              if isinstance(r, FitFailure)],
+                    failed_checks=record.failed_checks(),
                 ))
             self.counters["runs_fitted"] += 1
             self._report(RunReport(station=run.started.station, run_id=run.started.run_id, status="fitted",
                                    units=units))
 
-    def _record(self, run: RunReady, fit: UnitFit) -> CalibrationRecord:
+    def _record(self, run: RunReady, fit: UnitFit, product: Product | None) -> CalibrationRecord:
         s = run.started
         results = [fit.accel, fit.mag, fit.gyro]
         return CalibrationRecord(
@@ -172,7 +205,8 @@ class SolverService:
             slot=fit.dataset.slot, started_at=s.started_at, ended_at=run.completed.ended_at,
             routine_name=s.routine_name, routine_hash=s.routine_hash, software_version=s.software_version,
             solver_version=__version__, accel=fit.accel, mag=fit.mag, gyro=fit.gyro,
-            verdict=CalibrationRecord.overall(results),
+            product_name=product.name if product else None, product_hash=product.digest() if product else None,
+            checks=fit.checks, verdict=CalibrationRecord.overall(results, fit.checks, rated=product is not None),
         )
 
     def close(self) -> None:

@@ -61,6 +61,11 @@ class RunStarted(Frozen):
     slots: list[SlotInfo]
     #: Number of segments the routine will publish; the run is complete only with all of them.
     segments_expected: int
+    #: The units' mounting on the gimbal as configured (fixed-axis angles x, y, z, deg), for the pose checks.
+    mounting_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    #: The product the batch runs against (a product file's content, see ``shared/product.py``), or None to
+    #: use the solver's default product.
+    product: dict[str, Any] | None = None
 
 
 class Segment(Frozen):

@@ -12,9 +12,9 @@ import threading
 
 import numpy as np
 
+from shared.kinematics import mounting_matrix
 from stations.imu.framed import encode_frame
 from stations.imu.line import VALUE_COLUMNS, LineFormat
-from shared.kinematics import mounting_matrix
 from stations.sim.physics import GimbalPhysics
 from stations.sim.truth import Environment, UnitTruth
 

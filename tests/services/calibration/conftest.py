@@ -32,3 +32,48 @@ def static_raw(rng: np.random.Generator, K: FloatArray, b: FloatArray, m: float,
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(20100920)
+
+
+def _about(axis: int, deg: float) -> FloatArray:
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    i, j = [(1, 2), (2, 0), (0, 1)][axis]
+    R = np.eye(3)
+    R[i, i] = R[j, j] = c
+    R[i, j], R[j, i] = -s, s
+    return R
+
+
+GRAVITY_WORLD = np.array([0.0, 0.0, 9.81])
+FIELD_WORLD = np.array([np.cos(np.radians(70.0)), 0.0, -np.sin(np.radians(70.0))])
+ACCEL_K = np.diag([5.9e-4, 6.1e-4, 6.0e-4])
+ACCEL_B = np.array([0.2, -0.15, 0.3])
+MAG_K = np.diag([1.9e-3, 1.85e-3, 1.88e-3])
+MAG_B = np.array([0.3, -0.25, 0.1])
+GYRO_K = np.diag([0.0152, 0.0155, 0.0150])
+PERIOD_S = 1 / 256
+
+
+def turning_unit(rng: np.random.Generator, axis: int, angle_deg: float, n: int = 600,
+                 start: FloatArray | None = None) -> tuple[FloatArray, FloatArray]:
+    """A unit turned by ``angle_deg`` about its own ``axis``: gyro rows (n + 2, 3) and accelerometer plus
+    magnetometer rows (n + 2, 6), raw counts, the first and last rows the still means; the world's gravity
+    and field are fixed (70 deg inclination), the sensor starts in orientation ``start`` (sensor -> world)."""
+    R0 = np.eye(3) if start is None else start
+    t = np.arange(n) / (n - 1)
+    profile = np.sin(np.pi * t) ** 2
+    rate = profile * angle_deg / (profile.sum() * PERIOD_S)
+    theta = np.concatenate([[0.0], np.cumsum(rate) * PERIOD_S])  # angle at each sample's end
+    gyro = np.zeros((n, 3))
+    gyro[:, axis] = rate
+    bias = np.array([120.0, -80.0, 40.0])
+    gyro_raw = np.vstack([bias, np.linalg.solve(GYRO_K, gyro.T).T + bias + rng.normal(scale=5, size=(n, 3)), bias])
+    rows = []
+    for th in np.concatenate([[0.0], theta[1:], [theta[-1]]]):
+        Rt = (R0 @ _about(axis, th)).T
+        acc = np.linalg.solve(ACCEL_K, Rt @ GRAVITY_WORLD + ACCEL_B)
+        mag = np.linalg.solve(MAG_K, Rt @ FIELD_WORLD + MAG_B)
+        rows.append(np.r_[acc, mag])
+    fields = np.asarray(rows)
+    noise = np.r_[np.full(3, 50.0), np.full(3, 3.0)]
+    fields[1:-1] += rng.normal(size=(n, 6)) * noise
+    return np.asarray(gyro_raw, dtype=float), fields

@@ -27,7 +27,7 @@ def test_nan_and_inf_samples_are_refused_with_their_rows(rng: np.random.Generato
     raw = static_raw(rng, K, B, 9.8)
     raw[3, 1] = np.nan
     raw[7, 2] = np.inf
-    _refused(FieldFitter().fit([FieldJob(SensorKind.ACCEL, raw)])[0], "NaN or infinite", "rows 3, 7")
+    _refused(FieldFitter().fit([FieldJob(SensorKind.ACCEL, raw)])[0], "NaN or infinite", "data rows 4, 8")
 
 
 def test_fewer_poses_than_parameters(rng: np.random.Generator) -> None:
@@ -87,7 +87,7 @@ def test_gyro_too_short_and_nan() -> None:
     raw = np.zeros((50, 3))
     raw[10:40, 0] = 1000
     raw[20, 2] = np.nan
-    _refused(GyroFitter().fit([GyroJob({0: GyroRotation(raw, 180.0, 0.01)})])[0], "NaN", "rows 20")
+    _refused(GyroFitter().fit([GyroJob({0: GyroRotation(raw, 180.0, 0.01)})])[0], "NaN", "data rows 21")
 
 
 def test_gyro_saturated_during_rotation() -> None:

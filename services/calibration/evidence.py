@@ -1,0 +1,159 @@
+"""The independent checks as named limit checks for a record: each a value, its window and a detail.
+
+The figures come from ``crosscheck.py``; the limits from the product (``shared/limits.py`` CheckLimits).
+A check that the data cannot support is reported as not done, with the reason, never as passed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+
+from services.calibration.crosscheck import (
+    Calibration,
+    describe_rotation,
+    pose_consistency,
+    predicted_gravity,
+    rotation_angle,
+    wrap_deg,
+)
+from shared.kinematics import mounting_matrix
+from shared.limits import CheckLimits, Window, not_done
+from shared.records import LimitCheck, SensorCalibration, SensorResult
+from shared.sensor_model import as_gain_matrix
+from shared.unit_dataset import Stillness, Timing, UnitDataset
+
+AXES = "xyz"
+
+
+def calibration_of(result: SensorResult) -> Calibration | None:
+    if not isinstance(result, SensorCalibration) or any(g is None for g in result.gain_diagonal()):
+        return None
+    bias = [0.0 if b is None else b for b in result.bias]
+    return as_gain_matrix(np.asarray(result.gain, dtype=float)), np.asarray(bias, dtype=float)
+
+
+def rotation_checks(rotations: Mapping[int, tuple[np.ndarray | None, float]], accel: Calibration | None,
+                    mag: Calibration | None, limits: CheckLimits) -> list[LimitCheck]:
+    """``rotation_angle_<axis>``: the angle turned (measured by accelerometer or magnetometer) minus the
+    commanded ``r`` of eq. 7, per rotation; ``rotations`` maps axis -> (accel+mag rows or None, r)."""
+    out = []
+    tol = limits.rotation_angle_max_error_deg
+    for axis, (field_rows, commanded) in sorted(rotations.items()):
+        name = f"rotation_angle_{AXES[axis]}"
+        if field_rows is None:
+            out.append(not_done(name, "the rotation dataset has no accelerometer and magnetometer columns "
+                                      "(ax..mz), so the angle actually turned cannot be measured", "deg"))
+            continue
+        got = rotation_angle(field_rows, axis, accel, mag)
+        if isinstance(got, str):
+            out.append(not_done(name, got, "deg"))
+            continue
+        # A full turn of 360 deg leaves the field where it was: compare the unwrapped angle itself.
+        error = got.angle_deg - commanded if abs(commanded) >= 180 else wrap_deg(got.angle_deg - commanded)
+        out.append(Window(low=-tol, high=tol).check(
+            name, error, "deg",
+            f"turned {got.angle_deg:.2f} deg by the {got.sensor} ({got.method}, {got.perpendicular:.2f} of the "
+            f"field perpendicular to the axis) against {commanded:.2f} deg commanded"))
+    return out
+
+
+def pose_checks(d: UnitDataset, accel: Calibration | None, limits: CheckLimits) -> list[LimitCheck]:
+    """``pose_angle_max`` and ``pose_angle_rms``: calibrated gravity against the commanded orientation."""
+    if accel is None or len(d.accel) < 3:
+        reason = "the accelerometer has no calibration" if accel is None else "fewer than 3 poses"
+        return [not_done("pose_angle_max", reason, "deg"), not_done("pose_angle_rms", reason, "deg")]
+    K, b = accel
+    measured = d.accel @ K.T - b
+    pc = pose_consistency(measured, predicted_gravity(d.poses_deg, mounting_matrix(*d.mounting_deg)))
+    p = d.poses_deg[pc.worst_pose]
+    seat = describe_rotation(pc.rotation)
+    detail = (f"worst at pose {pc.worst_pose} (pan {p[0]:g}, roll {p[1]:g}, tilt {p[2]:g} deg); best-fit seat "
+              f"rotation {pc.rotation_deg:.2f} deg ({seat}), leaving {pc.residual_rms_deg:.2f} deg rms")
+    if pc.worst_deg > limits.pose_angle_max_deg and pc.rotation_deg > 10:
+        detail = (f"the unit sits rotated {seat} against the configured mounting {list(d.mounting_deg)}: its axes "
+                  f"are not the ones the routine turned; seat it as configured or fix the station's "
+                  f"mounting_deg. " + detail)
+    return [Window(high=limits.pose_angle_max_deg).check("pose_angle_max", pc.worst_deg, "deg", detail),
+            Window(high=limits.pose_angle_rms_max_deg).check("pose_angle_rms", pc.rms_deg, "deg")]
+
+
+def timing_checks(t: Timing | None, limits: CheckLimits) -> list[LimitCheck]:
+    """``sample_period``: the period measured against the station clock relative to the configured one;
+    ``segment_time``: the worst segment duration (from its sample count) against the station's prediction."""
+    if t is None:
+        return [not_done("sample_period", "no timing information"), not_done("segment_time", "no timing", "s")]
+    out: list[LimitCheck] = []
+    tol = limits.sample_period_max_error_rel
+    if t.measured_period_s is None:
+        out.append(not_done("sample_period", "the station sent no clock marks with its segments", "relative"))
+    else:
+        out.append(Window(low=-tol, high=tol).check(
+            "sample_period", t.measured_period_s / t.nominal_period_s - 1, "relative",
+            f"measured {t.measured_period_s:.9g} s (sd {t.measured_sd_s or 0:.2g} s, {t.marks} clock marks) "
+            f"against {t.nominal_period_s:.9g} s configured; eq. 7 uses the measured period"))
+    timed = [(s, s.samples * t.period_s - s.expected_s) for s in t.segments if s.expected_s is not None]
+    if not timed:
+        out.append(not_done("segment_time", "the station predicted no segment durations", "s"))
+    else:
+        seg, err = max(timed, key=lambda se: abs(se[1]))
+        tol_s = limits.segment_time_max_error_s
+        out.append(Window(low=-tol_s, high=tol_s).check(
+            "segment_time", err, "s",
+            f"worst: segment {seg.segment} ({seg.kind}) lasted {seg.samples * t.period_s:.3f} s against "
+            f"{seg.expected_s:.3f} s expected from the routine and the servo speeds"))
+    return out
+
+
+def _worst(stills: list[Stillness], values: np.ndarray) -> tuple[float, Stillness]:
+    i = int(np.argmax(values))
+    return float(values[i]), stills[i]
+
+
+def stillness_checks(stills: tuple[Stillness, ...], gyro: Calibration | None, accel: Calibration | None,
+                     limits: CheckLimits) -> list[LimitCheck]:
+    """Every static pose and still window: gyro rate spread, static poses' rates against the run's bias trend,
+    accelerometer spread (all in output units, with the unit's own gains)."""
+    out: list[LimitCheck] = []
+    items = list(stills)
+    if not items:
+        return [not_done("still_gyro_sd", "no static samples", "deg/s")]
+    if gyro is None:
+        out.append(not_done("still_gyro_sd", "the gyroscope has no calibration", "deg/s"))
+        out.append(not_done("still_gyro_rate", "the gyroscope has no calibration", "deg/s"))
+    else:
+        k = np.abs(np.diag(gyro[0]))
+        sd = np.array([np.max(s.gyro_sd * k) for s in items])
+        v, s = _worst(items, sd)
+        out.append(Window(high=limits.still_gyro_sd_max_dps).check(
+            "still_gyro_sd", v, "deg/s", f"worst: segment {s.segment} ({s.kind})"))
+        static = [s for s in items if s.kind == "static"]
+        if len(static) >= 3:
+            # The bias drifts slowly over a run: a pose is moving if its mean rate leaves the run's trend.
+            x = np.array([s.mid_seq for s in static])
+            means = np.array([s.gyro_mean for s in static])
+            design = np.column_stack([np.ones_like(x), x - x.mean()])
+            coef, *_ = np.linalg.lstsq(design, means, rcond=None)
+            resid = np.max(np.abs(means - design @ coef) * k, axis=1)
+            v, s = _worst(static, resid)
+            out.append(Window(high=limits.still_gyro_rate_max_dps).check(
+                "still_gyro_rate", v, "deg/s", f"worst: segment {s.segment}, against the run's bias trend"))
+        else:
+            out.append(not_done("still_gyro_rate", "fewer than 3 static poses", "deg/s"))
+    if accel is None:
+        out.append(not_done("still_accel_sd", "the accelerometer has no calibration", "m/s^2"))
+    else:
+        ka = np.abs(np.diag(accel[0]))
+        sd = np.array([np.max(s.accel_sd * ka) for s in items])
+        v, s = _worst(items, sd)
+        out.append(Window(high=limits.still_accel_sd_max_mps2).check(
+            "still_accel_sd", v, "m/s^2", f"worst: segment {s.segment} ({s.kind})"))
+    return out
+
+
+def unit_checks(d: UnitDataset, accel: SensorResult, gyro: SensorResult, limits: CheckLimits) -> list[LimitCheck]:
+    """The unit-level checks of a line dataset: pose consistency, timing, stillness."""
+    acc = calibration_of(accel)
+    return [*pose_checks(d, acc, limits), *timing_checks(d.timing, limits),
+            *stillness_checks(d.stillness, calibration_of(gyro), acc, limits)]
