@@ -39,14 +39,21 @@ class RotationAngle:
     #: ``calibrated`` (the unit's own accel/mag calibration) or ``ellipse`` (the file alone: the field's
     #: trace in the plane, centred and scaled by an ellipse fit).
     method: str
+    #: Standard deviation of the measurement where it is known: the ellipse fit's, by bootstrap (a partial
+    #: arc leaves its centre poorly determined: ~0.2 deg for gravity, ~1 deg for the Earth field's
+    #: horizontal component); 0 with a calibration, whose vectors are far more precise than the limits.
+    sd_deg: float = 0.0
 
 
 Calibration = tuple[FloatArray, FloatArray]  # (K 3x3, b 3)
 
 
-def _ellipse_normalise(xy: FloatArray) -> FloatArray | None:
-    """Centre and scale the trace of a field turning in a plane (raw counts) by an axis-aligned ellipse
-    ``A x^2 + B y^2 + C x + D y = 1`` fitted by linear least squares; None if it is no ellipse."""
+Ellipse = tuple[FloatArray, FloatArray]  # centre (2,) and semi-axes (2,), raw counts
+
+
+def _ellipse_fit(xy: FloatArray) -> Ellipse | None:
+    """The axis-aligned ellipse ``A x^2 + B y^2 + C x + D y = 1`` (centred, scaled coordinates) through the
+    trace of a field turning in a plane, by linear least squares; None if it is no ellipse."""
     mu = xy.mean(axis=0)
     scale = float(np.max(np.abs(xy - mu))) or 1.0
     v = (xy - mu) / scale
@@ -55,11 +62,16 @@ def _ellipse_normalise(xy: FloatArray) -> FloatArray | None:
     A, B, C, D = coef
     if A <= 0 or B <= 0:
         return None
-    cx, cy = -C / (2 * A), -D / (2 * B)
     G = 1 + C * C / (4 * A) + D * D / (4 * B)
     if G <= 0:
         return None
-    return np.column_stack([(v[:, 0] - cx) * np.sqrt(A / G), (v[:, 1] - cy) * np.sqrt(B / G)])
+    centre = mu + scale * np.array([-C / (2 * A), -D / (2 * B)])
+    return centre, scale * np.sqrt(np.array([G / A, G / B]))
+
+
+def _on_circle(xy: FloatArray, ellipse: Ellipse) -> FloatArray:
+    centre, axes = ellipse
+    return (xy - centre) / axes
 
 
 def _turned(inplane: FloatArray) -> float:
@@ -68,6 +80,26 @@ def _turned(inplane: FloatArray) -> float:
     and more count; the endpoints are the still means."""
     phi = np.unwrap(np.arctan2(inplane[:, 1], inplane[:, 0]))
     return float(-np.degrees(phi[-1] - phi[0]))
+
+
+#: Bootstrap resamples for the ellipse method's standard deviation (seeded: the same file, the same figure).
+_BOOTSTRAP = 40
+
+
+def _ellipse_angle(xy: FloatArray) -> tuple[float, float] | None:
+    """Angle turned from a raw in-plane trace, and its bootstrap sd (the still means stay the endpoints)."""
+    ellipse = _ellipse_fit(xy)
+    if ellipse is None:
+        return None
+    rng = np.random.default_rng(0)
+    inner = np.arange(1, len(xy) - 1)
+    angles = []
+    for _ in range(_BOOTSTRAP):
+        refit = _ellipse_fit(xy[np.r_[0, rng.choice(inner, size=len(inner)), len(xy) - 1]])
+        if refit is not None:
+            angles.append(_turned(_on_circle(xy, refit)))
+    sd = float(np.std(angles, ddof=1)) if len(angles) > 2 else float("nan")
+    return _turned(_on_circle(xy, ellipse)), sd
 
 
 def rotation_angle(field_rows: FloatArray, axis: int, accel: Calibration | None = None,
@@ -103,18 +135,20 @@ def rotation_angle(field_rows: FloatArray, axis: int, accel: Calibration | None 
             share = float(np.min(np.hypot(ends[:, j], ends[:, k]) / np.linalg.norm(ends, axis=1)))
             if name == "mag":
                 share = 1.0  # the bias dominates raw counts; the ellipse fit decides
-            normalised = _ellipse_normalise(raw[:, [j, k]])
-            if normalised is None:
-                best = f"the {name} trace in the plane of the rotation is not an ellipse"
-                continue
-            inplane = normalised
+            inplane = raw[:, [j, k]]
             method = "ellipse"
         needed = ACCEL_PERPENDICULAR if name == "accel" else MIN_PERPENDICULAR
         if share < needed:
             best = (f"the {name} field is {share:.2f} perpendicular to the rotation axis (needs {needed}): "
                     "the rotation hardly turns it")
             continue
-        return RotationAngle(_turned(inplane), name, share, method)
+        if method == "calibrated":
+            return RotationAngle(_turned(inplane), name, share, method)
+        got = _ellipse_angle(inplane)
+        if got is None:
+            best = f"the {name} trace in the plane of the rotation is not an ellipse"
+            continue
+        return RotationAngle(got[0], name, share, method, got[1])
     return best
 
 

@@ -52,10 +52,13 @@ def rotation_checks(rotations: Mapping[int, tuple[np.ndarray | None, float]], ac
             continue
         # A full turn of 360 deg leaves the field where it was: compare the unwrapped angle itself.
         error = got.angle_deg - commanded if abs(commanded) >= 180 else wrap_deg(got.angle_deg - commanded)
-        out.append(Window(low=-tol, high=tol).check(
+        # Without the unit's calibration (a file alone) the measurement is itself uncertain: widen by 3 sd.
+        band = tol + (3 * got.sd_deg if np.isfinite(got.sd_deg) else 0.0)
+        sd = f", sd {got.sd_deg:.2f} deg: limit widened to {band:.2f}" if got.sd_deg else ""
+        out.append(Window(low=-band, high=band).check(
             name, error, "deg",
-            f"turned {got.angle_deg:.2f} deg by the {got.sensor} ({got.method}, {got.perpendicular:.2f} of the "
-            f"field perpendicular to the axis) against {commanded:.2f} deg commanded"))
+            f"turned {got.angle_deg:.2f} deg by the {got.sensor} ({got.method}{sd}; {got.perpendicular:.2f} of "
+            f"the field perpendicular to the axis) against {commanded:.2f} deg commanded"))
     return out
 
 

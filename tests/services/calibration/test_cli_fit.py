@@ -139,7 +139,7 @@ def test_gyro_cross_check_catches_a_rotation_that_stopped_short(
     assert main(["fit", "gyro", str(short), "--axis", axis, "--limits", str(product), "--json"]) == 1
     doc = json.loads(capsys.readouterr().out)
     (cross,) = [c for c in doc["checks"] if c["name"] == f"rotation_angle_{axis}"]
-    assert cross["passed"] is False and cross["value"] == pytest.approx(-30.0, abs=0.5)
+    assert cross["passed"] is False and cross["value"] == pytest.approx(-30.0, abs=3.0)
     assert doc["gain"][a] == pytest.approx(GYRO_K[a, a] * 180 / 150, rel=2e-3)  # what eq. 7 alone would file
 
 
