@@ -13,6 +13,7 @@ import zenoh
 from services.results.service import ResultsConfig
 from services.solver.service import SolverConfig
 from shared.fileconfig import load_toml
+from shared.product import load_product
 from stations.config import load_station
 from stations.gimbal import GimbalConfig
 from stations.routine import check_routine, load_routine
@@ -23,12 +24,14 @@ def test_station_files() -> None:
     for name in ("station.toml", "station-sim.toml"):
         cfg = load_station(DEPLOY / name)
         assert check_routine(cfg.routine(), cfg.gimbal).problems == []
+        assert cfg.product_file is not None and load_product(cfg.product_file).name
     assert load_station(DEPLOY / "station.toml").simulator is None
 
 
 def test_service_files() -> None:
-    solver = load_toml(DEPLOY / "solver.toml", SolverConfig, ("spool",))
-    assert solver.fit.accel_field == 9.81 and solver.fit.limits.gyro.gain.low is not None
+    solver = load_toml(DEPLOY / "solver.toml", SolverConfig, ("spool", "product_file"))
+    assert solver.fit.accel_field == 9.81 and solver.product_file is not None
+    assert load_product(solver.product_file).gyro.gain_window().low is not None
     results = load_toml(DEPLOY / "results.toml", ResultsConfig, ("out",))
     assert results.plots
 
