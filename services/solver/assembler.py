@@ -9,6 +9,7 @@ with the missing block numbers; an incomplete run is never fitted.
 from __future__ import annotations
 
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -52,13 +53,20 @@ class _Run:
     completed: RunCompleted | None = None
     completed_at: float = 0.0
     lost_at: float | None = None
+    last_seen: float = field(default_factory=time.monotonic)
+
+
+#: Run ids remembered after a run ended, so late messages of it are recognised (bounded: oldest forgotten).
+_FINISHED_KEPT = 10_000
 
 
 class RunAssembler:
-    def __init__(self, grace_s: float = 5.0) -> None:
+    def __init__(self, grace_s: float = 5.0, idle_timeout_s: float = 600.0) -> None:
         self.grace_s = grace_s
+        #: A run that receives nothing for this long is failed: its station is alive but silent (hung).
+        self.idle_timeout_s = idle_timeout_s
         self._runs: dict[str, _Run] = {}
-        self._finished: set[str] = set()
+        self._finished: OrderedDict[str, None] = OrderedDict()
         self.counters = {"blocks": 0, "duplicate_blocks": 0, "late_blocks": 0, "runs_ready": 0, "runs_failed": 0}
 
     def in_progress(self) -> list[str]:
@@ -67,7 +75,14 @@ class RunAssembler:
     def _run(self, station: str, run_id: str) -> _Run | None:
         if run_id in self._finished:
             return None
-        return self._runs.setdefault(run_id, _Run(station))
+        run = self._runs.setdefault(run_id, _Run(station))
+        run.last_seen = time.monotonic()
+        return run
+
+    def _finish(self, run_id: str) -> None:
+        self._finished[run_id] = None
+        while len(self._finished) > _FINISHED_KEPT:
+            self._finished.popitem(last=False)
 
     def on_block(self, station: str, header: SampleBlockHeader, seq: np.ndarray, data: np.ndarray) -> list[Outcome]:
         run = self._run(station, header.run_id)
@@ -118,11 +133,15 @@ class RunAssembler:
             elif run.completed is None and run.lost_at is not None and now - run.lost_at > self.grace_s:
                 out.append(self._fail(rid, f"station {run.station} left the bus before the run completed "
                                            "(crashed or disconnected); nothing is fitted for it. Run the units again."))
+            elif now - run.last_seen > self.idle_timeout_s:
+                out.append(self._fail(rid, f"nothing was received for run {rid} of station {run.station} for "
+                                           f"{self.idle_timeout_s:g} s while the station stayed on the bus (hung or "
+                                           "its messages are lost); nothing is fitted for it. Run the units again."))
         return out
 
     def _fail(self, run_id: str, reason: str) -> RunFailed:
         run = self._runs.pop(run_id)
-        self._finished.add(run_id)
+        self._finish(run_id)
         self.counters["runs_failed"] += 1
         serials = [s.unit_serial for s in run.started.slots] if run.started else []
         return RunFailed(run.station, run_id, serials, reason)
@@ -157,13 +176,13 @@ class RunAssembler:
             return []
         datasets = [self._dataset(run, slot.slot) for slot in run.started.slots]
         del self._runs[run_id]
-        self._finished.add(run_id)
+        self._finish(run_id)
         self.counters["runs_ready"] += 1
         return [RunReady(run.started, run.completed, datasets, time.monotonic())]
 
     def _dataset(self, run: _Run, slot: int) -> UnitDataset:
         assert run.started is not None
-        info = next(s for s in run.started.slots if s.slot == slot)
+        info = next(s for s in run.started.slots if s.slot == slot)  # slot comes from run.started.slots
         blocks = run.blocks.get(slot, {})
         if blocks:
             seq = np.concatenate([blocks[i][0] for i in sorted(blocks)])
@@ -177,7 +196,12 @@ class RunAssembler:
         problems: dict[SensorKind, str] = {}
 
         def samples(seg: Segment) -> np.ndarray:
-            r = next(r for r in seg.ranges if r.slot == slot)
+            r = next((r for r in seg.ranges if r.slot == slot), None)
+            if r is None:
+                problems.setdefault(SensorKind.ACCEL, f"segment {seg.index} names no sample range for slot {slot}")
+                problems.setdefault(SensorKind.MAG, problems[SensorKind.ACCEL])
+                problems.setdefault(SensorKind.GYRO, problems[SensorKind.ACCEL])
+                return data[:0]
             lo, hi = np.searchsorted(seq, [r.first_seq, r.end_seq])
             return data[lo:hi]
 
@@ -198,8 +222,8 @@ class RunAssembler:
         still: list[Stillness] = []  # every static pose and still window
 
         def stillness(seg: Segment, x: np.ndarray) -> None:
-            r = next(r for r in seg.ranges if r.slot == slot)
-            if len(x) >= 2:
+            r = next((r for r in seg.ranges if r.slot == slot), None)
+            if r is not None and len(x) >= 2:
                 still.append(Stillness(segment=seg.index, kind=seg.kind.value, mid_seq=(r.first_seq + r.end_seq) / 2,
                                        gyro_mean=x[:, 3:6].mean(axis=0), gyro_sd=x[:, 3:6].std(axis=0, ddof=1),
                                        accel_sd=x[:, 0:3].std(axis=0, ddof=1)))
@@ -232,7 +256,9 @@ class RunAssembler:
                 continue
             axis = _AXIS[rot.rotation_axis]
             xb, xr, xa = samples(before), samples(rot), samples(after)
-            r = next(r for r in rot.ranges if r.slot == slot)
+            r = next((r for r in rot.ranges if r.slot == slot), None)
+            if r is None:
+                continue
             if len(xr) != r.end_seq - r.first_seq:
                 problems[SensorKind.GYRO] = (f"rotation {rot.rotation_axis}: {r.end_seq - r.first_seq - len(xr)} "
                                              "samples missing (device gaps); the integral of eq. 7 needs them all")

@@ -26,6 +26,9 @@ from shared.wire.samples import decode_block
 log = logging.getLogger("linecal.solver")
 
 _STOP = object()
+#: Messages waiting for the worker; past this the newest are dropped and counted (their runs then fail for
+#: lost blocks), so a flood cannot grow the solver without bound.
+QUEUE_MAX = 20_000
 
 
 class StationIntake:
@@ -36,16 +39,23 @@ class StationIntake:
         self.rejected: Counter[str] = Counter()
         self.stations_alive: set[str] = set()
         self._on_outcome = on_outcome
-        self._queue: queue.Queue[object] = queue.Queue()
+        self._queue: queue.Queue[object] = queue.Queue(maxsize=QUEUE_MAX)
         self._handled = threading.Condition()
         self._worker = threading.Thread(target=self._work, name="solver intake", daemon=True)
         self._worker.start()
         self._subs = [
-            session.declare_subscriber(self.keys.all_stations("samples"), lambda s: self._queue.put(("samples", s))),
-            session.declare_subscriber(self.keys.all_stations("events"), lambda s: self._queue.put(("events", s))),
+            session.declare_subscriber(self.keys.all_stations("samples"), lambda s: self._offer("samples", s)),
+            session.declare_subscriber(self.keys.all_stations("events"), lambda s: self._offer("events", s)),
             session.liveliness().declare_subscriber(self.keys.all_stations("alive"),
-                                                    lambda s: self._queue.put(("alive", s)), history=True),
+                                                    lambda s: self._offer("alive", s), history=True),
         ]
+
+    def _offer(self, kind: str, sample: zenoh.Sample) -> None:
+        """From Zenoh's thread: never block it; a full queue drops the message and counts it."""
+        try:
+            self._queue.put_nowait((kind, sample))
+        except queue.Full:
+            self.rejected["overflow"] += 1
 
     def wait_until(self, predicate: Callable[[], bool], timeout_s: float) -> bool:
         """Block until ``predicate()`` holds (checked after every message the intake handles)."""
@@ -66,7 +76,11 @@ class StationIntake:
                 return
             outcomes: list[Outcome] = []
             if isinstance(item, tuple):
-                outcomes = self._handle(*item)
+                try:
+                    outcomes = self._handle(*item)
+                except Exception:  # a message the assembler cannot digest must not stop the intake
+                    log.exception("handling a message on %s failed; it is dropped", item[1].key_expr)
+                    self.rejected["internal"] += 1
             outcomes += self.assembler.poll()
             with self._handled:
                 self._handled.notify_all()
@@ -115,5 +129,5 @@ class StationIntake:
         for sub in self._subs:
             with contextlib.suppress(zenoh.ZError):
                 sub.undeclare()
-        self._queue.put(_STOP)
+        self._queue.put(_STOP)  # blocks at most while the worker drains a full queue
         self._worker.join(timeout=5)

@@ -80,7 +80,7 @@ def _still(i: int, kind: str = "static", gyro_sd: float = 7.0, gyro_mean: float 
 
 def test_stillness_catches_a_moving_pose() -> None:
     gyro, accel = (GYRO_K, np.zeros(3)), (ACCEL_K, ACCEL_B)
-    still = tuple(_still(i) for i in range(20)) + (_still(20, "still_before"),)
+    still = (*(_still(i) for i in range(20)), _still(20, "still_before"))
     assert all(c.passed for c in stillness_checks(still, gyro, accel, LIMITS))
     shaking = (*still[:5], _still(5, gyro_sd=60.0), *still[6:])  # 0.9 deg/s of spread
     assert _by_name(stillness_checks(shaking, gyro, accel, LIMITS))["still_gyro_sd"].failed

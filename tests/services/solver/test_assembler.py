@@ -1,0 +1,100 @@
+"""Run assembly from events and sample blocks: datasets with their clock and stillness evidence."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.solver.assembler import RunAssembler, RunFailed, RunReady
+from shared.wire.messages import Pose, RunCompleted, RunStarted, Segment, SegmentKind, SlotInfo, SlotRange
+from shared.wire.samples import SampleBlockHeader
+
+RATE = 256.0
+
+
+def _started(run_id: str = "r1", segments: int = 4) -> RunStarted:
+    return RunStarted(station="st1", line="l", run_id=run_id, started_at="t", routine_name="r", routine_hash="h",
+                      routine={}, software_version="0", slots=[SlotInfo(slot=0, unit_serial="U1", rate_hz=RATE)],
+                      segments_expected=segments, mounting_deg=(0.0, 0.0, 90.0))
+
+
+def _segments(run_id: str, period_s: float) -> list[Segment]:
+    """A static pose (1 s), then a rotation: still 2 s, rotate 2 s, still 2 s; marks on the station clock."""
+    spans = [(SegmentKind.STATIC, 0, 256, 1.0), (SegmentKind.STILL_BEFORE, 300, 812, 2.0),
+             (SegmentKind.ROTATION, 812, 1324, 2.0), (SegmentKind.STILL_AFTER, 1324, 1836, 2.0)]
+    out = []
+    for i, (kind, first, end, expected) in enumerate(spans):
+        out.append(Segment(run_id=run_id, index=i, step=0 if kind is SegmentKind.STATIC else 1, kind=kind,
+                           pose=Pose(), rotation_axis=None if kind is SegmentKind.STATIC else "x",
+                           rotation_angle_deg=None if kind is SegmentKind.STATIC else 180.0,
+                           ranges=[SlotRange(slot=0, first_seq=first, end_seq=end)],
+                           t_first_s=10.0 + first * period_s, t_end_s=10.0 + end * period_s, expected_s=expected))
+    return out
+
+
+def _feed(asm: RunAssembler, segments: list[Segment], run_id: str = "r1") -> list[object]:
+    rng = np.random.default_rng(3)
+    seq = np.arange(0, 1836, dtype=np.int64)
+    data = rng.integers(-50, 50, size=(len(seq), 9)).astype(np.int64)
+    out: list[object] = [*asm.on_event("st1", _started(run_id))]
+    for s in segments:
+        out += asm.on_event("st1", s)
+    header = SampleBlockHeader(station="st1", run_id=run_id, slot=0, unit_serial="U1", block=0, count=len(seq),
+                               rate_hz=RATE, t0_s=0.0)
+    out += asm.on_block("st1", header, seq, data)
+    out += asm.on_event("st1", RunCompleted(run_id=run_id, ended_at="t", segments=len(segments), blocks={0: 1}))
+    return out
+
+
+def test_a_run_becomes_a_dataset_with_its_clock_and_stillness() -> None:
+    asm = RunAssembler()
+    (ready,) = _feed(asm, _segments("r1", 1 / RATE * 1.02))  # the device's samples come 2 % slow
+    assert isinstance(ready, RunReady)
+    (d,) = ready.datasets
+    assert d.mounting_deg == (0.0, 0.0, 90.0)
+    assert d.timing is not None and d.timing.marks == 8
+    assert d.timing.measured_period_s == pytest.approx(1.02 / RATE, rel=1e-9)
+    assert [s.samples for s in d.timing.segments] == [256, 512, 512, 512]
+    assert [s.kind for s in d.stillness] == ["static", "still_before", "still_after"]
+    g = d.gyro[0]
+    assert g.still_counts == (512, 512) and g.field_raw is not None and g.field_raw.shape == (514, 6)
+    assert g.period_s == pytest.approx(1.02 / RATE)  # eq. 7 uses the measured period
+    files = d.files()
+    header = files["gyroXData.csv"].splitlines()[0].split(",")
+    assert {"t_s", "gx", "ax", "mz", "n_averaged", "target_deg"} <= set(header)
+
+
+def test_without_clock_marks_the_configured_period_is_used() -> None:
+    segs = [s.model_copy(update={"t_first_s": None, "t_end_s": None}) for s in _segments("r1", 1 / RATE)]
+    (ready,) = _feed(RunAssembler(), segs)
+    assert isinstance(ready, RunReady)
+    t = ready.datasets[0].timing
+    assert t is not None and t.measured_period_s is None and t.period_s == 1 / RATE
+
+
+def test_a_segment_without_the_slot_fails_the_unit_not_the_assembler() -> None:
+    segs = _segments("r1", 1 / RATE)
+    segs[0] = segs[0].model_copy(update={"ranges": []})
+    (ready,) = _feed(RunAssembler(), segs)
+    assert isinstance(ready, RunReady)
+    assert "names no sample range" in next(iter(ready.datasets[0].problems.values()))
+
+
+def test_a_silent_run_expires_and_finished_runs_are_bounded(monkeypatch: pytest.MonkeyPatch) -> None:
+    asm = RunAssembler(idle_timeout_s=60.0)
+    asm.on_event("st1", _started("quiet"))
+    now = [1000.0]
+    monkeypatch.setattr("services.solver.assembler.time.monotonic", lambda: now[0])
+    asm.on_event("st1", _segments("quiet", 1 / RATE)[0])
+    assert asm.poll() == []
+    now[0] += 61.0
+    (failed,) = asm.poll()
+    assert isinstance(failed, RunFailed) and "nothing was received" in failed.reason
+    assert asm.in_progress() == []
+    monkeypatch.setattr("services.solver.assembler._FINISHED_KEPT", 3)
+    for i in range(5):
+        asm.on_event("st1", _started(f"x{i}"))
+        asm.on_event("st1", _segments(f"x{i}", 1 / RATE)[0])
+        now[0] += 61.0
+        asm.poll()
+    assert len(asm._finished) == 3
