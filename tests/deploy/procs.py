@@ -12,6 +12,7 @@ import threading
 from pathlib import Path
 
 DEPLOY = Path(__file__).parents[2] / "deploy"
+PRODUCTS = Path(__file__).parents[2] / "shared" / "products"
 
 
 def copy_deploy(tmp: Path, port: int) -> Path:
@@ -22,6 +23,7 @@ def copy_deploy(tmp: Path, port: int) -> Path:
         if f.suffix in (".toml", ".json5"):
             text = f.read_text().replace("7447", str(port)).replace("tcp/linecal-server:", "tcp/127.0.0.1:")
             text = text.replace("/var/lib/linecal/", f"{tmp}/state/")
+            text = text.replace('"../shared/products/', f'"{PRODUCTS}/')  # the copy is not beside shared/
             f.write_text(text)
     return out
 

@@ -14,7 +14,7 @@ import zenoh
 
 from services.solver.service import SolverConfig, SolverService
 from shared.wire.results import RunReport
-from tests.deploy.procs import DEPLOY
+from tests.deploy.procs import DEPLOY, PRODUCTS
 
 REPO = DEPLOY.parent
 
@@ -39,6 +39,7 @@ def test_station_profile_in_a_fresh_virtualenv(tmp_path: Path, router: str,
     station_file = tmp_path / "station.toml"
     text = (DEPLOY / "station-sim.toml").read_text().replace("tcp/127.0.0.1:7447", router)
     routine = DEPLOY / "routine.toml"
+    text = text.replace('"../shared/products/', f'"{PRODUCTS}/')
     station_file.write_text(text.replace('routine_file = "routine.toml"', f'routine_file = "{routine}"'))
     try:
         run = subprocess.run([str(env / "bin" / "linecal"), "station", "--config", str(station_file), "--runs", "1"],
