@@ -65,22 +65,23 @@ class RunAssembler:
         self.grace_s = grace_s
         #: A run that receives nothing for this long is failed: its station is alive but silent (hung).
         self.idle_timeout_s = idle_timeout_s
-        self._runs: dict[str, _Run] = {}
-        self._finished: OrderedDict[str, None] = OrderedDict()
+        # Runs are keyed by station and run id: one station's messages never touch another's run.
+        self._runs: dict[tuple[str, str], _Run] = {}
+        self._finished: OrderedDict[tuple[str, str], None] = OrderedDict()
         self.counters = {"blocks": 0, "duplicate_blocks": 0, "late_blocks": 0, "runs_ready": 0, "runs_failed": 0}
 
     def in_progress(self) -> list[str]:
-        return sorted(self._runs)
+        return sorted(rid for _, rid in self._runs)
 
     def _run(self, station: str, run_id: str) -> _Run | None:
-        if run_id in self._finished:
+        if (station, run_id) in self._finished:
             return None
-        run = self._runs.setdefault(run_id, _Run(station))
+        run = self._runs.setdefault((station, run_id), _Run(station))
         run.last_seen = time.monotonic()
         return run
 
-    def _finish(self, run_id: str) -> None:
-        self._finished[run_id] = None
+    def _finish(self, key: tuple[str, str]) -> None:
+        self._finished[key] = None
         while len(self._finished) > _FINISHED_KEPT:
             self._finished.popitem(last=False)
 
@@ -95,13 +96,16 @@ class RunAssembler:
             self.counters["duplicate_blocks"] += 1
             return []
         per_slot[header.block] = (seq, data)
-        return self._try_finish(header.run_id)
+        return self._try_finish((station, header.run_id))
 
     def on_event(self, station: str, event: RunStarted | Segment | RunCompleted | RunAborted) -> list[Outcome]:
         run = self._run(station, event.run_id)
         if run is None:
             return []
         if isinstance(event, RunStarted):
+            if event.station != station:
+                return [self._fail((station, event.run_id), f"run {event.run_id} was announced for station "
+                                                             f"{event.station!r} under station {station!r}'s key")]
             run.started = event
         elif isinstance(event, Segment):
             run.segments[event.index] = event
@@ -109,8 +113,8 @@ class RunAssembler:
             run.completed = event
             run.completed_at = time.monotonic()
         else:
-            return [self._fail(event.run_id, f"the station aborted the run: {event.reason}")]
-        return self._try_finish(event.run_id)
+            return [self._fail((station, event.run_id), f"the station aborted the run: {event.reason}")]
+        return self._try_finish((station, event.run_id))
 
     def station_lost(self, station: str) -> bool:
         """The station's liveliness token went away. Its unfinished runs are failed by ``poll`` unless their
@@ -127,21 +131,23 @@ class RunAssembler:
         """Fail runs whose missing blocks, or whose end after their station left, did not come in time."""
         now = time.monotonic()
         out: list[Outcome] = []
-        for rid, run in list(self._runs.items()):
+        for key, run in list(self._runs.items()):
+            rid = key[1]
             if run.completed is not None and now - run.completed_at > self.grace_s:
-                out.append(self._fail(rid, self._missing(run) or "the run's events are incomplete"))
+                out.append(self._fail(key, self._missing(run) or "the run's events are incomplete"))
             elif run.completed is None and run.lost_at is not None and now - run.lost_at > self.grace_s:
-                out.append(self._fail(rid, f"station {run.station} left the bus before the run completed "
+                out.append(self._fail(key, f"station {run.station} left the bus before the run completed "
                                            "(crashed or disconnected); nothing is fitted for it. Run the units again."))
             elif now - run.last_seen > self.idle_timeout_s:
-                out.append(self._fail(rid, f"nothing was received for run {rid} of station {run.station} for "
+                out.append(self._fail(key, f"nothing was received for run {rid} of station {run.station} for "
                                            f"{self.idle_timeout_s:g} s while the station stayed on the bus (hung or "
                                            "its messages are lost); nothing is fitted for it. Run the units again."))
         return out
 
-    def _fail(self, run_id: str, reason: str) -> RunFailed:
-        run = self._runs.pop(run_id)
-        self._finish(run_id)
+    def _fail(self, key: tuple[str, str], reason: str) -> RunFailed:
+        run = self._runs.pop(key)
+        self._finish(key)
+        run_id = key[1]
         self.counters["runs_failed"] += 1
         serials = [s.unit_serial for s in run.started.slots] if run.started else []
         return RunFailed(run.station, run_id, serials, reason)
@@ -164,19 +170,19 @@ class RunAssembler:
                 problems.append(f"slot {slot}: {len(lost)} of {n} sample blocks lost ({lost[:10]})")
         return "; ".join(problems)
 
-    def _try_finish(self, run_id: str) -> list[Outcome]:
-        run = self._runs[run_id]
+    def _try_finish(self, key: tuple[str, str]) -> list[Outcome]:
+        run = self._runs[key]
         if run.started is None or run.completed is None:
             return []
         missing = self._missing(run)
         if missing:
             # segments the station never measured will not come: fail now; lost blocks may still arrive
             if run.completed.segments != run.started.segments_expected:
-                return [self._fail(run_id, missing)]
+                return [self._fail(key, missing)]
             return []
         datasets = [self._dataset(run, slot.slot) for slot in run.started.slots]
-        del self._runs[run_id]
-        self._finish(run_id)
+        del self._runs[key]
+        self._finish(key)
         self.counters["runs_ready"] += 1
         return [RunReady(run.started, run.completed, datasets, time.monotonic())]
 

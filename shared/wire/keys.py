@@ -19,12 +19,12 @@ from dataclasses import dataclass
 from shared.errors import ConfigError
 
 ROOT = "linecal/v1"
-_CHUNK = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+_CHUNK = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 
 
 def check_chunk(value: str, what: str) -> str:
     """A line, station or unit name must be one plain key chunk: no ``/``, ``*``, ``$`` or spaces."""
-    if not _CHUNK.match(value):
+    if not _CHUNK.fullmatch(value):  # not match with $: "abc\n" would pass
         raise ConfigError(
             f"{what} {value!r} is not a valid name; expected 1-64 letters, digits, '_', '.' or '-', "
             "starting with a letter or digit"

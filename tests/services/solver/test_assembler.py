@@ -98,3 +98,29 @@ def test_a_silent_run_expires_and_finished_runs_are_bounded(monkeypatch: pytest.
         now[0] += 61.0
         asm.poll()
     assert len(asm._finished) == 3
+
+
+def test_another_stations_messages_do_not_touch_a_run() -> None:
+    from shared.wire.messages import RunAborted
+
+    asm = RunAssembler()
+    asm.on_event("st1", _started("r1"))
+    # a station aborting "r1" under its own key aborts its own run of that id, not st1's
+    (failed,) = asm.on_event("st2", RunAborted(run_id="r1", ended_at="t", reason="forged"))
+    assert isinstance(failed, RunFailed) and failed.station == "st2"
+    assert asm.in_progress() == ["r1"]
+    # a run announced for st1 under st2's key is refused
+    (refused,) = asm.on_event("st2", _started("r2"))
+    assert isinstance(refused, RunFailed) and "under station 'st2'" in refused.reason
+    out = [o for s in _segments("r1", 1 / RATE) for o in asm.on_event("st1", s)]
+    assert out == [] and asm.in_progress() == ["r1"]
+
+
+def test_names_with_a_trailing_newline_are_refused() -> None:
+    from shared.errors import ConfigError
+    from shared.wire.keys import check_chunk
+
+    assert check_chunk("abc", "station") == "abc"
+    for bad in ("abc\n", "a/b", "", "x" * 65):
+        with pytest.raises(ConfigError):
+            check_chunk(bad, "station")
