@@ -226,7 +226,8 @@ class FieldFitter:
                 )
             else:
                 n = int(w[j].sum())
-                out.append((K[j], b[j], resid[j, :n], std[j], sol.status, sol.iterations))
+                # The unit's own solve: its batch's status and iterations, or its own if solved alone.
+                out.append((K[j], b[j], resid[j, :n], std[j], str(sol.status[j]), int(sol.iterations[j])))
         return out
 
     def _record(

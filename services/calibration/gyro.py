@@ -14,8 +14,21 @@ The full model replaces the three gains by a 3x3 matrix ``K`` from the three rot
 of rotation ``a``; it captures cross-axis sensitivity and misalignment.
 
 Eq. 7 is quadratic in ``k``: Ipopt solves it in one Newton step, and the tests check it against the
-closed form. Uncertainty: the white noise of the rate samples (from successive differences) integrated
-over the rotation, ``sd(S) = T sd(u) sqrt(n)``, propagated to the gains.
+closed form.
+
+Uncertainty. Write the dataset's rows ``t = 0..n``: rows ``1..n-1`` are the ``m = n - 1`` rotation
+samples, rows ``0`` and ``n`` the stationary means of ``n0`` and ``n1`` still samples. Eq. 8 makes
+``ubar_t = (1 - t/n) u_0 + (t/n) u_n``, so with ``sum_{t=1}^{n-1} t/n = m/2``
+
+    S = T sum_t (u_t - ubar_t) = T [sum_{t=1}^{n-1} u_t - (m/2) u_0 - (m/2) u_n]
+
+and white noise of standard deviation ``sd(u)`` per raw sample gives
+
+    var(S) = T^2 sd(u)^2 [m + (m/2)^2 (1/n0 + 1/n1)]
+
+(the two means, of weight ``m/2`` each, are as noisy as their sample counts make them). A sampling
+period known to ``sd(T)`` adds ``sd(T)/T`` in relative terms, since ``k = r / S`` and ``S`` is
+proportional to ``T``. Both are propagated to the gains to first order (``integral_sd``, ``_record``).
 """
 
 from __future__ import annotations
@@ -44,6 +57,11 @@ class GyroRotation:
     period_s: float = 1.0 / 256.0
     #: Standard deviation of the raw rate per axis, measured on the stationary samples, if known.
     noise_sd: FloatArray | None = None
+    #: 1-sigma uncertainty of ``period_s`` (s); 0 when the period is taken as exact.
+    period_sd_s: float = 0.0
+    #: Raw samples averaged into the first and last rows ``(n0, n1)``; None when not known (a file that
+    #: holds only the means), and then the means' noise is left out of the uncertainty (the note says so).
+    still_counts: tuple[int, int] | None = None
 
 
 @dataclass(frozen=True)
@@ -74,6 +92,23 @@ def rate_noise(raw: FloatArray) -> FloatArray:
         return np.zeros(3)
     mad = np.median(np.abs(d2 - np.median(d2, axis=0)), axis=0)
     return np.asarray(1.4826 * mad / np.sqrt(6.0), dtype=float)
+
+
+def integral_sd(noise_sd: FloatArray, n_rows: int, period_s: float,
+                still_counts: tuple[int, int] | None) -> FloatArray:
+    """Standard deviation per axis of ``S = T sum_t (u_t - ubar_t)`` (raw counts * s) from white noise of
+    ``noise_sd`` per raw sample, for a dataset of ``n_rows`` rows (module doc).
+
+    ``m = n_rows - 2`` rotation samples contribute ``m sd^2``; each stationary mean enters with weight
+    ``m/2`` (eq. 8) and variance ``sd^2 / n0`` (``/ n1``). With ``still_counts`` None the means count as
+    exact: the result is then a lower bound.
+    """
+    m = max(n_rows - 2, 1)
+    weight = float(m)
+    if still_counts is not None:
+        n0, n1 = still_counts
+        weight += (m / 2) ** 2 * (1 / n0 + 1 / n1)
+    return np.asarray(period_s * np.asarray(noise_sd, dtype=float) * np.sqrt(weight), dtype=float)
 
 
 def eq7_objective() -> ca.Function:
@@ -108,7 +143,7 @@ class _Axis:
     raw: FloatArray
     ubar: FloatArray
     integral: FloatArray  # S: T sum_t (u_t - ubar_t), all three axes, raw counts * s
-    noise: FloatArray
+    integral_sd: FloatArray  # sd of S per axis from the sample noise (integral_sd)
 
 
 class GyroFitter:
@@ -129,15 +164,18 @@ class GyroFitter:
                 failures[i] = str(exc)
         gains: dict[tuple[int, int], float] = {}
         converged: dict[int, bool] = {}
-        status: dict[int, tuple[str, int]] = {}
+        solves: dict[int, list[tuple[str, int]]] = {}  # each unit's own axis solves: status, iterations
         if axes:
             k, ok, st, it = self._solve_axes(axes)
-            for a, kj, okj in zip(axes, k, ok, strict=True):
+            for a, kj, okj, stj, itj in zip(axes, k, ok, st, it, strict=True):
                 gains[(a.job, a.axis)] = kj
                 converged[a.job] = converged.get(a.job, True) and bool(okj)
-                status[a.job] = (st, it)
+                solves.setdefault(a.job, []).append((str(stj), int(itj)))
         full_jobs = [i for i, j in enumerate(jobs) if j.model is GainModel.FULL and i not in failures]
-        full_K = self._solve_full(full_jobs, axes) if full_jobs else {}
+        full_K: dict[int, FloatArray | None] = {}
+        if full_jobs:
+            full_K, full_solves = self._solve_full(full_jobs, axes)
+            solves.update({i: [s] for i, s in full_solves.items()})  # the full model's own solve
         results: list[SensorCalibration | FitFailure] = []
         for i, job in enumerate(jobs):
             if i in failures:
@@ -151,8 +189,11 @@ class GyroFitter:
                     reason="Ipopt did not converge on the gyroscope fit; no calibration is given.",
                 ))
                 continue
-            st, it = status[i]
-            results.append(self._record(job, mine, gains, full_K.get(i), st, it))
+            # A unit's status is that of its own solves (one per axis, or the full model's); its
+            # iterations the largest of them.
+            statuses = sorted({st for st, _ in solves[i]})
+            results.append(self._record(job, mine, gains, full_K.get(i), ",".join(statuses),
+                                        max(it for _, it in solves[i])))
         return results
 
     def _prepare(self, i: int, job: GyroJob) -> list[_Axis]:
@@ -173,13 +214,20 @@ class GyroFitter:
             if rot.angle_deg == 0 or rot.period_s <= 0:
                 raise FitRefusedError(f"{what}: angle {rot.angle_deg} deg and period {rot.period_s} s; expected a "
                                  "non-zero angle and a positive sampling period.")
+            if not (np.isfinite(rot.period_sd_s) and rot.period_sd_s >= 0):
+                raise FitRefusedError(f"{what}: period uncertainty {rot.period_sd_s} s; expected a finite "
+                                      "standard deviation >= 0 (0 when the period is exact).")
+            if rot.still_counts is not None and min(rot.still_counts) < 1:
+                raise FitRefusedError(f"{what}: still sample counts {rot.still_counts}; expected the number of "
+                                      "samples (>= 1) averaged into the first and last rows, or None.")
             ubar = interpolated_bias(raw)
             integral = rot.period_s * (raw - ubar).sum(axis=0)
             noise = rate_noise(raw) if rot.noise_sd is None else np.asarray(rot.noise_sd, dtype=float)
-            out.append(_Axis(i, axis, rot, raw, ubar, integral, noise))
+            sd_S = integral_sd(noise, len(raw), rot.period_s, rot.still_counts)
+            out.append(_Axis(i, axis, rot, raw, ubar, integral, sd_S))
         return out
 
-    def _solve_axes(self, group: list[_Axis]) -> tuple[list[float], np.ndarray, str, int]:
+    def _solve_axes(self, group: list[_Axis]) -> tuple[list[float], np.ndarray, np.ndarray, np.ndarray]:
         rows, theta0, scales = [], [], []
         for a in group:
             d = a.raw[:, a.axis] - a.ubar[:, a.axis]
@@ -191,7 +239,9 @@ class GyroFitter:
         sol = self.axis_solver.solve(np.array(theta0), np.array(rows))
         return (sol.theta[:, 0] * np.array(scales)).tolist(), sol.converged, sol.status, sol.iterations
 
-    def _solve_full(self, jobs: list[int], axes: list[_Axis]) -> dict[int, FloatArray | None]:
+    def _solve_full(
+        self, jobs: list[int], axes: list[_Axis]
+    ) -> tuple[dict[int, FloatArray | None], dict[int, tuple[str, int]]]:
         if self._full_solver is None:
             self._full_solver = StackedSolver(full_objective())
         params, theta0, scales = [], [], []
@@ -204,10 +254,11 @@ class GyroFitter:
             theta0.append(np.diag(np.sign(r / np.diag(S))).ravel(order="F"))
             scales.append(k_s)
         sol = self._full_solver.solve(np.vstack(theta0), np.vstack(params))
-        return {
+        gains = {
             i: (sol.theta[j].reshape(3, 3, order="F") * scales[j] if sol.converged[j] else None)
             for j, i in enumerate(jobs)
         }
+        return gains, {i: (str(sol.status[j]), int(sol.iterations[j])) for j, i in enumerate(jobs)}
 
     def _record(
         self, job: GyroJob, mine: list[_Axis], gains: dict[tuple[int, int], float], K: FloatArray | None,
@@ -224,9 +275,10 @@ class GyroFitter:
             for a in mine:
                 k = gains[(a.job, a.axis)]
                 residuals.append(k * a.integral[a.axis] - a.rotation.angle_deg)  # final angle minus r
-                n = len(a.raw) - 2
-                sd_S = a.rotation.period_s * a.noise[a.axis] * np.sqrt(max(n, 1))
-                stds[a.axis] = abs(k) * sd_S / abs(a.integral[a.axis])
+                # k = r / S (eq. 7), so sd(k)/|k| combines sd(S)/|S| and sd(T)/T (module doc).
+                rel_S = a.integral_sd[a.axis] / abs(a.integral[a.axis])
+                rel_T = a.rotation.period_sd_s / a.rotation.period_s
+                stds[a.axis] = abs(k) * float(np.hypot(rel_S, rel_T))
             gain, gain_std = diag, stds
             bias = [None if d is None else d * bias_raw[ax] for ax, d in enumerate(diag)]
             gain_diag = diag
@@ -235,10 +287,13 @@ class GyroFitter:
             r = np.array([a.rotation.angle_deg for a in mine])
             residuals = list((K @ S - np.diag(r)).ravel())
             S_inv = np.linalg.inv(S)
-            sd_S = np.column_stack([
-                a.rotation.period_s * a.noise * np.sqrt(max(len(a.raw) - 2, 1)) for a in mine
-            ])  # sd of S[k, l]
+            sd_S = np.column_stack([a.integral_sd for a in mine])  # sd of S[k, l], independent entries
+            # dK = -K dS S^-1 (from K S = diag(r)): the noise of every S[k, l] to first order.
             var = np.einsum("ik,lj,kl->ij", K**2, S_inv**2, sd_S**2)
+            # A relative period error e_l scales column l of S; with K S = diag(r) (9 equations, 9
+            # unknowns) that scales row l of K by (1 - e_l), whether the rotations share a clock or not.
+            rel_period = np.array([a.rotation.period_sd_s / a.rotation.period_s for a in mine])
+            var = var + (K * rel_period[:, None]) ** 2
             gain, gain_std = K.tolist(), np.sqrt(var).tolist()
             bias = (K @ bias_raw).tolist()
             gain_diag = list(np.diag(K))
@@ -247,11 +302,15 @@ class GyroFitter:
         max_abs = float(np.max(np.abs(res)))
         limits = self._limits.gyro
         checks = limits.evaluate(gain_diag, [0.0 if b is None else b for b in bias], rms, max_abs)
+        note = "bias from the stationary means; it drifts, so its uncertainty is not estimated (NaN)"
+        unknown = [AXES[a.axis] for a in mine if a.rotation.still_counts is None]
+        if unknown:
+            note += (f"; gain_std leaves out the noise of the stationary means of rotation(s) {', '.join(unknown)} "
+                     "(the number of samples averaged into them is not known), so it understates the uncertainty")
         quality = FitQuality(
             n_samples=int(sum(len(a.raw) for a in mine)), rms=rms, max_abs_residual=max_abs,
             gain_std=gain_std, bias_std=[float("nan")] * 3, solver_status=status, iterations=iterations,
-            residual_unit="deg (final integrated angle minus target)",
-            note="bias from the stationary means; it drifts, so its uncertainty is not estimated (NaN)",
+            residual_unit="deg (final integrated angle minus target)", note=note,
         )
         return SensorCalibration(
             sensor=SensorKind.GYRO, model=job.model, gain=gain, bias=bias, bias_raw=bias_raw.tolist(),
