@@ -1,0 +1,40 @@
+"""The reported standard deviations are the real ones: Monte-Carlo runs of known units (montecarlo.py).
+
+For every case, every parameter's reported sd (RMS over the fits) must be within 10 % of the spread of
+its estimates, and the 95 % intervals ``estimate +- 1.96 sd`` must hold the true value in 93-97 % of
+the (fit, parameter) pairs of each kind of parameter (gains, cross-axis gains, biases), pooled over
+the parameters of that kind. Fixed seed: the run is deterministic, and the tolerances hold with margin
+for it (docs/montecarlo.md gives the figures).
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from services.calibration.field import FieldFitter
+from services.calibration.gyro import GyroFitter
+from tests.services.calibration.montecarlo import CASES, SEED, Case, Fitters, KindFigures, figures, run_case
+
+
+@pytest.fixture(scope="module")
+def fitters() -> Fitters:
+    return Fitters(FieldFitter(), GyroFitter())
+
+
+@pytest.fixture(scope="module", params=CASES, ids=[c.slug for c in CASES])
+def case_figures(request: pytest.FixtureRequest, fitters: Fitters) -> tuple[Case, list[KindFigures]]:
+    case: Case = request.param
+    return case, figures(run_case(case, case.fits, SEED, fitters))
+
+
+def test_reported_sd_matches_the_spread_of_the_estimates(case_figures: tuple[Case, list[KindFigures]]) -> None:
+    case, kinds = case_figures
+    for k in kinds:
+        ratios = dict(zip(k.names, k.sd_ratio.round(3).tolist(), strict=True))
+        assert all(0.9 <= r <= 1.1 for r in k.sd_ratio), f"{case.name}, {k.kind}: reported/empirical sd {ratios}"
+
+
+def test_95_percent_intervals_cover_the_true_value(case_figures: tuple[Case, list[KindFigures]]) -> None:
+    case, kinds = case_figures
+    for k in kinds:
+        assert 0.93 <= k.coverage <= 0.97, f"{case.name}, {k.kind}: 95 % intervals cover {k.coverage:.4f}"
