@@ -75,7 +75,10 @@ def _stats(solver: ca.Function) -> tuple[str, int]:
 
 
 class StackedSolver:
-    """Solve ``min_theta f(theta, p)`` for many ``p`` at once with Ipopt."""
+    """Solve ``min_theta f(theta, p)`` for many ``p`` at once with Ipopt.
+
+    One caller at a time (the solver service fits from one thread): a solver's stats are those of its
+    last call, so concurrent calls would mix up the units' figures."""
 
     def __init__(self, objective: ca.Function, *, tol: float = 1e-10, grad_tol: float = 1e-7,
                  max_batch: int = 128, max_iter: int = 200) -> None:

@@ -26,9 +26,11 @@ and white noise of standard deviation ``sd(u)`` per raw sample gives
 
     var(S) = T^2 sd(u)^2 [m + (m/2)^2 (1/n0 + 1/n1)]
 
-(the two means, of weight ``m/2`` each, are as noisy as their sample counts make them). A sampling
-period known to ``sd(T)`` adds ``sd(T)/T`` in relative terms, since ``k = r / S`` and ``S`` is
-proportional to ``T``. Both are propagated to the gains to first order (``integral_sd``, ``_record``).
+(the two means, of weight ``m/2`` each, are as noisy as their sample counts make them; ``sd(u)`` is
+``noise_sd``, measured on the still samples, or else estimated from the rotation samples by
+``rate_noise``). A sampling period known to ``sd(T)`` adds ``sd(T)/T`` in relative terms, since
+``k = r / S`` (eq. 7) and ``S`` is proportional to ``T``. Both are propagated to the gains to first
+order (``integral_sd``, ``_record``); the test suite checks their size by Monte-Carlo.
 """
 
 from __future__ import annotations
