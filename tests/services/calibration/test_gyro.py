@@ -75,11 +75,12 @@ def test_full_model_recovers_cross_axis_sensitivity(rng: np.random.Generator) ->
 
 @settings(max_examples=20, deadline=None)
 @given(k=st.floats(1e-3, 0.1), angle=st.sampled_from([-360.0, -180.0, 90.0, 180.0, 360.0]),
-       drift=st.floats(-50, 50), axis=st.integers(0, 2), seed=st.integers(0, 2**31))
+       drift=st.floats(-0.03, 0.03), axis=st.integers(0, 2), seed=st.integers(0, 2**31))
 def test_property_gain_recovered(k: float, angle: float, drift: float, axis: int, seed: int) -> None:
     rng = np.random.default_rng(seed)
     d = np.zeros(3)
-    d[axis] = drift
+    # a drift up to 3 % of the peak rate (in counts): more is refused as "not stationary means", rightly
+    d[axis] = drift * 2 * abs(angle) / (k * 500 * T)
     raw = rotation(rng, np.diag([k, k, k]), axis, angle, rng.normal(scale=100, size=3), d)
     res = GyroFitter().fit([GyroJob({axis: GyroRotation(raw, angle, T)})])[0]
     assert isinstance(res, SensorCalibration)
