@@ -3,7 +3,8 @@ and plots, and a SQLite index for look-ups.
 
 A unit's directory is written complete or not at all: every file goes into a hidden temporary directory
 beside it, each is fsynced, then the directory is renamed into place. A run stored twice is recognised
-and not written again. Serials and run ids are single plain path chunks, so nothing escapes ``out``.
+and not written again. Serials and run ids follow ``shared.serials`` (single plain names), so nothing
+escapes ``out``. Look-ups never wait for a write's fsyncs: the index has its own lock.
 """
 
 from __future__ import annotations
@@ -17,11 +18,12 @@ from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 
-from shared.errors import ConfigError, DataError, LinecalError
+from shared.errors import DataError, LinecalError
 from shared.records import CalibrationRecord, load_record
-from shared.wire.keys import check_chunk
+from shared.serials import check_run_id, check_serial
 
 RECORD_FILE = "calibration.json"
+INDEX_FILE = "index.sqlite"
 
 
 class StoreClosedError(LinecalError):
@@ -40,12 +42,23 @@ class IndexRow:
 
 
 class ResultStore:
-    def __init__(self, out: Path) -> None:
+    """``create=False`` opens an existing results directory only (look-ups: a mistyped path is an error, not
+    a new empty directory)."""
+
+    def __init__(self, out: Path, create: bool = True) -> None:
         self.out = out.resolve()
-        self.out.mkdir(parents=True, exist_ok=True)
-        self._lock = threading.Lock()
+        if not create and not (self.out / INDEX_FILE).is_file():
+            what = "does not exist" if not self.out.exists() else f"holds no {INDEX_FILE}"
+            raise DataError(f"{out} is not a results directory: it {what}. Give the results service's `out` "
+                            "directory (deploy/results.toml), e.g. --out /var/lib/linecal/results")
+        try:
+            self.out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise DataError(f"cannot create the results directory {out}: {exc.strerror}") from exc
+        self._lock = threading.Lock()  # the index connection and `closed`
+        self._write_lock = threading.Lock()  # one unit directory written at a time
         self.closed = False
-        self._db = sqlite3.connect(self.out / "index.sqlite", check_same_thread=False)
+        self._db = sqlite3.connect(self.out / INDEX_FILE, check_same_thread=False)
         self._db.execute("""CREATE TABLE IF NOT EXISTS calibrations (
             unit_serial TEXT NOT NULL, run_id TEXT NOT NULL, station TEXT NOT NULL, line TEXT NOT NULL,
             verdict TEXT NOT NULL, ended_at TEXT NOT NULL, path TEXT NOT NULL, stored_at TEXT NOT NULL,
@@ -53,11 +66,8 @@ class ResultStore:
         self._db.commit()
 
     def unit_dir(self, serial: str, run_id: str) -> Path:
-        try:
-            check_chunk(serial, "unit serial")
-            check_chunk(run_id, "run id")
-        except ConfigError as exc:
-            raise DataError(str(exc)) from exc
+        check_serial(serial)
+        check_run_id(run_id)
         path = (self.out / serial / run_id).resolve()
         if self.out not in path.parents:
             raise DataError(f"unit serial {serial!r} / run {run_id!r} would leave the results directory")
@@ -69,9 +79,10 @@ class ResultStore:
         for name in files:
             if "/" in name or name.startswith(".") or name == RECORD_FILE:
                 raise DataError(f"file name {name!r} is not allowed in a unit directory")
-        with self._lock:
-            if self.closed:
-                raise StoreClosedError("the results store is closing; send the record again")
+        with self._write_lock:
+            with self._lock:
+                if self.closed:
+                    raise StoreClosedError("the results store is closing; send the record again")
             if (final / RECORD_FILE).exists():
                 self._index(record, final)  # an index lost with a crash is rebuilt from the files
                 return False, final
@@ -96,13 +107,20 @@ class ResultStore:
             self._index(record, final)
         return True, final
 
+    def has(self, serial: str, run_id: str) -> bool:
+        """This unit's run is stored already (a duplicate need not be plotted again)."""
+        return (self.unit_dir(serial, run_id) / RECORD_FILE).exists()
+
     def _index(self, record: CalibrationRecord, path: Path) -> None:
-        self._db.execute(
-            "INSERT OR REPLACE INTO calibrations VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-            (record.unit_serial, record.run_id, record.station, record.line, record.verdict.value, record.ended_at,
-             str(path.relative_to(self.out)), datetime.now(UTC).isoformat()),
-        )
-        self._db.commit()
+        with self._lock:
+            if self.closed:
+                raise StoreClosedError("the results store is closing; send the record again")
+            self._db.execute(
+                "INSERT OR REPLACE INTO calibrations VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                (record.unit_serial, record.run_id, record.station, record.line, record.verdict.value,
+                 record.ended_at, str(path.relative_to(self.out)), datetime.now(UTC).isoformat()),
+            )
+            self._db.commit()
 
     def list(self, serial: str | None = None) -> list[IndexRow]:
         q = "SELECT unit_serial, run_id, station, line, verdict, ended_at, path FROM calibrations"
@@ -111,16 +129,30 @@ class ResultStore:
             q += " WHERE unit_serial = ?"
             args = (serial,)
         with self._lock:
+            if self.closed:
+                raise StoreClosedError("the results store is closed")
             rows = self._db.execute(q + " ORDER BY ended_at, unit_serial", args).fetchall()
         return [IndexRow(*r) for r in rows]
 
     def latest(self, serial: str) -> CalibrationRecord | None:
+        found = self.latest_file(serial)
+        return None if found is None else found[0]
+
+    def latest_file(self, serial: str) -> tuple[CalibrationRecord, Path] | None:
+        """The unit's latest record and the path of its ``calibration.json``."""
+        check_serial(serial)
         rows = self.list(serial)
         if not rows:
             return None
-        return load_record((self.out / rows[-1].path / RECORD_FILE).read_text(encoding="utf-8"))
+        path = self.out / rows[-1].path / RECORD_FILE
+        try:
+            text = path.read_text(encoding="utf-8")
+        except OSError as exc:
+            raise DataError(f"the index names {path} but it cannot be read: {exc.strerror}") from exc
+        return load_record(text), path
 
     def close(self) -> None:
-        with self._lock:
-            self.closed = True
-            self._db.close()
+        with self._write_lock, self._lock:
+            if not self.closed:
+                self.closed = True
+                self._db.close()

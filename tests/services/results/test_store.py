@@ -55,3 +55,19 @@ def test_serials_cannot_leave_the_results_directory(tmp_path: Path, serial: str)
 def test_file_names_are_checked(tmp_path: Path) -> None:
     with pytest.raises(DataError, match="not allowed"):
         ResultStore(tmp_path).store(_record(), {"../x.csv": b""})
+
+
+@pytest.mark.parametrize("serial", ["abc\n", "IMÜ-1", "x" * 10_000, "", "IMU 0044", "a\x00b"],
+                         ids=lambda s: repr(s)[:24])
+def test_every_serial_outside_the_rule_is_refused(tmp_path: Path, serial: str) -> None:
+    store = ResultStore(tmp_path / "out")
+    with pytest.raises(DataError, match="not a valid unit serial"):
+        store.store(_record(unit_serial=serial), {})
+    assert [p.name for p in (tmp_path / "out").iterdir()] == ["index.sqlite"]
+    assert store.list() == []
+
+
+def test_a_long_run_id_from_a_long_station_name_is_stored(tmp_path: Path) -> None:
+    run_id = "s" * 64 + "-20250101T000000-abcdef"  # a 64-character station name is allowed
+    written, path = ResultStore(tmp_path).store(_record(run_id=run_id), {})
+    assert written and path.name == run_id
