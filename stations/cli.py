@@ -129,7 +129,13 @@ def _gimbal(args: argparse.Namespace) -> Any:
         device = device if device is not None else cfg.maestro.device
     if port is None:
         raise ConfigError("no Maestro port: pass --port (e.g. /dev/ttyACM0) or --config STATION.toml")
-    return Gimbal(gimbal_cfg, MaestroDriver(port, device=device), ScaledClock(1.0))
+    driver = MaestroDriver(port, device=device)
+    try:
+        driver.probe()  # before anything moves: is this a Maestro at all?
+    except BaseException:
+        driver.close()
+        raise
+    return Gimbal(gimbal_cfg, driver, ScaledClock(1.0))
 
 
 def _run_gimbal(args: argparse.Namespace) -> int:

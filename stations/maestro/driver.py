@@ -1,8 +1,23 @@
-"""The Maestro over a serial port (pyserial URL: ``/dev/ttyACM0``, a pty path, ``linecalsim://...``)."""
+"""The Maestro over a serial port (pyserial URL: ``/dev/ttyACM0``, a pty path, ``linecalsim://...``).
+
+A Maestro speaks only when asked, answers its queries in order, and every answer has a fixed length (Get
+Position and Get Errors 2 bytes, Get Moving State 1). Replies carry no tag, so the driver keeps question
+and answer paired by time and length:
+
+- stale input is cleared on open and before every query: a Maestro never talks unasked, so bytes waiting
+  before a question are not its answer (an earlier process's late reply, or another device);
+- an answer must be complete within ``timeout_s`` and nothing may follow it; a short answer makes the
+  driver *unsynchronised*, it raises, and the next query first waits until the line has been quiet for
+  ``quiet_s`` (discarding the late bytes, however many), then checks its own answer by waiting ``quiet_s``
+  more for anything behind it. So a late byte pair is discarded, never taken as the answer to a later query;
+- a port that keeps sending without being asked (an IMU streaming text) is refused as not a Maestro.
+"""
 
 from __future__ import annotations
 
+import logging
 import threading
+import time
 from typing import Protocol
 
 import serial
@@ -10,6 +25,17 @@ import serial
 from shared.errors import DeviceError
 from stations.maestro import protocol as p
 from stations.serialport import open_port
+
+log = logging.getLogger("linecal.station")
+
+#: Longest silence the driver waits for after a failed query, before the line counts as quiet (seconds).
+QUIET_S = 0.05
+#: How long bytes may keep coming unasked before the port is declared not a Maestro's (seconds).
+STREAMING_S = 0.5
+#: Get Position answers in quarter-microseconds, 14 bits like the targets.
+MAX_POSITION_QUS = 0x3FFF
+#: Pause between looks at the input while waiting for quiet (seconds).
+_POLL_S = 0.002
 
 
 class ServoController(Protocol):
@@ -24,16 +50,80 @@ class ServoController(Protocol):
     def close(self) -> None: ...
 
 
+class NotAMaestroError(DeviceError):
+    """Something answers on the port, but not as a Maestro does."""
+
+
 class MaestroDriver:
     """Compact protocol, or the Pololu protocol when ``device`` is given. Thread-safe: one command and its
-    reply at a time. Every read has a timeout; a short reply raises ``DeviceError`` naming port and command."""
+    reply at a time. Every read has a timeout; a short or overlong reply raises ``DeviceError`` naming port
+    and command, and the driver resynchronises before its next query.
+
+    ``stale_bytes`` counts bytes discarded because they were not the answer to the query being made."""
 
     def __init__(self, port: str, *, device: int | None = None, baudrate: int = 115200,
-                 timeout_s: float = 0.2) -> None:
+                 timeout_s: float = 0.2, quiet_s: float = QUIET_S) -> None:
         self.port = port
         self.device = device
+        self.timeout_s = timeout_s
+        self.quiet_s = quiet_s
+        self.stale_bytes = 0
         self._lock = threading.Lock()
         self._serial = open_port(port, baudrate=baudrate, timeout_s=timeout_s, what="Maestro")
+        self._synced = False
+        self._verify_next = True
+        try:
+            with self._lock:
+                self._resync("opening the port")
+        except BaseException:
+            self._serial.close()
+            raise
+
+    # -- bytes ---------------------------------------------------------------------------------------
+    def _io_error(self, what: str, exc: serial.SerialException) -> DeviceError:
+        return DeviceError(f"Maestro on {self.port}: {what} failed: {exc}. Check the cable and that no other "
+                           "program uses the port.")
+
+    def _waiting(self) -> bytes:
+        try:
+            n = self._serial.in_waiting
+            return bytes(self._serial.read(n)) if n else b""
+        except serial.SerialException as exc:
+            raise self._io_error("reading", exc) from exc
+
+    def _until_quiet(self, quiet_s: float) -> tuple[int, bool]:
+        """Read and discard until nothing came for ``quiet_s``; ``(bytes discarded, quiet)``. Not quiet
+        after ``STREAMING_S`` (plus ``quiet_s``) means the port keeps sending unasked."""
+        discarded = 0
+        start = last = time.monotonic()
+        while True:
+            got = self._waiting()
+            now = time.monotonic()
+            if got:
+                discarded += len(got)
+                last = now
+            elif now - last >= quiet_s:
+                return discarded, True
+            if now - start >= STREAMING_S + quiet_s:
+                return discarded, False
+            time.sleep(_POLL_S)  # the port has no "wait for silence" call: look again shortly
+
+    def _resync(self, why: str) -> None:
+        try:
+            self._serial.reset_input_buffer()
+        except serial.SerialException as exc:
+            raise self._io_error("clearing the input", exc) from exc
+        discarded, quiet = self._until_quiet(self.quiet_s)
+        self.stale_bytes += discarded
+        if not quiet:
+            raise NotAMaestroError(
+                f"port {self.port} keeps sending data nobody asked for ({discarded} bytes in "
+                f"{STREAMING_S + self.quiet_s:.2g} s): this is not a Maestro, which only answers queries. Is it an "
+                "IMU's port? Give the Maestro's command port (the first of its two ports, e.g. /dev/ttyACM0).")
+        if discarded:
+            log.warning("Maestro on %s: %d stale byte(s) discarded (%s)", self.port, discarded, why)
+        self._synced = True
+        self._verify_next = True
 
     def _write(self, data: bytes, command: int) -> None:
         try:
@@ -42,26 +132,66 @@ class MaestroDriver:
             raise DeviceError(f"Maestro on {self.port}: {p.COMMAND_NAMES[command]} could not be sent: {exc}") \
                 from exc
 
+    def _read(self, n: int) -> bytes:
+        try:
+            return bytes(self._serial.read(n))
+        except serial.SerialException as exc:
+            raise self._io_error("reading an answer", exc) from exc
+
     def _query(self, data: bytes, command: int) -> bytes:
         n = p.REPLY_BYTES[command]
+        name = p.COMMAND_NAMES[command]
         with self._lock:
+            if not self._synced:
+                self._resync(f"after a failed query, before {name}")
+            stale = self._waiting()  # a Maestro never talks unasked: this cannot be the answer
+            if stale:
+                self.stale_bytes += len(stale)
+                self._synced = False
+                self._resync(f"{len(stale)} byte(s) waiting before {name}")
             self._write(data, command)
-            try:
-                reply = self._serial.read(n)
-            except serial.SerialException as exc:
-                raise DeviceError(f"Maestro on {self.port}: reading the {p.COMMAND_NAMES[command]} reply "
-                                  f"failed: {exc}") from exc
-        if len(reply) != n:
-            raise DeviceError(
-                f"Maestro on {self.port} gave {len(reply)} of {n} reply bytes to {p.COMMAND_NAMES[command]} "
-                f"within {self._serial.timeout} s; expected an answer. Check the cable and power, that this "
-                "is the Maestro's command port, and its serial mode (USB Dual Port) and device number."
-            )
-        return bytes(reply)
+            t0 = time.monotonic()
+            reply = self._read(n)
+            if len(reply) < n:
+                self._synced = False  # the rest may still come: the next query waits for quiet first
+                what = "no Maestro answers on this port" if not reply else "an incomplete answer"
+                raise DeviceError(
+                    f"Maestro on {self.port} gave {len(reply)} of {n} reply bytes to {name} within "
+                    f"{self.timeout_s:g} s: {what}. Check the cable and power, that this is the Maestro's command "
+                    "port, its serial mode (USB Dual Port) and device number."
+                )
+            # nothing may follow an answer; right after a resync, wait a little to be sure
+            extra = self._until_quiet(self.quiet_s)[0] if self._verify_next else len(self._waiting())
+            if extra:
+                self.stale_bytes += len(reply) + extra
+                self._synced = False
+                raise DeviceError(
+                    f"Maestro on {self.port} sent more bytes than the {n} of a {name} answer ({n + extra} in "
+                    f"{time.monotonic() - t0:.2g} s), e.g. a late answer to an earlier query with it; both are "
+                    "discarded and the driver resynchronises. If this repeats, another device sends on this port."
+                )
+            self._verify_next = False
+        return reply
 
     def _send(self, data: bytes, command: int) -> None:
         with self._lock:
             self._write(data, command)
+
+    # -- commands ------------------------------------------------------------------------------------
+    def probe(self, attempts: int = 3) -> None:
+        """Check that a Maestro answers on the port (Get Moving State, which changes nothing), resynchronising
+        between attempts; ``DeviceError`` saying what answers instead, if anything."""
+        last: DeviceError | None = None
+        for _ in range(attempts):
+            try:
+                self.get_moving_state()
+                return
+            except NotAMaestroError:
+                raise
+            except DeviceError as exc:
+                last = exc
+        assert last is not None
+        raise last
 
     def set_target(self, channel: int, target_qus: int) -> None:
         self._send(p.set_target(channel, target_qus, self.device), p.SET_TARGET)
@@ -73,11 +203,25 @@ class MaestroDriver:
         self._send(p.set_acceleration(channel, acceleration, self.device), p.SET_ACCELERATION)
 
     def get_position(self, channel: int) -> int:
-        return p.decode_u16(self._query(p.get_position(channel, self.device), p.GET_POSITION))
+        value = p.decode_u16(self._query(p.get_position(channel, self.device), p.GET_POSITION))
+        if value > MAX_POSITION_QUS:
+            with self._lock:
+                self._synced = False
+            raise NotAMaestroError(
+                f"port {self.port} answered Get Position of channel {channel} with {value}, more than a Maestro's "
+                f"{MAX_POSITION_QUS} quarter-us: this is not a Maestro (or not its command port).")
+        return value
 
     def get_moving_state(self) -> bool:
         """Reported only; it can say 0 while servos still move on the Micro Maestro, so nothing relies on it."""
-        return self._query(p.get_moving_state(self.device), p.GET_MOVING_STATE)[0] != 0
+        value = self._query(p.get_moving_state(self.device), p.GET_MOVING_STATE)[0]
+        if value > 1:
+            with self._lock:
+                self._synced = False
+            raise NotAMaestroError(
+                f"port {self.port} answered Get Moving State with {value:#04x} where a Maestro says 0 or 1: this is "
+                "not a Maestro (or not its command port). Is it an IMU's port?")
+        return value != 0
 
     def get_errors(self) -> list[str]:
         """The error bits as names; reading clears them on the device."""

@@ -1,0 +1,116 @@
+"""The Maestro driver resynchronises: a late answer, or bytes left on the port, never become the answer to
+another query; a port where no Maestro answers (or an IMU streams) says so. Real driver, real bytes, ptys."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from collections.abc import Callable, Iterator
+
+import pytest
+
+from linecal.cli import main
+from shared.errors import DeviceError
+from shared.wire.messages import Pose
+from stations.clock import ScaledClock
+from stations.gimbal import Gimbal, GimbalConfig
+from stations.maestro.driver import MaestroDriver
+from stations.sim.pty_server import PtyServer
+from stations.sim.world import SimDevice
+from tests.stations.maestro_standin import HOME_QUS, StandInMaestro, StreamingImu
+
+
+@pytest.fixture
+def served() -> Iterator[Callable[[SimDevice], PtyServer]]:
+    servers: list[PtyServer] = []
+
+    def serve(device: SimDevice) -> PtyServer:
+        servers.append(PtyServer(device))
+        return servers[-1]
+
+    yield serve
+    for s in servers:
+        s.close()
+
+
+def test_a_late_answer_is_never_taken_for_the_next_query(served: Callable[[SimDevice], PtyServer]) -> None:
+    maestro = StandInMaestro(late_query=0)  # holds its first answer until the next query comes
+    driver = MaestroDriver(served(maestro).path, timeout_s=0.2)
+    driver.set_target(0, 6000)
+    driver.set_target(1, 6480)
+    with pytest.raises(DeviceError, match="0 of 2 reply bytes to Get Position"):
+        driver.get_position(1)
+    assert maestro.held_once.is_set()
+    # the held 6480 now arrives in front of channel 0's 6000: neither may be taken as channel 0's position
+    with pytest.raises(DeviceError, match="more bytes than"):
+        driver.get_position(0)
+    assert driver.get_position(0) == 6000 and driver.get_position(1) == 6480
+    # and a move completes instead of timing out on shifted answers
+    gimbal = Gimbal(GimbalConfig(settle_s=0.0, move_timeout_s=5.0), driver, ScaledClock(1.0))
+    assert gimbal.move(Pose(roll_deg=90)).roll_deg == pytest.approx(90.0)
+    driver.close()
+
+
+def test_bytes_left_on_the_port_by_an_earlier_process_are_cleared(served: Callable[[SimDevice], PtyServer]) -> None:
+    maestro = StandInMaestro(late_query=0, release_on_next=False)
+    pty = served(maestro)
+    first = MaestroDriver(pty.path, timeout_s=0.1)
+    first.set_target(1, 6480)
+    with pytest.raises(DeviceError):
+        first.get_position(1)
+    first.close()
+    maestro.release()  # the late answer lands on the port with nobody reading it
+    assert maestro.delivered.wait(5)
+    second = MaestroDriver(pty.path, timeout_s=0.2)
+    assert second.get_position(0) == HOME_QUS
+    assert second.get_position(1) == 6480
+    second.close()
+
+
+def test_an_answer_longer_than_asked_is_refused(served: Callable[[SimDevice], PtyServer]) -> None:
+    driver = MaestroDriver(served(StandInMaestro(extra_bytes=b"\x07")).path, timeout_s=0.2)
+    with pytest.raises(DeviceError, match="more bytes than"):
+        driver.get_position(0)
+    driver.close()
+
+
+def test_a_port_where_nothing_answers_says_so(served: Callable[[SimDevice], PtyServer],
+                                              capsys: pytest.CaptureFixture[str]) -> None:
+    maestro = StandInMaestro()
+    maestro.answering = False
+    assert main(["gimbal", "status", "--port", served(maestro).path]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "no Maestro answers" in err and "\n" not in err
+
+
+@pytest.mark.parametrize("action", [["status"], ["move", "--pan", "90"]])
+def test_an_imu_port_is_not_taken_for_a_maestro(served: Callable[[SimDevice], PtyServer], action: list[str],
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["gimbal", *action, "--port", served(StreamingImu()).path]) == 2
+    out, err = capsys.readouterr()
+    assert "position:" not in out
+    err = err.strip()
+    assert "not a Maestro" in err and "\n" not in err
+
+
+def _linecal(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "linecal", *args], capture_output=True, text=True, timeout=60)
+
+
+@pytest.mark.parametrize("release_on_next", [True, False], ids=["answered-with-the-next-query", "left-on-the-port"])
+def test_after_a_late_answer_new_processes_read_the_right_positions(
+        served: Callable[[SimDevice], PtyServer], release_on_next: bool) -> None:
+    maestro = StandInMaestro(late_query=0, release_on_next=release_on_next)
+    port = served(maestro).path
+    first = _linecal("gimbal", "status", "--port", port)
+    assert first.returncode == 2, first.stdout + first.stderr
+    assert port in first.stderr and "Get Position" in first.stderr and "Traceback" not in first.stderr
+    if not release_on_next:
+        maestro.release()
+        assert maestro.delivered.wait(5)
+    moved = _linecal("gimbal", "move", "--port", port, "--pan", "90")
+    assert moved.returncode == 0, moved.stdout + moved.stderr
+    assert "pan 6480" in moved.stdout and "pan 90.00 deg" in moved.stdout
+    status = _linecal("gimbal", "status", "--port", port)
+    assert status.returncode == 0, status.stdout + status.stderr
+    assert "pan 90.00 deg" in status.stdout
