@@ -24,11 +24,22 @@ class AngleOutOfRangeError(LinecalError):
     """An angle outside an axis's range was asked for."""
 
 
+#: Longest pulse a Maestro target can hold: 14 bits of quarter-microseconds.
+MAX_PULSE_US = 0x3FFF / 4
+
+
 class AxisConfig(BaseModel):
+    """One servo axis: the Maestro pulse range and the angles at its two ends, mapped linearly.
+
+    ``min_deg`` is the angle at ``min_us`` and ``max_deg`` the angle at ``max_us``. An axis whose angle
+    falls as the pulse rises (a gear pair, a servo mounted the other way) gives ``min_deg > max_deg``,
+    e.g. ``min_deg = 180, max_deg = -180``; its range is still ``-180..180`` deg (``low_deg..high_deg``).
+    """
+
     model_config = ConfigDict(frozen=True, extra="forbid")
     channel: int = Field(ge=0, le=23)
-    min_us: float = Field(gt=0)
-    max_us: float = Field(gt=0)
+    min_us: float = Field(gt=0, le=MAX_PULSE_US)
+    max_us: float = Field(gt=0, le=MAX_PULSE_US)
     min_deg: float
     max_deg: float
     #: Maestro speed limit (0.25 us per 10 ms; 0 = none) and acceleration limit (0..255).
@@ -37,14 +48,36 @@ class AxisConfig(BaseModel):
 
     @model_validator(mode="after")
     def _ordered(self) -> AxisConfig:
-        if self.min_us >= self.max_us or self.min_deg >= self.max_deg:
-            raise ValueError("min_us < max_us and min_deg < max_deg are required")
+        if self.min_us >= self.max_us:
+            raise ValueError(f"min_us < max_us is required (got {self.min_us:g} and {self.max_us:g}); for an axis "
+                             "turning the other way swap min_deg and max_deg instead")
+        if self.min_deg == self.max_deg:
+            raise ValueError(f"min_deg and max_deg must differ (both {self.min_deg:g}): they are the angles at "
+                             "min_us and max_us")
         return self
 
+    @property
+    def reversed(self) -> bool:
+        """The angle falls as the pulse width rises."""
+        return self.min_deg > self.max_deg
+
+    @property
+    def low_deg(self) -> float:
+        return min(self.min_deg, self.max_deg)
+
+    @property
+    def high_deg(self) -> float:
+        return max(self.min_deg, self.max_deg)
+
+    @property
+    def deg_per_us(self) -> float:
+        """Signed slope of the mapping (negative for a reversed axis)."""
+        return (self.max_deg - self.min_deg) / (self.max_us - self.min_us)
+
     def to_qus(self, angle_deg: float, name: str) -> int:
-        if not self.min_deg <= angle_deg <= self.max_deg:
+        if not self.low_deg <= angle_deg <= self.high_deg:
             raise AngleOutOfRangeError(
-                f"{name} angle {angle_deg:g} deg is outside the axis range {self.min_deg:g}..{self.max_deg:g} "
+                f"{name} angle {angle_deg:g} deg is outside the axis range {self.low_deg:g}..{self.high_deg:g} "
                 "deg; the Maestro would clamp it silently. Use an angle inside the range."
             )
         us = self.min_us + (angle_deg - self.min_deg) / (self.max_deg - self.min_deg) * (self.max_us - self.min_us)

@@ -148,7 +148,7 @@ def _axis_dps(gimbal: GimbalConfig, name: str) -> float | None:
     if ax.speed == 0:
         return None
     us_per_s = ax.speed * 0.25 / 0.010
-    return us_per_s * (ax.max_deg - ax.min_deg) / (ax.max_us - ax.min_us)
+    return us_per_s * abs(ax.deg_per_us)  # a reversed axis turns as fast
 
 
 def check_routine(routine: Routine, gimbal: GimbalConfig) -> RoutineCheck:
