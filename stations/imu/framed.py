@@ -1,7 +1,8 @@
 """Framed binary IMU output: ``A5 5A | u32 seq | 9 x i16 | CRC-16/CCITT (u16)``, little-endian.
 
 The CRC covers the 22 payload bytes (``binascii.crc_hqx``, initial value 0xFFFF). A frame with a bad
-CRC is counted and the decoder resynchronises on the next header.
+CRC is counted and the decoder resynchronises on the next header. The 32-bit counter is unwrapped; a gap
+in it is a lost sample, counted and left in ``seq``.
 """
 
 from __future__ import annotations
@@ -10,10 +11,9 @@ import binascii
 import struct
 from typing import Literal
 
-import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from stations.imu.base import AdapterStats, RawBlock
+from stations.imu.base import AdapterStats, RawBlock, SeqUnwrapper
 from stations.serialport import open_port, read_waiting
 
 HEADER = b"\xa5\x5a"
@@ -73,31 +73,43 @@ class FrameDecoder:
         return seqs, rows
 
 
+#: Width of the frame's sample counter.
+SEQ_BITS = 32
+
+
+class FrameStream:
+    """Frames to samples with unwrapped sequence numbers and statistics. No I/O."""
+
+    def __init__(self, stats: AdapterStats | None = None) -> None:
+        self.stats = stats or AdapterStats()
+        self._decoder = FrameDecoder()
+        self._counter = SeqUnwrapper(SEQ_BITS, self.stats)
+
+    def feed(self, data: bytes) -> RawBlock:
+        counters, frames = self._decoder.feed(data)
+        self.stats.checksum_errors = self._decoder.bad_crc
+        self.stats.garbage = self._decoder.resyncs
+        seqs: list[int] = []
+        rows: list[tuple[int, ...]] = []
+        for counter, values in zip(counters, frames, strict=True):
+            seq = self._counter.unwrap(counter)
+            if seq is not None:
+                seqs.append(seq)
+                rows.append(values)
+        self.stats.samples += len(rows)
+        return RawBlock.of(seqs, rows)
+
+
 class FramedImu:
     def __init__(self, port: str, fmt: FrameFormat, timeout_s: float = 0.02) -> None:
         self.port = port
         self.rate_hz = fmt.rate_hz
-        self.stats = AdapterStats()
+        self._stream = FrameStream()
+        self.stats = self._stream.stats
         self._serial = open_port(port, baudrate=fmt.baudrate, timeout_s=timeout_s, what="IMU")
-        self._decoder = FrameDecoder()
-        self._wrap = 0
-        self._last = -1
 
     def read_available(self) -> RawBlock:
-        chunk = read_waiting(self._serial, self.port)
-        seqs, rows = self._decoder.feed(chunk)
-        self.stats.checksum_errors = self._decoder.bad_crc
-        self.stats.garbage = self._decoder.resyncs
-        if not rows:
-            return RawBlock.empty()
-        out = []
-        for s in seqs:  # unwrap the 32-bit counter
-            if self._last >= 0 and s + self._wrap < self._last - 2**31:
-                self._wrap += 2**32
-            self._last = s + self._wrap
-            out.append(self._last)
-        self.stats.samples += len(rows)
-        return RawBlock(np.asarray(out, dtype=np.int64), np.asarray(rows, dtype=np.int64))
+        return self._stream.feed(read_waiting(self._serial, self.port))
 
     def close(self) -> None:
         self._serial.close()

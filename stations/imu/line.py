@@ -1,13 +1,18 @@
-"""Line-oriented IMU output: one sample per line, delimited columns (e.g. ``S,1234,ax,...,mz``)."""
+"""Line-oriented IMU output: one sample per line, delimited columns (e.g. ``S,1234,ax,...,mz``).
+
+The ``seq`` column is the device's sample counter, ``seq_bits`` wide (16 by default: it wraps every
+256 s at 256 Hz); it is unwrapped, and a gap in it is a lost sample, counted and left in ``seq``. A
+device without a counter cannot show lost lines; the decoder then takes a garbled sample line (its tag
+matches, or there is no tag, but it does not parse) as one lost sample, the likeliest reading.
+"""
 
 from __future__ import annotations
 
 from typing import Literal
 
-import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from stations.imu.base import N_VALUES, AdapterStats, RawBlock
+from stations.imu.base import N_VALUES, AdapterStats, RawBlock, SeqUnwrapper
 from stations.serialport import open_port, read_waiting
 
 VALUE_COLUMNS = ("ax", "ay", "az", "gx", "gy", "gz", "mx", "my", "mz")
@@ -24,6 +29,8 @@ class LineFormat(BaseModel):
     tag: str | None = "S"
     rate_hz: float = Field(default=256.0, gt=0)
     baudrate: int = 921600
+    #: Width of the device's sample counter (the ``seq`` column) in bits; it wraps at ``2**seq_bits``.
+    seq_bits: int = Field(default=16, ge=1, le=62)
 
     @model_validator(mode="after")
     def _complete(self) -> LineFormat:
@@ -64,6 +71,56 @@ def parse_line(line: bytes, fmt: LineFormat) -> tuple[int | None, list[int]] | L
     return seq, values
 
 
+def looks_like_sample(line: bytes, fmt: LineFormat) -> bool:
+    """A line that does not parse, but whose tag says it was a sample (or there is no tag to tell)."""
+    if fmt.tag is None or "tag" not in fmt.columns:
+        return True
+    cells = line.decode("ascii", errors="replace").strip().split(fmt.delimiter)
+    i = fmt.columns.index("tag")
+    return len(cells) > i and cells[i].strip() == fmt.tag
+
+
+class LineDecoder:
+    """Feed bytes, get samples with their unwrapped sequence numbers; keeps a partial line between calls.
+    No I/O."""
+
+    #: A line longer than this never ends: garbage.
+    MAX_LINE_BYTES = 4096
+
+    def __init__(self, fmt: LineFormat, stats: AdapterStats | None = None) -> None:
+        self.fmt = fmt
+        self.stats = stats or AdapterStats()
+        self._counter = SeqUnwrapper(fmt.seq_bits, self.stats)
+        self._buffer = b""
+
+    def feed(self, data: bytes) -> RawBlock:
+        self._buffer += data
+        *lines, self._buffer = self._buffer.split(b"\n")
+        if len(self._buffer) > self.MAX_LINE_BYTES:
+            self._garbage(self._buffer)
+            self._buffer = b""
+        seqs: list[int] = []
+        rows: list[list[int]] = []
+        for line in lines:
+            parsed = parse_line(line, self.fmt)
+            if parsed is False:
+                self._garbage(line)
+            elif parsed is not None:
+                counter, values = parsed
+                seq = self._counter.next() if counter is None else self._counter.unwrap(counter)
+                if seq is not None:
+                    seqs.append(seq)
+                    rows.append(values)
+        self.stats.samples += len(rows)
+        return RawBlock.of(seqs, rows)
+
+    def _garbage(self, line: bytes) -> None:
+        self.stats.garbage += 1
+        self.stats.note(f"skipped {line[:60]!r}")
+        if "seq" not in self.fmt.columns and looks_like_sample(line, self.fmt):
+            self._counter.lost()  # no counter to tell: a garbled sample line is a lost sample
+
+
 class LineImu:
     """An IMU that prints one line per sample over a serial port."""
 
@@ -71,36 +128,12 @@ class LineImu:
         self.port = port
         self.fmt = fmt
         self.rate_hz = fmt.rate_hz
-        self.stats = AdapterStats()
+        self._decoder = LineDecoder(fmt)
+        self.stats = self._decoder.stats
         self._serial = open_port(port, baudrate=fmt.baudrate, timeout_s=timeout_s, what="IMU")
-        self._buffer = b""
-        self._next_seq = 0
 
     def read_available(self) -> RawBlock:
-        chunk = read_waiting(self._serial, self.port)
-        self._buffer += chunk
-        *lines, self._buffer = self._buffer.split(b"\n")
-        if len(self._buffer) > 4096:  # a line that never ends is garbage too
-            self.stats.garbage += 1
-            self._buffer = b""
-        seqs: list[int] = []
-        rows: list[list[int]] = []
-        for line in lines:
-            parsed = parse_line(line, self.fmt)
-            if parsed is False:
-                self.stats.garbage += 1
-                self.stats.note(f"skipped {line[:60]!r}")
-            elif parsed is not None:
-                seq, values = parsed
-                if seq is None:
-                    seq = self._next_seq
-                self._next_seq = seq + 1
-                seqs.append(seq)
-                rows.append(values)
-        self.stats.samples += len(rows)
-        if not rows:
-            return RawBlock.empty()
-        return RawBlock(np.asarray(seqs, dtype=np.int64), np.asarray(rows, dtype=np.int64))
+        return self._decoder.feed(read_waiting(self._serial, self.port))
 
     def close(self) -> None:
         self._serial.close()
