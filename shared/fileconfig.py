@@ -13,6 +13,35 @@ from shared.errors import ConfigError
 M = TypeVar("M", bound=BaseModel)
 
 
+def _where(loc: tuple[int | str, ...]) -> str:
+    out = ""
+    for part in loc:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out or "(top level)"
+
+
+def _shown(value: Any, limit: int = 40) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit] + "..."
+
+
+def describe_validation_error(exc: ValidationError) -> str:
+    """Every problem of a pydantic validation on one line: field path, what is wrong, what to do."""
+    parts = []
+    for err in exc.errors(include_url=False):
+        where = _where(tuple(err["loc"]))
+        kind = err["type"]
+        if kind == "missing":
+            parts.append(f"{where} is required (add it)")
+        elif kind == "extra_forbidden":
+            parts.append(f"{where} is not a known key (remove it or check its spelling)")
+        else:
+            msg = str(err["msg"]).removeprefix("Value error, ")
+            given = "" if isinstance(err["input"], dict | list) else f" (got {_shown(err['input'])})"
+            parts.append(f"{where}: {msg}{given}")
+    return "; ".join(parts)
+
+
 def resolve_relative(doc: dict[str, Any], base: Path, keys: tuple[str, ...]) -> None:
     """Make ``doc[key]`` (and ``doc["bus"]["config_file"]``) absolute against ``base``, in place."""
     for key in keys:
@@ -39,4 +68,4 @@ def load_toml(path: Path, model: type[M], relative_paths: tuple[str, ...] = (),
     try:
         return model.model_validate(doc)
     except ValidationError as exc:
-        raise ConfigError(f"{path} is invalid:\n{exc}") from exc
+        raise ConfigError(f"{path} is invalid: {describe_validation_error(exc)}") from exc

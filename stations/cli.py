@@ -4,10 +4,22 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
+import os
 import signal
 import sys
+import threading
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from shared.errors import ConfigError, DataError
+from shared.serials import check_serial, shown
+
+log = logging.getLogger("linecal.station")
+
+#: How often the batch-file wait looks for the file (seconds); a stop signal ends the wait at once.
+BATCH_POLL_S = 0.5
 
 
 def register(sub: Any) -> None:
@@ -20,7 +32,9 @@ def register(sub: Any) -> None:
                     help="unit serial in a slot (simulated stations make their own)")
     st.add_argument("--serials-file", type=Path, metavar="FILE",
                     help="before each run, wait for FILE (lines SLOT=SERIAL, e.g. written by a barcode scanner), "
-                         "read it and remove it")
+                         "read it and remove it; a bad file is kept as FILE.rejected")
+    st.add_argument("--state-dir", type=Path, metavar="DIR",
+                    help="write the station's files (the simulator's truth file) under DIR")
     st.set_defaults(handler=_run_station)
 
     gim = sub.add_parser("gimbal", help="manual control of a gimbal (move, home, status)")
@@ -52,96 +66,235 @@ def register(sub: Any) -> None:
     ck.set_defaults(handler=_run_routine_check)
 
 
-def _parse_serials(items: list[str]) -> dict[int, str] | None:
-    from shared.errors import ConfigError
+@dataclass(frozen=True)
+class Batch:
+    """The units of one run: serial per slot, and the slots the file leaves empty (no unit there)."""
 
-    if not items:
-        return None
-    out = {}
+    serials: dict[int, str]
+    empty: list[int]
+
+
+def _slot_number(slot_text: str, where: str, slots: list[int], taken: set[int]) -> int:
+    if not (slot_text.isascii() and slot_text.isdigit()):
+        raise DataError(f"{where}: expected SLOT=SERIAL with a slot number, e.g. 0=IMU-00042")
+    slot = int(slot_text)
+    if slot not in slots:
+        raise DataError(f"{where}: slot {slot} is not a slot of this station (its slots: "
+                        f"{', '.join(map(str, slots))})")
+    if slot in taken:
+        raise DataError(f"{where}: slot {slot} twice; give each slot once")
+    return slot
+
+
+def _slot_serial(slot_text: str, serial: str, where: str, slots: list[int], out: dict[int, str],
+                 empty: tuple[int, ...] = ()) -> None:
+    slot = _slot_number(slot_text, where, slots, {*out, *empty})
+    check_serial(serial, f"{where}: serial")
+    for other, known in out.items():
+        if known == serial:
+            raise DataError(f"{where}: unit serial {serial!r} is given for slots {other} and {slot}; a unit can be "
+                            "in one slot only")
+    out[slot] = serial
+
+
+def parse_serial_args(items: list[str], slots: list[int]) -> dict[int, str]:
+    """``--serial SLOT=SERIAL`` items: serials by the rule of ``shared.serials``, slots of this station, each
+    slot and each serial once."""
+    out: dict[int, str] = {}
     for item in items:
-        slot, sep, serial = item.partition("=")
-        if not sep or not slot.isdigit() or not serial:
-            raise ConfigError(f"--serial {item!r}: expected SLOT=SERIAL, e.g. 0=IMU-00042")
-        out[int(slot)] = serial
+        slot_text, sep, serial = item.partition("=")
+        if not sep or not serial:
+            raise DataError(f"--serial {shown(item)}: expected SLOT=SERIAL, e.g. 0=IMU-00042")
+        _slot_serial(slot_text.strip(), serial, f"--serial {shown(item)}", slots, out)
     return out
 
 
-def _next_batch(path: Path, log: Any) -> dict[int, str] | None:
-    """Wait for the operator's batch file, read it, remove it (so each batch runs once)."""
-    import time
+def parse_batch(text: str, slots: list[int], name: str) -> Batch:
+    """A batch file: one ``SLOT=SERIAL`` line per slot; ``SLOT=`` (nothing after ``=``) means no unit in
+    that slot; blank lines and ``#`` comments are ignored."""
+    serials: dict[int, str] = {}
+    empty: list[int] = []
+    for n, raw in enumerate(text.splitlines(), start=1):
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        where = f"{name} line {n}"
+        slot_text, sep, serial = line.partition("=")
+        if not sep:
+            raise DataError(f"{where}: {shown(line)} is not SLOT=SERIAL (e.g. 0=IMU-00042; 1= for an empty slot)")
+        slot_text, serial = slot_text.strip(), serial.strip()
+        if serial:
+            _slot_serial(slot_text, serial, where, slots, serials, tuple(empty))
+        else:
+            empty.append(_slot_number(slot_text, where, slots, {*serials, *empty}))
+    if not serials:
+        raise DataError(f"{name} names no unit (no SLOT=SERIAL line with a serial)")
+    return Batch(serials, sorted(empty))
 
+
+def require_every_slot(serials: dict[int, str], slots: list[int], where: str) -> None:
+    """The station agent runs a batch only with a unit in every slot (it cannot leave a slot out yet)."""
+    missing = [s for s in slots if s not in serials]
+    if missing:
+        raise DataError(f"{where}: slot {', '.join(map(str, missing))} has no unit, but this station runs only "
+                        f"with a unit in every slot ({', '.join(map(str, slots))}); give a serial for each")
+
+
+def _reject(path: Path, reason: str) -> None:
+    kept = path.with_name(path.name + ".rejected")
+    try:
+        os.replace(path, kept)
+    except OSError as exc:
+        log.error("%s rejected, and it could not be kept as %s (%s): %s", path, kept.name, exc.strerror, reason)
+        path.unlink(missing_ok=True)  # never run the same bad file again
+        return
+    log.error("%s rejected (kept as %s): %s", path, kept.name, reason)
+
+
+def next_batch(path: Path, slots: list[int], stop: threading.Event) -> dict[int, str] | None:
+    """Wait for the operator's batch file, read it, remove it (so each batch runs once); a bad file is renamed
+    ``<name>.rejected`` with the reason logged, and the wait goes on. None when ``stop`` is set."""
     log.info("waiting for the next batch of units in %s (lines SLOT=SERIAL)", path)
-    while not path.exists():
-        time.sleep(0.5)  # a file appears: polling is the portable way to notice it
-    items = [ln.strip() for ln in path.read_text(encoding="utf-8").splitlines() if ln.strip()]
-    path.unlink()
-    return _parse_serials(items)
+    seen: tuple[int, int] | None = None
+    while not stop.is_set():
+        try:
+            st = path.stat()
+        except FileNotFoundError:
+            seen = None
+        else:
+            now = (st.st_size, st.st_mtime_ns)
+            if now == seen:  # unchanged since the last look: the writer is done with it
+                try:
+                    batch = parse_batch(path.read_text(encoding="utf-8"), slots, path.name)
+                    require_every_slot(batch.serials, slots, path.name)
+                except (DataError, UnicodeDecodeError) as exc:
+                    _reject(path, str(exc))
+                    seen = None
+                    log.info("waiting for the next batch of units in %s (lines SLOT=SERIAL)", path)
+                    continue
+                except OSError as exc:
+                    _reject(path, f"cannot be read: {exc.strerror}")
+                    seen = None
+                    continue
+                path.unlink(missing_ok=True)
+                return batch.serials
+            seen = now
+        stop.wait(BATCH_POLL_S)  # polling is the portable way to notice a file; the stop event ends it at once
+    return None
+
+
+def _with_state_dir(config: Any, state_dir: Path) -> Any:
+    """The files a station writes (the simulator's truth file) go under ``state_dir``."""
+    sim = config.simulator
+    if sim is None or sim.truth_out is None:
+        return config
+    return config.model_copy(update={"simulator": sim.model_copy(update={"truth_out": state_dir / sim.truth_out.name})})
 
 
 def _run_station(args: argparse.Namespace) -> int:
-    import logging
-
     from stations.config import load_station
     from stations.runner import build_station
 
     config = load_station(args.config)
+    slots = [s.slot for s in config.slots]
+    # every serial is checked before anything connects or moves
+    serials = parse_serial_args(args.serial, slots) if args.serial else None
+    if serials is not None and args.serials_file:
+        raise ConfigError("give the units either with --serial or with --serials-file, not both")
+    if serials is not None:
+        require_every_slot(serials, slots, "--serial")
+    elif args.serials_file is None and config.simulator is None:
+        raise ConfigError(f"no unit serials: pass --serial SLOT=SERIAL for every slot ({', '.join(map(str, slots))}) "
+                          "or --serials-file FILE")
+    if args.runs < 0:
+        raise ConfigError(f"--runs {args.runs}: give 0 (until stopped) or a number of batches")
+    if args.state_dir is not None:
+        config = _with_state_dir(config, args.state_dir)
     if args.connect:
         config = config.model_copy(update={"bus": config.bus.model_copy(update={"connect": args.connect})})
     station = build_station(config)
-    log = logging.getLogger("linecal.station")
     failures = 0
-    stopping = False
+    stop = threading.Event()
+    stopped_by: list[str] = []
 
-    def on_term(*_: object) -> None:  # systemd stop: end the run cleanly, with its reason on the bus
-        nonlocal stopping
-        stopping = True
-        station.agent.abort("the station was stopped (SIGTERM) during the run")
+    def on_signal(signum: int, _frame: object) -> None:  # systemd stop or Ctrl-C: end cleanly, reason on the bus
+        name = signal.Signals(signum).name
+        stopped_by.append(name)
+        stop.set()
+        station.agent.abort(f"the station was stopped ({name}) during the run")
 
-    signal.signal(signal.SIGTERM, on_term)
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, on_signal)
     try:
         i = 0
-        while (args.runs == 0 or i < args.runs) and not stopping:
-            serials = _next_batch(args.serials_file, log) if args.serials_file else _parse_serials(args.serial)
-            outcome = station.run(i, serials)
+        while (args.runs == 0 or i < args.runs) and not stop.is_set():
+            batch = next_batch(args.serials_file, slots, stop) if args.serials_file else serials
+            if stop.is_set():
+                break
+            outcome = station.run(i, batch)
+            if stop.is_set():
+                break  # aborted on request: not a failed batch
             failures += not outcome.completed
             i += 1
-    except KeyboardInterrupt:
-        station.agent.abort("stopped by the operator")
-        log.info("stopping")
     finally:
         station.close()
+    if stopped_by:
+        log.info("stopping (%s)", stopped_by[0])
+        return 130 if stopped_by[0] == "SIGINT" else 0
     return 1 if failures else 0
 
 
-def _gimbal(args: argparse.Namespace) -> Any:
-    from shared.errors import ConfigError
+def _sim_world(cfg: Any, keep_truth: bool = True) -> Any:
+    from stations.sim.world import SimWorld
+
+    sim = cfg.simulator if keep_truth else cfg.simulator.model_copy(update={"truth_out": None})
+    return SimWorld(cfg.station, sim, cfg.gimbal, {s.slot: s.adapter for s in cfg.slots})
+
+
+def _gimbal(args: argparse.Namespace) -> tuple[Any, Any]:
+    """The gimbal to command, and the simulated world behind it (or None)."""
     from stations.clock import ScaledClock
     from stations.config import load_station
     from stations.gimbal import Gimbal, GimbalConfig
     from stations.maestro.driver import MaestroDriver
 
     gimbal_cfg = GimbalConfig()
-    port, device = args.port, args.device
+    port, device, timeout_s, baudrate = args.port, args.device, 0.2, 115200
+    clock: Any = ScaledClock(1.0)
+    world = None
     if args.config is not None:
         cfg = load_station(args.config)
         gimbal_cfg = cfg.gimbal
         port = port or cfg.maestro.port
         device = device if device is not None else cfg.maestro.device
+        timeout_s, baudrate = cfg.maestro.timeout_s, cfg.maestro.baudrate
+        if args.port is None and cfg.simulator is not None and port.startswith("linecalsim://"):
+            # the simulated gimbal lives in this process: it starts at home each time. For one that keeps
+            # its place between commands: `linecal sim serve --config ...` and --port its Maestro pty.
+            world = _sim_world(cfg, keep_truth=False).register()
+            clock = world.clock
+            log.info("simulated gimbal of %s in this process (it starts at home; `linecal sim serve` keeps one "
+                     "running)", cfg.station)
     if port is None:
         raise ConfigError("no Maestro port: pass --port (e.g. /dev/ttyACM0) or --config STATION.toml")
-    driver = MaestroDriver(port, device=device)
     try:
-        driver.probe()  # before anything moves: is this a Maestro at all?
+        driver = MaestroDriver(port, device=device, timeout_s=timeout_s, baudrate=baudrate)
+        try:
+            driver.probe()  # before anything moves: is this a Maestro at all?
+        except BaseException:
+            driver.close()
+            raise
     except BaseException:
-        driver.close()
+        if world is not None:
+            world.unregister()
         raise
-    return Gimbal(gimbal_cfg, driver, ScaledClock(1.0))
+    return Gimbal(gimbal_cfg, driver, clock), world
 
 
 def _run_gimbal(args: argparse.Namespace) -> int:
     from shared.wire.messages import Pose
 
-    gimbal = _gimbal(args)
+    gimbal, world = _gimbal(args)
     try:
         if args.action == "move":
             pose = Pose(pan_deg=args.pan, roll_deg=args.roll, tilt_deg=args.tilt)
@@ -158,6 +311,8 @@ def _run_gimbal(args: argparse.Namespace) -> int:
         print("errors: " + (", ".join(errors) if errors else "none"))
     finally:
         gimbal.servos.close()
+        if world is not None:
+            world.unregister()
     return 0
 
 
@@ -180,20 +335,14 @@ def _run_routine_check(args: argparse.Namespace) -> int:
 
 
 def _run_sim_serve(args: argparse.Namespace) -> int:
-    import logging
-    import signal
-    import threading
-
     from shared.atomic import write_text_atomic
-    from shared.errors import ConfigError
     from stations.config import load_station
     from stations.sim.pty_server import PtyServer
-    from stations.sim.world import SimWorld
 
     cfg = load_station(args.config)
     if cfg.simulator is None:
         raise ConfigError(f"{args.config} has no [simulator] section: nothing to simulate")
-    world = SimWorld(cfg.station, cfg.simulator, cfg.gimbal, {s.slot: s.adapter for s in cfg.slots})
+    world = _sim_world(cfg)
     servers = {"maestro": PtyServer(world.maestro)}
     for s in cfg.slots:
         servers[f"imu{s.slot}"] = PtyServer(world.device(f"imu{s.slot}"))

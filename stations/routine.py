@@ -17,6 +17,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from shared.errors import ConfigError, LinecalError
+from shared.fileconfig import describe_validation_error
 from shared.wire.messages import Pose
 from stations.gimbal import AXIS_NAMES, AngleOutOfRangeError, GimbalConfig
 from stations.kinematics import mounting_matrix, rot_x, rot_z, sensor_to_world
@@ -113,7 +114,7 @@ def load_routine(path: Path) -> Routine:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"routine file {path} is not valid TOML: {exc}") from exc
     except ValidationError as exc:
-        raise ConfigError(f"routine file {path} is invalid:\n{exc}") from exc
+        raise ConfigError(f"routine file {path} is invalid: {describe_validation_error(exc)}") from exc
 
 
 _AXIS_INDEX = {"x": 0, "y": 1, "z": 2}

@@ -1,0 +1,91 @@
+"""``linecal station`` and ``linecal gimbal`` as an operator uses them: serials checked where they are typed,
+serials files that may be wrong, stopping while waiting for a batch, one-line errors."""
+
+from __future__ import annotations
+
+import re
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from linecal.cli import main
+from shared.errors import DataError
+from stations.cli import parse_batch, parse_serial_args
+from tests.deploy.procs import DEPLOY, Proc
+
+
+def test_serial_arguments_follow_the_rule_and_the_station_slots() -> None:
+    assert parse_serial_args(["0=IMU-0042", "1=IMU-0043"], [0, 1]) == {0: "IMU-0042", 1: "IMU-0043"}
+    for bad, says in ((["0=../../x"], "'../../x'"), (["0=IMU 0044"], "'IMU 0044'"), (["5=IMU-1"], "slot 5"),
+                      (["0=A", "0=B"], "twice"), (["0=A", "1=A"], "'A' is given for slots 0 and 1"),
+                      (["IMU-1"], "SLOT=SERIAL"), (["0="], "SLOT=SERIAL"), (["0=abc\n"], "'abc\\n'")):
+        with pytest.raises(DataError, match=re.escape(says)):
+            parse_serial_args(bad, [0, 1])
+
+
+def test_a_batch_file_with_an_empty_slot_means_no_unit_there() -> None:
+    batch = parse_batch("# scanned 10:42\n0=IMU-0042\n\n1=\n", [0, 1], "next-batch")
+    assert batch.serials == {0: "IMU-0042"} and batch.empty == [1]
+    for text, says in (("0=IMU-1\n0=IMU-2\n", "line 2: slot 0 twice"), ("0=../x\n", "line 1"),
+                       ("2=IMU-1\n", "slot 2 is not a slot"), ("garbage\n", "line 1"), ("", "no unit")):
+        with pytest.raises(DataError, match=says):
+            parse_batch(text, [0, 1], "next-batch")
+
+
+def test_a_bad_serial_is_refused_before_anything_connects(tmp_path: Path) -> None:
+    run = subprocess.run([sys.executable, "-m", "linecal", "station", "--config", str(DEPLOY / "station-sim.toml"),
+                          "--serial", "0=../../x"], capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert run.returncode == 2, run.stdout + run.stderr
+    assert "'../../x'" in run.stderr and len(run.stderr.strip().splitlines()) == 1
+    assert "connecting" not in run.stdout and list(tmp_path.iterdir()) == []
+
+
+def _station_file(tmp_path: Path, router: str) -> Path:
+    text = (DEPLOY / "station-sim.toml").read_text().replace("tcp/127.0.0.1:7447", router)
+    text = text.replace('routine_file = "routine.toml"', f'routine_file = "{DEPLOY / "routine.toml"}"')
+    path = tmp_path / "station.toml"
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize(("sig", "code"), [(signal.SIGTERM, 0), (signal.SIGINT, 130)], ids=["SIGTERM", "SIGINT"])
+def test_bad_batch_files_are_kept_and_a_signal_ends_the_wait(tmp_path: Path, router: str, sig: signal.Signals,
+                                                             code: int) -> None:
+    batch = tmp_path / "next-batch"
+    station = Proc("station", "--config", str(_station_file(tmp_path, router)), "--runs", "0",
+                   "--serials-file", str(batch), "--state-dir", str(tmp_path / "state"), name="station")
+    try:
+        station.wait_for("waiting for the next batch")
+        batch.write_text("0=IMU-0042\n1=IMU 0043\n")
+        station.wait_for(r"next-batch rejected.*'IMU 0043'")
+        assert not batch.exists() and (tmp_path / "next-batch.rejected").read_text() == "0=IMU-0042\n1=IMU 0043\n"
+        batch.write_text("0=IMU-0042\n1=\n")  # slot 1 empty: this agent needs a unit in every slot
+        station.wait_for(r"next-batch rejected.*slot 1")
+        assert station.p.poll() is None  # still waiting for a good file
+        station.p.send_signal(sig)
+        assert station.p.wait(timeout=10) == code, "\n".join(station.lines)
+        station.wait_for("stopping")
+    finally:
+        station.stop()
+    assert (tmp_path / "state" / "sim-01-truth.json").exists()  # --state-dir holds what the station writes
+
+
+def test_configuration_errors_are_one_line_naming_file_and_field(tmp_path: Path,
+                                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "station.toml"
+    bad.write_text('station = "g1"\nbogus = 1\n[maestro]\ntimeout_s = -1\n[[slots]]\nslot = 0\n')
+    assert main(["station", "--config", str(bad)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and str(bad) in err and "http" not in err
+    assert "bogus" in err and "maestro.timeout_s" in err and "slots[0].port" in err
+
+
+def test_gimbal_commands_work_on_a_simulated_station_file(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["gimbal", "move", "--config", str(DEPLOY / "station-sim.toml"), "--pan", "90"]) == 0
+    out = capsys.readouterr().out
+    assert "pan 6480" in out and "pan 90.00 deg" in out
+    assert main(["gimbal", "status", "--config", str(DEPLOY / "station-sim.toml")]) == 0
+    assert "errors: none" in capsys.readouterr().out
