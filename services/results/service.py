@@ -3,14 +3,18 @@
 Zenoh runs a queryable's callbacks one after another, so a callback that plots (about 0.75 s per unit)
 or fsyncs makes every other store request wait behind it. Here the callbacks only queue the query:
 
-    store query --> [requests] --> intake thread: validate; plots to the process pool (bounded in flight)
-                --> [writes] --> writer thread: store (files fsynced, renamed), then the acknowledgement
-    latest query --> [look-ups, bounded] --> look-up thread
+    store query  --> [requests] --> writer thread: validate, store the record and its datasets (fsynced,
+                                    renamed into place), acknowledge --> [plots] --> plotter thread
+                                    --> process pool: draws the unit's plots from its stored files
+    latest query --> [look-ups] --> look-up thread
 
-At most ``queue_size`` store requests are accepted and not yet answered; one more is answered at once
-with an error saying the service is busy, which the solver retries like no answer. A record is
-acknowledged only once it is durably stored; a query not answered before the service stops is simply
-retried by the solver (its spool keeps the record).
+A record is acknowledged as soon as it is durably stored, so units finishing together never wait for
+each other's plots; the plots follow, drawn in worker processes (``plot_processes``) from the files on
+disk. Until they are written the unit directory holds a ``.plots-pending`` mark, so plots interrupted
+by a stop are drawn at the next start. Queues are bounded: at most ``queue_size`` store requests are
+accepted and not yet answered (one more is answered at once "busy", which the solver retries like no
+answer), at most ``queue_size`` units wait for plots in memory (beyond that their marks on disk are
+found by a rescan), and twice ``plot_processes`` plots are in flight.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ import multiprocessing
 import os
 import queue
 import threading
+import time
 from collections import Counter
 from concurrent.futures import Future, ProcessPoolExecutor
 from contextlib import suppress
@@ -30,7 +35,7 @@ from typing import Any
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from services.results.store import ResultStore, StoreClosedError
+from services.results.store import PLOTS_PENDING, ResultStore, StoreClosedError, draw_plots
 from shared.bus import BusConfig
 from shared.errors import DataError
 from shared.serials import check_serial
@@ -57,10 +62,12 @@ class ResultsConfig(BaseModel):
     plot_processes: int = Field(default=0, ge=0)
     #: Store requests accepted and not yet answered; one more is answered "busy" (the solver retries it).
     queue_size: int = Field(default=256, ge=1)
+    #: On stop, how long to wait for plots still to be drawn (the rest are drawn at the next start).
+    stop_plots_s: float = Field(default=30.0, ge=0)
 
 
 def _plot_worker_pid() -> int:
-    """Run in a plot worker once at start: imports matplotlib there, says which process it is."""
+    """Run in each plot worker at start: imports matplotlib there, says which process it is."""
     import services.results.plots  # noqa: F401
 
     return os.getpid()
@@ -69,8 +76,8 @@ def _plot_worker_pid() -> int:
 @dataclass
 class _Job:
     query: zenoh.Query | None
-    request: StoreRequest
-    plots: Future[dict[str, bytes]] | None = None
+    payload: bytes = b""
+    request: StoreRequest | None = None
     done: threading.Event | None = None
     ack: StoreAck | None = None
 
@@ -81,22 +88,28 @@ class ResultsService:
         self.keys = LineKeys(config.line)
         self.store = ResultStore(config.out)
         self.counters: Counter[str] = Counter()
-        self._capacity = threading.BoundedSemaphore(config.queue_size)  # accepted, not yet answered
-        self._requests: queue.Queue[tuple[zenoh.Query, bytes] | None] = queue.Queue()
+        self._capacity = threading.BoundedSemaphore(config.queue_size)  # store requests accepted, not answered
+        self._requests: queue.Queue[_Job | None] = queue.Queue()  # bounded by the capacity
         self._lookups: queue.Queue[zenoh.Query | None] = queue.Queue(maxsize=LOOKUP_QUEUE)
-        self._writes: queue.Queue[_Job | None] = queue.Queue()  # bounded by the capacity upstream
+        self._plot_queue: queue.Queue[Path | None] = queue.Queue(maxsize=config.queue_size)
+        self._rescan = threading.Event()  # the plot queue overflowed: look for pending marks on disk
+        self._plot_cv = threading.Condition()
+        self._plotting: set[Path] = set()  # queued, or being drawn
+        self._closing = False
         self._pool: ProcessPoolExecutor | None = None
         self.plot_pids: set[int] = set()
         n_plot = config.plot_processes or os.cpu_count() or 1
-        self._plot_slots = threading.BoundedSemaphore(2 * n_plot)  # plots in flight: the pool never queues many
+        self._plot_slots = threading.BoundedSemaphore(2 * n_plot)
+        threads = [(self._writer, "writer"), (self._answer_lookups, "look-ups")]
         if config.plots:
             # spawn, not fork: this process runs Zenoh's threads
             self._pool = ProcessPoolExecutor(max_workers=n_plot, mp_context=multiprocessing.get_context("spawn"))
             for _ in range(n_plot):
                 self._pool.submit(_plot_worker_pid).add_done_callback(self._note_pid)
-        self._threads = [threading.Thread(target=target, name=f"results {name}", daemon=True)
-                         for target, name in ((self._intake, "intake"), (self._writer, "writer"),
-                                              (self._answer_lookups, "look-ups"))]
+            threads.append((self._plotter, "plotter"))
+            if self.store.pending_plots():
+                self._rescan.set()  # plots a stop interrupted
+        self._threads = [threading.Thread(target=t, name=f"results {name}", daemon=True) for t, name in threads]
         for t in self._threads:
             t.start()
         self._entities: list[Any] = [
@@ -114,119 +127,139 @@ class ResultsService:
     def _on_store(self, query: zenoh.Query) -> None:
         if not self._capacity.acquire(blocking=False):
             self.counters["busy"] += 1
-            self._reply_err(query, f"results service busy ({self.config.queue_size} store requests waiting); retry")
+            _reply_err(query, f"results service busy ({self.config.queue_size} store requests waiting); retry")
             return
         payload = query.payload.to_bytes() if query.payload is not None else b""
-        self._requests.put((query, payload))
+        self._requests.put(_Job(query, payload))
 
     def _on_latest(self, query: zenoh.Query) -> None:
         try:
             self._lookups.put_nowait(query)
         except queue.Full:
-            query.reply_err(b"results service busy with look-ups; retry")
+            _reply_err(query, "results service busy with look-ups; retry")
 
-    # -- store pipeline ------------------------------------------------------------------------------
-    def _intake(self) -> None:
-        while (item := self._requests.get()) is not None:
-            query, payload = item
+    # -- records -------------------------------------------------------------------------------------
+    def _writer(self) -> None:
+        while (job := self._requests.get()) is not None:
             try:
-                request = StoreRequest.model_validate_json(payload)
+                job.ack = self._handle(job)
+            finally:
+                if job.query is not None:
+                    if job.ack is not None:
+                        _reply(job.query, job.ack)
+                    else:  # not answered: the solver keeps the record and sends it again
+                        with suppress(zenoh.ZError):
+                            job.query.drop()
+                    self._capacity.release()
+                if job.done is not None:
+                    job.done.set()
+
+    def _handle(self, job: _Job) -> StoreAck | None:
+        request = job.request
+        if request is None:
+            try:
+                request = StoreRequest.model_validate_json(job.payload)
             except ValidationError as exc:
                 self.counters["rejected"] += 1
                 reason = exc.errors(include_url=False)[0]["msg"]
-                log.warning("rejected a store request on %s: %s", query.key_expr, reason)
-                self._reply(query, StoreAck(unit_serial="?", run_id="?", status="rejected",
-                                            reason=f"invalid store request: {reason}"))
-                self._capacity.release()
-                continue
-            self._writes.put(self._start(_Job(query, request)))
-
-    def _start(self, job: _Job) -> _Job:
-        """Hand the job's plots to the pool (waiting for a free slot), unless they are not needed."""
-        rec = job.request.record
-        if self._pool is None or self._already_stored(rec.unit_serial, rec.run_id):
-            return job
-        self._plot_slots.acquire()
-        try:
-            from services.results.plots import unit_plots
-
-            job.plots = self._pool.submit(unit_plots, rec, job.request.files, self.config.accel_field,
-                                          self.config.mag_field)
-        except RuntimeError:  # the pool is shut down: the service is closing
-            self._plot_slots.release()
-        return job
-
-    def _already_stored(self, serial: str, run_id: str) -> bool:
-        try:
-            return self.store.has(serial, run_id)
-        except DataError:
-            return False  # refused later, with the reason
-
-    def _writer(self) -> None:
-        while (job := self._writes.get()) is not None:
-            files = self._plots_of(job)
-            try:
-                ack = self._store(job.request, files)
-            except StoreClosedError:
-                ack = None  # not answered: the solver keeps the record and sends it again
-            except OSError as exc:  # the disk: not the record's fault, the solver retries
-                log.error("storing %s failed: %s", job.request.record.unit_serial, exc)
-                ack = None
-            job.ack = ack
-            if job.query is not None:
-                if ack is not None:
-                    self._reply(job.query, ack)
-                else:
-                    with suppress(zenoh.ZError):
-                        job.query.drop()
-                self._capacity.release()
-            if job.done is not None:
-                job.done.set()
-
-    def _plots_of(self, job: _Job) -> dict[str, bytes]:
-        if job.plots is None:
-            return {}
-        try:
-            return job.plots.result()
-        except Exception as exc:  # a plot is not worth losing the record for
-            self.counters["plot_errors"] += 1
-            rec = job.request.record
-            log.error("plots of %s %s failed, stored without them: %s", rec.unit_serial, rec.run_id, exc)
-            return {}
-        finally:
-            self._plot_slots.release()
-
-    def _store(self, request: StoreRequest, plots: dict[str, bytes]) -> StoreAck:
+                log.warning("rejected a store request: %s", reason)
+                return StoreAck(unit_serial="?", run_id="?", status="rejected",
+                                reason=f"invalid store request: {reason}")
         rec = request.record
         try:
             files = {name: text.encode() for name, text in request.files.items()}
-            files.update(plots)
-            written, path = self.store.store(rec, files)
+            written, path = self.store.store(rec, files, plots_pending=self._pool is not None)
         except DataError as exc:
             self.counters["rejected"] += 1
             log.warning("rejected the record of unit %r run %r: %s", rec.unit_serial, rec.run_id, exc)
             return StoreAck(unit_serial=rec.unit_serial, run_id=rec.run_id, status="rejected", reason=str(exc))
+        except StoreClosedError:
+            return None
+        except OSError as exc:  # the disk, not the record: the solver retries
+            log.error("storing %s %s failed: %s", rec.unit_serial, rec.run_id, exc)
+            return None
         self.counters["stored" if written else "duplicates"] += 1
         if written:
             log.info("stored %s %s (%s) in %s", rec.unit_serial, rec.run_id, rec.verdict.value, path)
+            self._queue_plots(path)
         return StoreAck(unit_serial=rec.unit_serial, run_id=rec.run_id, status="stored" if written else "duplicate",
                         path=str(path))
 
     def handle(self, request: StoreRequest, timeout_s: float = 60.0) -> StoreAck:
         """Store one record through the same pipeline and wait for its acknowledgement (not from a callback)."""
-        job = self._start(_Job(None, request, done=threading.Event()))
+        job = _Job(None, request=request, done=threading.Event())
         assert job.done is not None
-        self._writes.put(job)
+        self._requests.put(job)
         if not job.done.wait(timeout_s) or job.ack is None:
             raise StoreClosedError("the results service did not store the record (closing, or the disk failed)")
         return job.ack
 
-    @staticmethod
-    def _reply(query: zenoh.Query, ack: StoreAck) -> None:
-        with suppress(zenoh.ZError):  # the requester may have given up
-            query.reply(query.key_expr, ack.model_dump_json().encode(), encoding=zenoh.Encoding(ENCODING_JSON))
-        with suppress(zenoh.ZError):
-            query.drop()  # the answer is complete: the requester need not wait for its timeout
+    # -- plots ---------------------------------------------------------------------------------------
+    def _queue_plots(self, path: Path) -> None:
+        if self._pool is None:
+            return
+        with self._plot_cv:
+            self._plotting.add(path)
+        try:
+            self._plot_queue.put_nowait(path)
+        except queue.Full:  # its mark is on disk: the plotter finds it by a rescan
+            with self._plot_cv:
+                self._plotting.discard(path)
+            self._rescan.set()
+
+    def _plotter(self) -> None:
+        while True:
+            if self._rescan.is_set() and self._plot_queue.empty():
+                self._rescan.clear()
+                with self._plot_cv:
+                    found = [p for p in self.store.pending_plots() if p not in self._plotting]
+                    self._plotting.update(found)
+                for p in found:
+                    if not self._submit_plots(p):
+                        return
+                continue
+            try:
+                path = self._plot_queue.get(timeout=1.0 if self._rescan.is_set() else None)
+            except queue.Empty:
+                continue
+            if path is None or not self._submit_plots(path):
+                return
+
+    def _submit_plots(self, path: Path) -> bool:
+        self._plot_slots.acquire()
+        if self._closing or self._pool is None:
+            self._plot_slots.release()
+            return False
+        try:
+            fut = self._pool.submit(draw_plots, path, self.config.accel_field, self.config.mag_field)
+        except RuntimeError:  # the pool is shut down
+            self._plot_slots.release()
+            return False
+        fut.add_done_callback(lambda f: self._plotted(path, f))
+        return True
+
+    def _plotted(self, path: Path, fut: Future[int]) -> None:
+        self._plot_slots.release()
+        try:
+            self.counters["plots"] += fut.result()
+            self.counters["units_plotted"] += 1
+        except Exception as exc:  # a plot is not worth losing anything for: the record is stored
+            if not fut.cancelled():
+                self.counters["plot_errors"] += 1
+                log.error("plots of %s failed, the record stays without them: %s", path, exc)
+                with suppress(OSError):
+                    (path / PLOTS_PENDING).unlink()
+        with self._plot_cv:
+            self._plotting.discard(path)
+            self._plot_cv.notify_all()
+
+    def wait_plots(self, timeout_s: float) -> bool:
+        """Block until every plot queued so far is drawn (or failed); False on timeout."""
+        deadline = time.monotonic() + timeout_s
+        with self._plot_cv:
+            return self._plot_cv.wait_for(
+                lambda: not self._plotting and self._plot_queue.empty() and not self._rescan.is_set(),
+                max(0.0, deadline - time.monotonic()))
 
     # -- look-ups ------------------------------------------------------------------------------------
     def _answer_lookups(self) -> None:
@@ -235,10 +268,10 @@ class ResultsService:
             try:
                 found = self.store.latest_file(check_serial(serial))
             except (DataError, StoreClosedError) as exc:
-                self._reply_err(query, str(exc))
+                _reply_err(query, str(exc))
                 continue
             if found is None:
-                self._reply_err(query, f"no calibration of unit {serial!r} is stored on line {self.config.line!r}")
+                _reply_err(query, f"no calibration of unit {serial!r} is stored on line {self.config.line!r}")
                 continue
             record, path = found
             with suppress(zenoh.ZError):
@@ -248,31 +281,35 @@ class ResultsService:
             with suppress(zenoh.ZError):
                 query.drop()
 
-    @staticmethod
-    def _reply_err(query: zenoh.Query, text: str) -> None:
-        with suppress(zenoh.ZError):
-            query.reply_err(text.encode())
-        with suppress(zenoh.ZError):
-            query.drop()
-
     def close(self) -> None:
         for e in self._entities:
             with suppress(zenoh.ZError):
                 e.undeclare()
-        for q in (self._requests, self._lookups):
-            while True:  # requests not started are not answered: the solver sends them again
-                try:
-                    item = q.get_nowait()
-                except queue.Empty:
-                    break
-                if item is not None:
-                    with suppress(zenoh.ZError):
-                        (item[0] if isinstance(item, tuple) else item).drop()
-            q.put(None)
-        self._threads[0].join(timeout=10)
-        self._writes.put(None)
-        for t in self._threads[1:]:
-            t.join(timeout=30)
+        self._lookups.put(None)
+        self._requests.put(None)  # after what is queued: accepted requests are stored and answered
+        for t in self._threads[:2]:
+            t.join(timeout=60)
         if self._pool is not None:
+            if not self.wait_plots(self.config.stop_plots_s):
+                log.warning("stopping with plots still to draw; they are drawn at the next start")
+            self._closing = True
+            with suppress(queue.Full):
+                self._plot_queue.put_nowait(None)
+            self._rescan.clear()
             self._pool.shutdown(wait=True, cancel_futures=True)
+            self._threads[2].join(timeout=10)
         self.store.close()
+
+
+def _reply(query: zenoh.Query, ack: StoreAck) -> None:
+    with suppress(zenoh.ZError):  # the requester may have given up
+        query.reply(query.key_expr, ack.model_dump_json().encode(), encoding=zenoh.Encoding(ENCODING_JSON))
+    with suppress(zenoh.ZError):
+        query.drop()  # the answer is complete: the requester need not wait for its timeout
+
+
+def _reply_err(query: zenoh.Query, text: str) -> None:
+    with suppress(zenoh.ZError):
+        query.reply_err(text.encode())
+    with suppress(zenoh.ZError):
+        query.drop()

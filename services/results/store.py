@@ -18,12 +18,15 @@ from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 
+from shared.atomic import write_bytes_atomic
 from shared.errors import DataError, LinecalError
 from shared.records import CalibrationRecord, load_record
 from shared.serials import check_run_id, check_serial
 
 RECORD_FILE = "calibration.json"
 INDEX_FILE = "index.sqlite"
+#: In a unit directory while its plots are still to be drawn (written with the record, removed after them).
+PLOTS_PENDING = ".plots-pending"
 
 
 class StoreClosedError(LinecalError):
@@ -73,8 +76,10 @@ class ResultStore:
             raise DataError(f"unit serial {serial!r} / run {run_id!r} would leave the results directory")
         return path
 
-    def store(self, record: CalibrationRecord, files: dict[str, bytes]) -> tuple[bool, Path]:
-        """Write the unit's directory; ``(False, path)`` when this run was already stored."""
+    def store(self, record: CalibrationRecord, files: dict[str, bytes], plots_pending: bool = False
+              ) -> tuple[bool, Path]:
+        """Write the unit's directory; ``(False, path)`` when this run was already stored. ``plots_pending``
+        marks the directory as waiting for its plots (``draw_plots`` adds them and removes the mark)."""
         final = self.unit_dir(record.unit_serial, record.run_id)
         for name in files:
             if "/" in name or name.startswith(".") or name == RECORD_FILE:
@@ -90,6 +95,8 @@ class ResultStore:
             tmp = Path(tempfile.mkdtemp(prefix=f".{record.run_id}.", dir=final.parent))
             try:
                 contents = {**files, RECORD_FILE: record.model_dump_json(indent=2).encode()}
+                if plots_pending:
+                    contents[PLOTS_PENDING] = b""
                 for name, data in contents.items():
                     with open(tmp / name, "wb") as f:
                         f.write(data)
@@ -99,17 +106,13 @@ class ResultStore:
             except BaseException:
                 shutil.rmtree(tmp, ignore_errors=True)
                 raise
-            fd = os.open(final.parent, os.O_RDONLY)
-            try:
-                os.fsync(fd)
-            finally:
-                os.close(fd)
+            _fsync_dir(final.parent)
             self._index(record, final)
         return True, final
 
-    def has(self, serial: str, run_id: str) -> bool:
-        """This unit's run is stored already (a duplicate need not be plotted again)."""
-        return (self.unit_dir(serial, run_id) / RECORD_FILE).exists()
+    def pending_plots(self) -> list[Path]:
+        """Unit directories whose plots are still to be drawn (e.g. the service stopped first)."""
+        return sorted(p.parent for p in self.out.glob(f"*/*/{PLOTS_PENDING}"))
 
     def _index(self, record: CalibrationRecord, path: Path) -> None:
         with self._lock:
@@ -156,3 +159,26 @@ class ResultStore:
             if not self.closed:
                 self.closed = True
                 self._db.close()
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def draw_plots(unit_dir: Path, accel_field: float, mag_field: float) -> int:
+    """Draw a stored unit's plots from its own files, write each atomically, then remove the pending mark.
+    Runs in a plot worker process; returns the number of plots."""
+    from services.results.plots import unit_plots
+
+    record = load_record((unit_dir / RECORD_FILE).read_text(encoding="utf-8"))
+    files = {p.name: p.read_text(encoding="utf-8") for p in unit_dir.glob("*.csv")}
+    pngs = unit_plots(record, files, accel_field, mag_field)
+    for name, data in pngs.items():
+        write_bytes_atomic(unit_dir / name, data)
+    (unit_dir / PLOTS_PENDING).unlink(missing_ok=True)
+    _fsync_dir(unit_dir)
+    return len(pngs)

@@ -29,6 +29,7 @@ def test_several_stations_through_one_router(make_line: Callable[..., Any]) -> N
     for rec in recs:
         assert_matches_truth(line, rec)
         assert rec.routine_hash.startswith("sha256:") and rec.format_version == 1
+    assert line.results.wait_plots(60)  # plots follow the acknowledgement, drawn in worker processes
     d = unit_dirs(line.out)[0]
     names = {p.name for p in d.iterdir()}
     assert {"calibration.json", "accelMagData.csv", "gyroXData.csv", "gyroYData.csv", "gyroZData.csv",

@@ -3,6 +3,7 @@ durably stored; the queue is bounded; plots are drawn in worker processes."""
 
 from __future__ import annotations
 
+import os
 import queue
 import threading
 from collections.abc import Callable, Iterator
@@ -12,7 +13,7 @@ import pytest
 import zenoh
 
 from services.results.service import ResultsConfig, ResultsService
-from services.results.store import RECORD_FILE, ResultStore
+from services.results.store import PLOTS_PENDING, RECORD_FILE, ResultStore
 from shared.wire.keys import LineKeys
 from shared.wire.results import StoreAck, StoreRequest
 from tests.services.results.units import store_request
@@ -95,12 +96,28 @@ def test_plots_are_drawn_in_worker_processes_and_a_failed_plot_keeps_the_record(
         _ask_store(asker, good, tmp_path, answers)
         _ask_store(asker, StoreRequest(record=broken.record, files=files), tmp_path, answers)
         assert [answers.get(timeout=60) for _ in range(2)] == [("stored", True)] * 2
-        assert service.plot_pids and service.plot_pids.isdisjoint({__import__("os").getpid()})
+        assert service.wait_plots(60)
+        assert service.plot_pids and os.getpid() not in service.plot_pids
         u1 = next((tmp_path / "out" / "U1").iterdir())
         assert sorted(p.name for p in u1.glob("*.png")) == ["accel.png", "gyroX.png", "gyroY.png", "gyroZ.png",
                                                             "mag.png"]
         u2 = next((tmp_path / "out" / "U2").iterdir())
         assert (u2 / RECORD_FILE).exists() and not list(u2.glob("*.png"))
-        assert service.counters["plot_errors"] == 1
+        assert service.counters["plot_errors"] == 1 and service.counters["units_plotted"] == 1
+        assert not list((tmp_path / "out").glob(f"*/*/{PLOTS_PENDING}"))
+    finally:
+        service.close()
+
+
+def test_plots_a_stop_interrupted_are_drawn_at_the_next_start(tmp_path: Path,
+                                                              client: Callable[[], zenoh.Session]) -> None:
+    store = ResultStore(tmp_path / "out")
+    req = store_request("U7")
+    _, unit = store.store(req.record, {k: v.encode() for k, v in req.files.items()}, plots_pending=True)
+    store.close()
+    service = ResultsService(client(), ResultsConfig(line="l", out=tmp_path / "out", plots=True, plot_processes=1))
+    try:
+        assert service.wait_plots(60)
+        assert len(list(unit.glob("*.png"))) == 5 and not (unit / PLOTS_PENDING).exists()
     finally:
         service.close()
