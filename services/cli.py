@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
+import re
 import signal
 import threading
 from pathlib import Path
@@ -25,6 +27,9 @@ def register(sub: Any) -> None:
     s.add_argument("--line", help="line name")
     s.add_argument("--status", action="store_true",
                    help="print the counters of the running solver (runs, fits, batch sizes, rejects, latency)")
+    s.add_argument("--state-dir", type=Path, metavar="DIR",
+                   help="keep the spool of records waiting for the results service in DIR/solver-spool "
+                        "(instead of the file's `spool`), e.g. to try deploy/solver.toml on any machine")
     s.set_defaults(handler=_run_solver)
 
     res = sub.add_parser("results", help="the results service, and look-ups of stored calibrations")
@@ -33,17 +38,20 @@ def register(sub: Any) -> None:
     res.add_argument("--connect", action="append", metavar="ENDPOINT", help="router endpoint")
     res.add_argument("--line", help="line name")
     res.add_argument("--out", type=Path, help="results directory")
+    res.add_argument("--state-dir", type=Path, metavar="DIR",
+                     help="write the results under DIR/results (instead of the file's `out`), e.g. to try "
+                          "deploy/results.toml on any machine")
     res.set_defaults(handler=_run_results, action=None)
     ls = acts.add_parser("list", help="stored calibrations (from the results directory)")
-    ls.add_argument("--out", type=Path, required=True)
-    ls.add_argument("--serial")
+    ls.add_argument("--out", type=Path, required=True, help="the results directory (the service's `out`)")
+    ls.add_argument("--serial", help="only this unit")
     ls.set_defaults(handler=_results_list)
     sh = acts.add_parser("show", help="the latest calibration of a unit")
     sh.add_argument("serial")
     sh.add_argument("--out", type=Path, help="read the results directory")
     sh.add_argument("--connect", action="append", metavar="ENDPOINT", help="ask the results service over the bus")
-    sh.add_argument("--line", default="line")
-    sh.add_argument("--json", action="store_true")
+    sh.add_argument("--line", help="the line to ask (default: every line on the bus)")
+    sh.add_argument("--json", action="store_true", help="the record as JSON")
     sh.set_defaults(handler=_results_show)
 
 
@@ -68,7 +76,7 @@ def _run_router(args: argparse.Namespace) -> int:
             session = zenoh.open(conf)
         except (zenoh.ZError, OSError) as exc:
             raise (ConfigError if isinstance(exc, OSError) else BusError)(
-                f"cannot start the router from {args.config}: {exc}") from exc
+                f"cannot start the router from {args.config}: {one_line(str(exc))}") from exc
     else:
         session = open_session(BusConfig(mode="router", listen=args.listen or ["tcp/0.0.0.0:7447"]))
     log.info("router ready (zid %s), listening on %s", session.zid(), ", ".join(args.listen or ["config"]))
@@ -77,6 +85,13 @@ def _run_router(args: argparse.Namespace) -> int:
     finally:
         session.close()
     return 0
+
+
+def one_line(text: str) -> str:
+    """A library's multi-line message (Zenoh's json5 errors draw a caret under the line) on one line, without
+    the library's own source paths."""
+    text = re.sub(r"\s+at /\S+\.rs:\d+\.?", "", text)
+    return " ".join(text.replace("|", " ").split())
 
 
 def _bus_override(cfg: Any, args: argparse.Namespace) -> Any:
@@ -111,6 +126,8 @@ def _run_solver(args: argparse.Namespace) -> int:
     from shared.fileconfig import load_toml
 
     cfg = _bus_override(load_toml(args.config, SolverConfig, ("spool",)) if args.config else SolverConfig(), args)
+    if args.state_dir is not None:
+        cfg = cfg.model_copy(update={"spool": args.state_dir / "solver-spool"})
     if args.status:
         return _solver_status(cfg)
     return _serve(cfg, SolverService, "solver")
@@ -139,60 +156,128 @@ def _run_results(args: argparse.Namespace) -> int:
     from shared.fileconfig import load_toml
 
     cfg = load_toml(args.config, ResultsConfig, ("out",)) if args.config else ResultsConfig()
+    if args.state_dir is not None:
+        cfg = cfg.model_copy(update={"out": args.state_dir / "results"})
     return _serve(_bus_override(cfg, args), ResultsService, "results service")
+
+
+def _table(header: list[str], rows: list[list[str]]) -> list[str]:
+    widths = [max(len(c) for c in col) for col in zip(header, *rows, strict=True)]
+    return ["  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip() for r in (header, *rows)]
 
 
 def _results_list(args: argparse.Namespace) -> int:
     from services.results.store import ResultStore
+    from shared.serials import check_serial
 
-    store = ResultStore(args.out)
-    rows = store.list(args.serial)
-    print(f"{'unit':<24}{'verdict':<9}{'station':<14}{'ended':<26}run")
-    for r in rows:
-        print(f"{r.unit_serial:<24}{r.verdict:<9}{r.station:<14}{r.ended_at:<26}{r.run_id}")
-    print(f"{len(rows)} calibration(s) in {store.out}")
-    store.close()
+    if args.serial is not None:
+        check_serial(args.serial, "--serial")
+    store = ResultStore(args.out, create=False)
+    try:
+        rows = store.list(args.serial)
+    finally:
+        store.close()
+    if rows:
+        lines = _table(["unit", "verdict", "station", "line", "ended", "run", "path"],
+                       [[r.unit_serial, r.verdict, r.station, r.line, r.ended_at, r.run_id, r.path] for r in rows])
+        print("\n".join(lines))
+    print(f"{len(rows)} calibration(s) in {store.out}" + (f" for unit {args.serial}" if args.serial else ""))
     return 0
+
+
+def with_sd(value: float | None, sd: float | None) -> str:
+    """A number with its standard deviation, to the sd's second significant digit: ``5.9912e-04 ± 1.2e-07``."""
+    if value is None:
+        return "n/a"
+    if sd is None or not math.isfinite(sd) or sd <= 0:
+        return f"{value:.6g} (sd n/a)"
+    digits = 2 if value == 0 else max(1, math.floor(math.log10(abs(value))) - math.floor(math.log10(sd)) + 2)
+    return f"{value:.{min(digits, 12)}g} ± {sd:.2g}"
+
+
+def _vector(values: Any, sds: Any) -> str:
+    if values and isinstance(values[0], list):  # a 3x3 gain
+        return "[" + "; ".join(_vector(v, s) for v, s in zip(values, sds, strict=True)) + "]"
+    return "[" + ", ".join(with_sd(v, s) for v, s in zip(values, sds, strict=True)) + "]"
+
+
+def _fetch_latest(serial: str, connect: list[str], line: str | None) -> tuple[Any, str]:
+    """The unit's latest record from the results service(s) on the bus, and where it is stored."""
+    from pydantic import ValidationError
+
+    from shared.bus import BusConfig, open_session
+    from shared.errors import BusError, DataError
+    from shared.records import load_record
+    from shared.wire.keys import ROOT, LineKeys
+
+    key = LineKeys(line).results_latest(serial) if line else f"{ROOT}/*/results/latest/{serial}"
+    session = open_session(BusConfig(connect=connect, connect_retry=False))
+    found: list[tuple[Any, str, str]] = []
+    errors: list[str] = []
+    try:
+        for reply in session.get(key, timeout=5.0):
+            if reply.ok is not None:
+                try:
+                    record = load_record(reply.ok.payload.to_bytes())
+                except ValidationError as exc:
+                    raise DataError(f"the results service sent an unreadable record of {serial!r}: "
+                                    f"{exc.errors(include_url=False)[0]['msg']}") from exc
+                att = reply.ok.attachment
+                found.append((record, att.to_string() if att is not None else "", str(reply.ok.key_expr)))
+            elif reply.err is not None:
+                errors.append(reply.err.payload.to_string())
+    finally:
+        session.close()
+    if found:
+        record, path, _ = max(found, key=lambda f: f[0].ended_at)
+        return record, path
+    where = f"line {line!r}" if line else "any line"
+    if errors:
+        raise DataError("; ".join(sorted(set(errors))))
+    raise BusError(f"no results service of {where} answered on {', '.join(connect)}; is it running"
+                   + ("" if line else "?") + (", and is the line name right (--line)?" if line else ""))
 
 
 def _results_show(args: argparse.Namespace) -> int:
     from shared.errors import ConfigError, DataError
-    from shared.records import CalibrationRecord, SensorCalibration, load_record
+    from shared.records import CalibrationRecord, SensorCalibration
+    from shared.serials import check_serial
 
+    check_serial(args.serial, "serial")
     record: CalibrationRecord | None
+    path = ""
     if args.connect:
-        from shared.bus import BusConfig, open_session
-        from shared.wire.keys import LineKeys
-
-        session = open_session(BusConfig(connect=args.connect))
-        try:
-            record = None
-            for reply in session.get(LineKeys(args.line).results_latest(args.serial), timeout=5.0):
-                if reply.ok is not None:
-                    record = load_record(reply.ok.payload.to_bytes())
-                elif reply.err is not None:
-                    raise DataError(reply.err.payload.to_string())
-        finally:
-            session.close()
+        record, path = _fetch_latest(args.serial, args.connect, args.line)
     elif args.out:
         from services.results.store import ResultStore
 
-        store = ResultStore(args.out)
-        record = store.latest(args.serial)
-        store.close()
+        store = ResultStore(args.out, create=False)
+        try:
+            found = store.latest_file(args.serial)
+        finally:
+            store.close()
+        record, path = (None, "") if found is None else (found[0], str(found[1]))
     else:
         raise ConfigError("say where to look: --out DIR (the results directory) or --connect ENDPOINT")
     if record is None:
-        raise DataError(f"no calibration of unit {args.serial!r} is stored")
+        raise DataError(f"no calibration of unit {args.serial!r} is stored in {args.out}")
     if args.json:
         print(record.model_dump_json(indent=2))
         return 0
-    print(f"unit {record.unit_serial}: {record.verdict.value}  (station {record.station}, run {record.run_id}, "
-          f"ended {record.ended_at})")
+    print(f"unit {record.unit_serial}: {record.verdict.value}  (station {record.station}, line {record.line}, "
+          f"run {record.run_id}, ended {record.ended_at})")
+    if path:
+        print(f"record: {path}")
     for cal in (record.accel, record.mag, record.gyro):
         if isinstance(cal, SensorCalibration):
-            print(f"  {cal.sensor.value:<6}{cal.verdict.value:<6} gain {cal.gain}  bias {cal.bias}  "
-                  f"rms {cal.quality.rms:.3g} {cal.quality.residual_unit}")
+            q = cal.quality
+            print(f"  {cal.sensor.value:<6}{cal.verdict.value:<5} gain {_vector(cal.gain, q.gain_std)} "
+                  f"{cal.output_unit} per count")
+            print(f"  {'':<11}bias {_vector(cal.bias, q.bias_std)} {cal.output_unit};  residual rms "
+                  f"{q.rms:.3g}, max {q.max_abs_residual:.3g} {q.residual_unit} ({q.n_samples} samples)")
+            for c in cal.checks:
+                if not c.passed:
+                    print(f"  {'':<11}failed {c.name}: {c.value:.6g} outside {c.low}..{c.high}")
         else:
-            print(f"  {cal.sensor.value:<6}ERROR  {cal.reason}")
+            print(f"  {cal.sensor.value:<6}ERROR {cal.reason}")
     return 0

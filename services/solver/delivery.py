@@ -21,7 +21,7 @@ import zenoh
 from pydantic import ValidationError
 
 from shared.atomic import write_text_atomic
-from shared.errors import DataError
+from shared.errors import ConfigError, DataError
 from shared.serials import check_run_id, check_serial
 from shared.wire.keys import LineKeys
 from shared.wire.results import StoreAck, StoreRequest
@@ -52,7 +52,11 @@ class Delivery:
         self.latency_s: deque[float] = deque(maxlen=10_000)
         self._queued_at: dict[tuple[str, str], float] = {}
         if spool is not None:
-            spool.mkdir(parents=True, exist_ok=True)
+            try:
+                spool.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise ConfigError(f"cannot create the solver's spool directory {spool}: {exc.strerror}; set `spool` "
+                                  "to a writable directory (or run with --state-dir DIR)") from exc
             for f in sorted(spool.glob("*.json")):
                 try:
                     req = StoreRequest.model_validate_json(f.read_bytes())

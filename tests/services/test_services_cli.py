@@ -1,0 +1,93 @@
+"""``linecal results`` look-ups as a new user types them: mistyped paths, the line name, readable output."""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from linecal.cli import main
+from services.cli import with_sd
+from services.results.service import ResultsConfig, ResultsService
+from services.results.store import ResultStore
+from tests.services.results.units import store_request
+
+
+def _stored(out: Path, *serials: str, station: str = "g1") -> None:
+    store = ResultStore(out)
+    for i, serial in enumerate(serials):
+        req = store_request(serial, run_id=f"{station}-run-{i}", seed=i)
+        store.store(req.record.model_copy(update={"station": station}), {k: v.encode() for k, v in req.files.items()})
+    store.close()
+
+
+def test_list_of_a_mistyped_directory_is_an_error_not_an_empty_folder(tmp_path: Path,
+                                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["results", "list", "--out", str(tmp_path / "reslts")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "is not a results directory" in err and "\n" not in err
+    assert not (tmp_path / "reslts").exists()
+
+
+def test_list_columns_stay_apart(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    _stored(tmp_path, "IMU-" + "9" * 30, "U2", station="a-station-with-a-long-name")
+    assert main(["results", "list", "--out", str(tmp_path)]) == 0
+    header, *rows, total = capsys.readouterr().out.strip().splitlines()
+    assert total.startswith("2 calibration(s)")
+    starts = [m.start() for m in re.finditer(r"\S+", header)]
+    for row in rows:
+        cells = re.split(r"\s{2,}", row)
+        assert len(cells) == 7, row  # unit, verdict, station, line, ended, run, path: never run together
+        assert [row.index(c, s) for c, s in zip(cells, starts, strict=True)] == starts
+
+
+def test_show_gives_uncertainties_and_the_record_path(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    _stored(tmp_path, "U1")
+    assert main(["results", "show", "U1", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert f"record: {tmp_path / 'U1' / 'g1-run-0' / 'calibration.json'}" in out
+    assert "gain [0.0006 ± 1e-07" in out and "bias [0.1 ± 0.001" in out
+    assert not re.search(r"\d{9,}", out)  # no 16-digit floats
+
+
+def test_a_number_is_shown_to_its_uncertainty() -> None:
+    assert with_sd(5.99123456e-4, 1.234e-7) == "0.00059912 ± 1.2e-07"
+    assert with_sd(9.80665, 0.0123) == "9.807 ± 0.012"
+    assert with_sd(1.5, None) == "1.5 (sd n/a)"
+    assert with_sd(None, 0.1) == "n/a"
+
+
+def test_show_over_the_bus_finds_the_unit_on_any_line(tmp_path: Path, router: str,
+                                                      client: Callable[[], zenoh.Session],
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    _stored(tmp_path / "out", "U1")
+    service = ResultsService(client(), ResultsConfig(line="line-a", out=tmp_path / "out", plots=False))
+    try:
+        assert main(["results", "show", "U1", "--connect", router]) == 0  # no --line: every line is asked
+        out = capsys.readouterr().out
+        assert "unit U1: PASS" in out and "record: " in out
+        assert main(["results", "show", "U9", "--connect", router]) == 2
+        assert "no calibration of unit 'U9' is stored on line 'line-a'" in capsys.readouterr().err
+        assert main(["results", "show", "U1", "--connect", router, "--line", "line-b"]) == 2
+        assert "no results service of line 'line-b' answered" in capsys.readouterr().err
+    finally:
+        service.close()
+
+
+@pytest.mark.parametrize("serial", ["../x", "IMU 0044", "abc\n"], ids=repr)
+def test_show_refuses_a_serial_outside_the_rule(tmp_path: Path, serial: str,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["results", "show", serial, "--out", str(tmp_path)]) == 2
+    assert "not a valid unit serial" in capsys.readouterr().err
+
+
+def test_router_configuration_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "router.json5"
+    bad.write_text('{ mode: "router", listen: { endpoints: ["tcp/0.0.0.0:7447"] ')
+    assert main(["router", "--config", str(bad)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"linecal router: cannot start the router from {bad}") and "\n" not in err
+    assert ".rs:" not in err
