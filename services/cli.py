@@ -274,7 +274,8 @@ def _results_show(args: argparse.Namespace) -> int:
             print(f"  {cal.sensor.value:<6}{cal.verdict.value:<5} gain {_vector(cal.gain, q.gain_std)} "
                   f"{cal.output_unit} per count")
             print(f"  {'':<11}bias {_vector(cal.bias, q.bias_std)} {cal.output_unit};  residual rms "
-                  f"{q.rms:.3g}, max {q.max_abs_residual:.3g} {q.residual_unit} ({q.n_samples} samples)")
+                  f"{q.rms:.3g}, max {q.max_abs_residual:.3g} {q.residual_unit} ({q.n_samples} "
+                  f"{'samples' if cal.sensor.value == 'gyro' else 'poses'})")
             for c in cal.checks:
                 if not c.passed:
                     print(f"  {'':<11}failed {c.name}: {c.value:.6g} outside {c.low}..{c.high}")

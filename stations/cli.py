@@ -206,6 +206,9 @@ def _run_station(args: argparse.Namespace) -> int:
     elif args.serials_file is None and config.simulator is None:
         raise ConfigError(f"no unit serials: pass --serial SLOT=SERIAL for every slot ({', '.join(map(str, slots))}) "
                           "or --serials-file FILE")
+    if args.serials_file is not None and not args.serials_file.parent.is_dir():
+        raise ConfigError(f"--serials-file {args.serials_file}: the folder {args.serials_file.parent} does not exist; "
+                          "create it (the systemd unit's RuntimeDirectory does) or give another path")
     if args.runs < 0:
         raise ConfigError(f"--runs {args.runs}: give 0 (until stopped) or a number of batches")
     if args.state_dir is not None:

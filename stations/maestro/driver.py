@@ -22,7 +22,7 @@ from typing import Protocol
 
 import serial
 
-from shared.errors import DeviceError
+from shared.errors import ConfigError, DeviceError
 from stations.maestro import protocol as p
 from stations.serialport import open_port
 
@@ -63,6 +63,9 @@ class MaestroDriver:
 
     def __init__(self, port: str, *, device: int | None = None, baudrate: int = 115200,
                  timeout_s: float = 0.2, quiet_s: float = QUIET_S) -> None:
+        if device is not None and not 0 <= device <= 127:
+            raise ConfigError(f"Maestro device number {device} is outside 0..127; give the number set in the Maestro "
+                              "Control Center (12 by default), or none for the compact protocol")
         self.port = port
         self.device = device
         self.timeout_s = timeout_s

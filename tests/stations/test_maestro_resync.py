@@ -114,3 +114,9 @@ def test_after_a_late_answer_new_processes_read_the_right_positions(
     status = _linecal("gimbal", "status", "--port", port)
     assert status.returncode == 0, status.stdout + status.stderr
     assert "pan 90.00 deg" in status.stdout
+
+
+def test_a_device_number_outside_the_protocol_is_a_configuration_error(
+        served: Callable[[SimDevice], PtyServer], capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["gimbal", "status", "--port", served(StandInMaestro()).path, "--device", "200"]) == 2
+    assert "device number 200 is outside 0..127" in capsys.readouterr().err

@@ -89,3 +89,10 @@ def test_gimbal_commands_work_on_a_simulated_station_file(capsys: pytest.Capture
     assert "pan 6480" in out and "pan 90.00 deg" in out
     assert main(["gimbal", "status", "--config", str(DEPLOY / "station-sim.toml")]) == 0
     assert "errors: none" in capsys.readouterr().out
+
+
+def test_a_serials_file_in_a_missing_folder_is_refused_at_once(tmp_path: Path,
+                                                               capsys: pytest.CaptureFixture[str]) -> None:
+    args = ["station", "--config", str(DEPLOY / "station-sim.toml"), "--serials-file", str(tmp_path / "no" / "nb")]
+    assert main(args) == 2
+    assert "does not exist" in capsys.readouterr().err
