@@ -120,3 +120,14 @@ def test_a_device_number_outside_the_protocol_is_a_configuration_error(
         served: Callable[[SimDevice], PtyServer], capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["gimbal", "status", "--port", served(StandInMaestro()).path, "--device", "200"]) == 2
     assert "device number 200 is outside 0..127" in capsys.readouterr().err
+
+
+def test_a_position_beyond_14_bits_is_not_a_maestro_answer(served: Callable[[SimDevice], PtyServer]) -> None:
+    maestro = StandInMaestro()
+    driver = MaestroDriver(served(maestro).path, timeout_s=0.2)
+    maestro.positions[3] = 0x3FFF  # the longest target a Maestro holds
+    assert driver.get_position(3) == 0x3FFF
+    maestro.positions[3] = 0x4000
+    with pytest.raises(DeviceError, match="not a Maestro"):
+        driver.get_position(3)
+    driver.close()
