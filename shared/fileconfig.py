@@ -13,16 +13,32 @@ from shared.errors import ConfigError
 M = TypeVar("M", bound=BaseModel)
 
 
+def _where(loc: tuple[int | str, ...]) -> str:
+    out = ""
+    for part in loc:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out or "(top level)"
+
+
+def _shown(value: Any, limit: int = 40) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit] + "..."
+
+
 def describe_validation_error(exc: ValidationError) -> str:
-    """A pydantic error as one line per field: ``field a.b: message (got value)``, without web links."""
+    """Every problem of a pydantic validation on one line: field path, what is wrong, what to do."""
     parts = []
     for err in exc.errors(include_url=False):
-        where = ".".join(str(p) for p in err["loc"]) or "(top level)"
-        got = err.get("input")
-        shown = repr(got) if not isinstance(got, dict | list) else type(got).__name__
-        if len(shown) > 60:
-            shown = shown[:57] + "..."
-        parts.append(f"field {where}: {err['msg']} (got {shown})")
+        where = _where(tuple(err["loc"]))
+        kind = err["type"]
+        if kind == "missing":
+            parts.append(f"{where} is required (add it)")
+        elif kind == "extra_forbidden":
+            parts.append(f"{where} is not a known key (remove it or check its spelling)")
+        else:
+            msg = str(err["msg"]).removeprefix("Value error, ")
+            given = "" if isinstance(err["input"], dict | list) else f" (got {_shown(err['input'])})"
+            parts.append(f"{where}: {msg}{given}")
     return "; ".join(parts)
 
 

@@ -17,6 +17,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from shared.errors import ConfigError, LinecalError
+from shared.fileconfig import describe_validation_error
 from shared.kinematics import mounting_matrix, rot_x, rot_z, sensor_to_world
 from shared.wire.messages import Pose
 from stations.gimbal import AXIS_NAMES, AngleOutOfRangeError, GimbalConfig
@@ -113,7 +114,7 @@ def load_routine(path: Path) -> Routine:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"routine file {path} is not valid TOML: {exc}") from exc
     except ValidationError as exc:
-        raise ConfigError(f"routine file {path} is invalid:\n{exc}") from exc
+        raise ConfigError(f"routine file {path} is invalid: {describe_validation_error(exc)}") from exc
 
 
 _AXIS_INDEX = {"x": 0, "y": 1, "z": 2}
@@ -148,7 +149,7 @@ def _axis_dps(gimbal: GimbalConfig, name: str) -> float | None:
     if ax.speed == 0:
         return None
     us_per_s = ax.speed * 0.25 / 0.010
-    return us_per_s * (ax.max_deg - ax.min_deg) / (ax.max_us - ax.min_us)
+    return us_per_s * abs(ax.deg_per_us)  # a reversed axis turns as fast
 
 
 def check_routine(routine: Routine, gimbal: GimbalConfig) -> RoutineCheck:

@@ -186,4 +186,4 @@ def test_range_as_the_readme_writes_it_and_bad_files(tmp_path: Path, rng: np.ran
     bad.write_text('name = "x"\n[accel]\ngain_nominal = -1\n')
     assert main(["fit", "accel", str(f), "--limits", str(bad)]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.count("\n") == 0 and "field accel.gain_nominal" in err and "http" not in err
+    assert err.count("\n") == 0 and "accel.gain_nominal" in err and "http" not in err
