@@ -55,11 +55,17 @@ def register(sub: Any) -> None:
     sh.set_defaults(handler=_results_show)
 
 
-def _wait_for_signal() -> None:
+def _stop_on_signals() -> threading.Event:
+    """An event set by SIGINT or SIGTERM, installed before a service starts: a stop that comes while it is
+    still starting (building solvers takes seconds) ends it cleanly instead of killing it."""
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    stop.wait()
+    return stop
+
+
+def _wait_for_signal() -> None:
+    _stop_on_signals().wait()
 
 
 def _run_router(args: argparse.Namespace) -> int:
@@ -109,11 +115,12 @@ def _serve(cfg: Any, make: Any, who: str) -> int:
     """Run a service on its own session until SIGINT or SIGTERM."""
     from shared.bus import open_session, watch_bus
 
+    stop = _stop_on_signals()
     session = open_session(cfg.bus)
     watch = watch_bus(session, who)
     service = make(session, cfg)
     try:
-        _wait_for_signal()
+        stop.wait()
     finally:
         service.close()
         del watch

@@ -28,6 +28,12 @@ def copy_deploy(tmp: Path, port: int) -> Path:
     return out
 
 
+def relocated(text: str) -> str:
+    """A shipped station file's text made to work from another folder: its routine and product by path."""
+    text = text.replace('routine_file = "routine.toml"', f'routine_file = "{DEPLOY / "routine.toml"}"')
+    return text.replace('"../shared/products/', f'"{PRODUCTS}/')
+
+
 def sim_station(deploy: Path, name: str, seed: int) -> Path:
     text = (deploy / "station-sim.toml").read_text().replace("sim-01", name)
     text = re.sub(r"seed = \d+", f"seed = {seed}", text)

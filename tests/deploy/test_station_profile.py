@@ -14,7 +14,7 @@ import zenoh
 
 from services.solver.service import SolverConfig, SolverService
 from shared.wire.results import RunReport
-from tests.deploy.procs import DEPLOY, PRODUCTS
+from tests.deploy.procs import DEPLOY, relocated
 
 REPO = DEPLOY.parent
 
@@ -38,9 +38,7 @@ def test_station_profile_in_a_fresh_virtualenv(tmp_path: Path, router: str,
                                       lambda s: reports.put(RunReport.model_validate_json(s.payload.to_bytes())))
     station_file = tmp_path / "station.toml"
     text = (DEPLOY / "station-sim.toml").read_text().replace("tcp/127.0.0.1:7447", router)
-    routine = DEPLOY / "routine.toml"
-    text = text.replace('"../shared/products/', f'"{PRODUCTS}/')
-    station_file.write_text(text.replace('routine_file = "routine.toml"', f'routine_file = "{routine}"'))
+    station_file.write_text(relocated(text))
     try:
         run = subprocess.run([str(env / "bin" / "linecal"), "station", "--config", str(station_file), "--runs", "1"],
                              capture_output=True, text=True, timeout=300, cwd=tmp_path)

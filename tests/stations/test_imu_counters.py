@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 
 import pytest
@@ -84,22 +85,28 @@ def test_framed_counter_wraps_at_32_bits_and_gaps_are_counted() -> None:
 
 
 class _Script:
-    """A device that sends prepared bytes once, when first polled."""
+    """A device that sends prepared bytes once, after the port was opened (an adapter clears what was
+    waiting before it opened the port, so bytes sent earlier could be lost)."""
 
     def __init__(self, data: bytes) -> None:
         self.data = data
+        self.opened = threading.Event()
 
     def write(self, data: bytes) -> None:
         pass
 
     def read_available(self) -> bytes:
+        if not self.opened.is_set():
+            return b""
         out, self.data = self.data, b""
         return out
 
 
 def test_the_line_adapter_on_a_port_unwraps_and_counts() -> None:
-    with PtyServer(_Script(lines(65534, 65535, 0, 2))) as pty:
+    script = _Script(lines(65534, 65535, 0, 2))
+    with PtyServer(script) as pty:
         imu = open_imu(pty.path, LineFormat())
+        script.opened.set()
         seen: list[int] = []
         deadline = time.monotonic() + 10
         while len(seen) < 4 and time.monotonic() < deadline:
