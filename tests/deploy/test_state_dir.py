@@ -6,12 +6,13 @@ import shutil
 from pathlib import Path
 
 from tests.conftest import free_port
-from tests.deploy.procs import DEPLOY, Proc
+from tests.deploy.procs import DEPLOY, PRODUCTS, Proc
 
 
 def test_the_shipped_files_run_locally_with_a_state_dir(tmp_path: Path) -> None:
     d = tmp_path / "deploy"
     shutil.copytree(DEPLOY, d)
+    shutil.copytree(PRODUCTS, tmp_path / "shared" / "products")  # beside it, as in a checkout
     port = str(free_port())
     for f in d.glob("*"):
         if f.suffix in (".toml", ".json5"):

@@ -14,7 +14,7 @@ import pytest
 from linecal.cli import main
 from shared.errors import DataError
 from stations.cli import parse_batch, parse_serial_args
-from tests.deploy.procs import DEPLOY, Proc
+from tests.deploy.procs import DEPLOY, PRODUCTS, Proc
 
 
 def test_serial_arguments_follow_the_rule_and_the_station_slots() -> None:
@@ -46,6 +46,7 @@ def test_a_bad_serial_is_refused_before_anything_connects(tmp_path: Path) -> Non
 def _station_file(tmp_path: Path, router: str) -> Path:
     text = (DEPLOY / "station-sim.toml").read_text().replace("tcp/127.0.0.1:7447", router)
     text = text.replace('routine_file = "routine.toml"', f'routine_file = "{DEPLOY / "routine.toml"}"')
+    text = text.replace('"../shared/products/', f'"{PRODUCTS}/')  # the copy is not beside shared/
     path = tmp_path / "station.toml"
     path.write_text(text)
     return path
