@@ -278,8 +278,12 @@ def _results_show(args: argparse.Namespace) -> int:
                   f"{q.rms:.3g}, max {q.max_abs_residual:.3g} {q.residual_unit} ({q.n_samples} "
                   f"{'samples' if cal.sensor.value == 'gyro' else 'poses'})")
             for c in cal.checks:
-                if not c.passed:
-                    print(f"  {'':<11}failed {c.name}: {c.value:.6g} outside {c.low}..{c.high}")
+                value = "n/a" if c.value is None else f"{c.value:.6g}"
+                window = f"{'' if c.low is None else f'{c.low:g}'}..{'' if c.high is None else f'{c.high:g}'}"
+                if c.passed is False:
+                    print(f"  {'':<11}failed {c.name}: {value} outside {window} {c.unit}".rstrip())
+                elif c.passed is None:
+                    print(f"  {'':<11}not checked {c.name}: {c.detail or 'no data'}")
         else:
             print(f"  {cal.sensor.value:<6}ERROR {cal.reason}")
     return 0

@@ -13,6 +13,7 @@ from linecal.cli import main
 from services.cli import with_sd
 from services.results.service import ResultsConfig, ResultsService
 from services.results.store import ResultStore
+from shared.records import LimitCheck
 from tests.services.results.units import store_request
 
 
@@ -45,9 +46,16 @@ def test_list_columns_stay_apart(tmp_path: Path, capsys: pytest.CaptureFixture[s
 
 
 def test_show_gives_uncertainties_and_the_record_path(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    _stored(tmp_path, "U1")
+    req = store_request("U1", run_id="g1-run-0")
+    checks = [LimitCheck(name="rms_max", value=0.5, high=0.05, passed=False, unit="m/s^2"),
+              LimitCheck(name="gain_sd", value=None, passed=None, detail="no sd")]
+    accel = req.record.accel.model_copy(update={"checks": checks})
+    store = ResultStore(tmp_path)
+    store.store(req.record.model_copy(update={"accel": accel}), {k: v.encode() for k, v in req.files.items()})
+    store.close()
     assert main(["results", "show", "U1", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
+    assert "failed rms_max: 0.5 outside ..0.05 m/s^2" in out and "not checked gain_sd: no sd" in out
     assert f"record: {tmp_path / 'U1' / 'g1-run-0' / 'calibration.json'}" in out
     assert "gain [0.0006 ± 1e-07" in out and "bias [0.1 ± 0.001" in out
     assert not re.search(r"\d{9,}", out)  # no 16-digit floats
