@@ -5,14 +5,14 @@ from __future__ import annotations
 
 import logging
 from contextlib import suppress
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import zenoh
 
 from shared.bus import open_session, watch_bus
 from shared.errors import LinecalError
 from stations.agent import RunOutcome, StationAgent
-from stations.clock import Clock, ScaledClock
+from stations.clock import Clock, ScaledClock, VirtualClock
 from stations.config import StationConfig
 from stations.imu.config import open_imu
 from stations.maestro.driver import MaestroDriver
@@ -32,6 +32,8 @@ class Station:
     owns_session: bool = True
     closed: bool = False
     bus_watch: object = None
+    #: The unit serial in each slot during the latest run.
+    serials: dict[int, str] = field(default_factory=dict)
 
     def run(self, run_index: int, serials: dict[int, str] | None = None) -> RunOutcome:
         if self.world is not None and run_index > 0:
@@ -40,6 +42,7 @@ class Station:
             if self.world is None:
                 raise LinecalError("no unit serials given; pass one per slot (--serial SLOT=SERIAL)")
             serials = {s.slot: f"SIM-{self.config.station}-{run_index:03d}-{s.slot}" for s in self.config.slots}
+        self.serials = dict(serials)
         return self.agent.run(serials)
 
     def close(self) -> None:
@@ -58,9 +61,10 @@ def build_station(config: StationConfig, session: zenoh.Session | None = None) -
     world = None
     clock: Clock = ScaledClock(1.0)
     if config.simulator is not None:
+        # simulated time is the agent's: it advances only in the agent's sleeps, whatever the load
+        clock = VirtualClock(config.simulator.time_scale)
         world = SimWorld(config.station, config.simulator, config.gimbal,
-                         {s.slot: s.adapter for s in config.slots}).register()
-        clock = world.clock
+                         {s.slot: s.adapter for s in config.slots}, clock).register()
     own = session is None
     watch = None
     try:
