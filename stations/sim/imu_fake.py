@@ -1,87 +1,146 @@
 """A fake IMU: raw counts that follow the simulated gimbal's true orientation, as lines or frames.
 
-Per sample: the specific force of gravity, the Earth field (magnitude and inclination) and the body
-rate, each through the unit's true ``u = K^-1 (c + b)`` (eq. 1 inverted) with white noise, gyro bias
-drift, quantisation to integers and saturation at the ADC rails. Samples are made when they are read,
-for every sample period that has passed on the clock, so no thread is needed.
+The unit samples the gimbal at its own times, ``start + k / (rate (1 + rate_error))`` on the simulation's
+clock (its oscillator is off by ``rate_error_ppm``; it reports the nominal rate). Per sample: the
+specific force of gravity and the Earth field (magnitude and inclination) at the joint angles of that
+instant, and the mean body rate over the sample interval (from the joint angles at both ends, so the
+rates integrate to the angle actually turned), each through the unit's true ``u = K^-1 (c + b)`` (eq. 1
+inverted) with white noise, gyro bias drift (linear, a warm-up and a random walk), quantisation to
+integers and saturation at the ADC rails.
+
+Samples exist for every sample time the simulation has reached, whoever reads them when: each noise
+stream (accelerometer, gyroscope, magnetometer, random walk) has its own generator drawn in sample
+order and every other figure is computed per sample, so reading in chunks of any size gives the same
+samples. No thread is needed.
 """
 
 from __future__ import annotations
 
+import math
 import threading
 
 import numpy as np
 
+from shared.kinematics import mounting_matrix
+from shared.sensor_model import FloatArray
 from stations.imu.framed import encode_frame
 from stations.imu.line import VALUE_COLUMNS, LineFormat
-from shared.kinematics import mounting_matrix
 from stations.sim.physics import GimbalPhysics
 from stations.sim.truth import Environment, UnitTruth
 
+Vec = tuple[FloatArray, FloatArray, FloatArray]
 
-def _rot(axis: int, deg: np.ndarray) -> np.ndarray:
+
+def _unrot_z(deg: FloatArray, v: Vec) -> Vec:
+    """``Rz(deg)^T v`` per row, element by element (no BLAS: the same digits for any chunk size)."""
     c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
-    R = np.zeros((len(deg), 3, 3))
-    i, j = [(1, 2), (2, 0), (0, 1)][axis]
-    R[:, axis, axis] = 1
-    R[:, i, i] = c
-    R[:, j, j] = c
-    R[:, i, j] = -s
-    R[:, j, i] = s
-    return R
+    x, y, z = v
+    return c * x + s * y, c * y - s * x, z
+
+
+def _unrot_x(deg: FloatArray, v: Vec) -> Vec:
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    x, y, z = v
+    return x, c * y + s * z, c * z - s * y
+
+
+def _unrot_y(deg: FloatArray, v: Vec) -> Vec:
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    x, y, z = v
+    return c * x - s * z, y, s * x + c * z
+
+
+def _times(M: FloatArray, v: Vec) -> Vec:
+    """``M v`` per row for a constant 3x3 ``M``."""
+    x, y, z = v
+    return (M[0, 0] * x + M[0, 1] * y + M[0, 2] * z, M[1, 0] * x + M[1, 1] * y + M[1, 2] * z,
+            M[2, 0] * x + M[2, 1] * y + M[2, 2] * z)
 
 
 class FakeImu:
-    def __init__(self, physics: GimbalPhysics, truth: UnitTruth, env: Environment, *, seed: int,
-                 mounting_deg: tuple[float, float, float] = (0.0, 0.0, 0.0), output: str = "line",
-                 line_format: LineFormat | None = None, garbage_every: int = 0) -> None:
+    def __init__(self, physics: GimbalPhysics, truth: UnitTruth, env: Environment, *, seed: int, rate_hz: float,
+                 start_s: float, first_seq: int = 0, mounting_deg: tuple[float, float, float] = (0.0, 0.0, 0.0),
+                 output: str = "line", line_format: LineFormat | None = None, garbage_every: int = 0) -> None:
         self.physics = physics
         self.truth = truth
         self.env = env
         self.output = output
         self.fmt = line_format or LineFormat()
         self.garbage_every = garbage_every
-        self._rng = np.random.default_rng(seed)
-        self._M = mounting_matrix(*mounting_deg)
-        self._next: int | None = None  # the device starts streaming when its port is first read
-        self._gyro_bias_walk = np.zeros(3)
+        #: Samples per simulated second the unit really makes.
+        self.true_rate_hz = rate_hz * (1.0 + truth.rate_error_ppm * 1e-6)
+        self.start_s = start_s
+        self._period_s = 1.0 / self.true_rate_hz
+        self._seq0 = first_seq
+        self._k = 0  # index of the next sample to deliver
+        accel, gyro, mag, walk = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(4))
+        self._noise = {"accel": accel, "gyro": gyro, "mag": mag}
+        self._walk_rng = walk
+        self._walk = np.zeros(3)
+        # sensor -> tilt platform: the gimbal's mounting, then how the unit really sits in its slot
+        self._Mt = (mounting_matrix(*mounting_deg) @ mounting_matrix(*truth.mounting_error_deg)).T
+        self._Kinv = {k: np.linalg.inv(getattr(truth, k).K) for k in ("accel", "gyro", "mag")}
         self._lock = threading.Lock()
-        I = np.radians(env.inclination_deg)
-        self._g_world = np.array([0.0, 0.0, env.gravity_mps2])  # specific force of a still sensor: up
-        self._B_world = env.field_magnitude * np.array([np.cos(I), 0.0, -np.sin(I)])
+        I = math.radians(env.inclination_deg)
+        self._g_world = (0.0, 0.0, env.gravity_mps2)  # specific force of a still sensor: up
+        self._B_world = (env.field_magnitude * math.cos(I), 0.0, -env.field_magnitude * math.sin(I))
+
+    def _count_until(self, t_s: float) -> int:
+        """Samples made from the start up to simulated time ``t_s``."""
+        return max(math.floor((t_s - self.start_s) * self.true_rate_hz + 1e-9) + 1, 0)
+
+    def next_seq_at(self, t_s: float) -> int:
+        """The sequence number the unit will give its first sample after ``t_s``."""
+        return self._seq0 + self._count_until(t_s)
+
+    def _to_sensor(self, angles: FloatArray, v_world: tuple[float, float, float]) -> Vec:
+        n = len(angles)
+        v = (np.full(n, v_world[0]), np.full(n, v_world[1]), np.full(n, v_world[2]))
+        return _times(self._Mt, _unrot_y(angles[:, 2], _unrot_x(angles[:, 1], _unrot_z(angles[:, 0], v))))
 
     def _samples(self) -> tuple[np.ndarray, np.ndarray]:
-        end = self.physics.advance() + 1
-        if self._next is None:
-            self._next = end - 1
-        first, angles, rates = self.physics.window(self._next, end)
-        self._next = end
-        n = len(angles)
-        if n == 0:
+        present = self.physics.present_s()
+        end = self._count_until(present)
+        # samples whose interval is older than the kept history are lost, as from an overflowed buffer
+        kept = self.physics.history_start_s()
+        first = self._k
+        if kept > -math.inf:
+            first = max(first, math.ceil((kept - self.start_s) * self.true_rate_hz + 1e-9) + 1)
+        if end <= first:
             return np.zeros(0, dtype=np.int64), np.zeros((0, 9), dtype=np.int64)
-        pan, roll, tilt = angles.T
-        Rz, Rx, Ry = _rot(2, pan), _rot(0, roll), _rot(1, tilt)
-        R = Rz @ Rx @ Ry @ self._M  # sensor -> world
-        Rt = np.transpose(R, (0, 2, 1))
-        w_world = np.zeros((n, 3))
-        w_world[:, 2] = rates[:, 0]
-        w_world += np.einsum("nij,nj->ni", Rz, np.column_stack([rates[:, 1], np.zeros(n), np.zeros(n)]))
-        w_world += np.einsum("nij,nj->ni", Rz @ Rx, np.column_stack([np.zeros(n), rates[:, 2], np.zeros(n)]))
-        t = (first + np.arange(n)) * self.physics.dt
+        self._k = end
+        k = np.arange(first, end, dtype=np.int64)
+        n = len(k)
+        t = self.start_s + k * self._period_s
+        now = self.physics.angles_at(t)
+        before = self.physics.angles_at(t - self._period_s)
+        mid = 0.5 * (now + before)
+        joint_dps = (now - before) / self._period_s  # mean joint rates over each sample interval
+        # body rate on the tilt platform: Ry^T (Rx^T (pan_rate z) + roll_rate x) + tilt_rate y
+        zero = np.zeros(n)
+        w = _unrot_x(mid[:, 1], (zero, zero, joint_dps[:, 0]))
+        w = _unrot_y(mid[:, 2], (w[0] + joint_dps[:, 1], w[1], w[2]))
+        w = _times(self._Mt, (w[0], w[1] + joint_dps[:, 2], w[2]))
         tr = self.truth
-        walk = self._gyro_bias_walk + np.cumsum(
-            self._rng.standard_normal((n, 3)) * tr.gyro_random_walk_dps * np.sqrt(self.physics.dt), axis=0)
-        self._gyro_bias_walk = walk[-1]
-        out = []
-        for c, sensor, extra in (
-            (Rt @ self._g_world, tr.accel, 0.0),
-            (np.einsum("nij,nj->ni", Rt, w_world), tr.gyro, t[:, None] * np.asarray(tr.gyro_drift_dps_per_s) + walk),
-            (Rt @ self._B_world, tr.mag, 0.0),
+        tau = t - self.start_s
+        steps = self._walk_rng.standard_normal((n, 3)) * (tr.gyro_random_walk_dps * math.sqrt(self._period_s))
+        walk = np.cumsum(np.vstack([self._walk, steps]), axis=0)[1:]  # sequential: chunks add up the same
+        self._walk = walk[-1]
+        drift = [tau * tr.gyro_drift_dps_per_s[i] + tr.gyro_warmup_dps[i] * (1.0 - np.exp(-tau / tr.gyro_warmup_tau_s))
+                 + walk[:, i] for i in range(3)]
+        out = np.empty((n, 9), dtype=np.int64)
+        for col, kind, c, extra in (
+            (0, "accel", self._to_sensor(now, self._g_world), (0.0, 0.0, 0.0)),
+            (3, "gyro", w, drift),
+            (6, "mag", self._to_sensor(now, self._B_world), (0.0, 0.0, 0.0)),
         ):
-            noisy = c + sensor.b + extra + self._rng.standard_normal((n, 3)) * sensor.noise_sd
-            raw = np.linalg.solve(sensor.K, noisy.T).T
-            out.append(np.clip(np.rint(raw), *sensor.range))
-        return first + np.arange(n, dtype=np.int64), np.hstack(out).astype(np.int64)
+            sensor = getattr(tr, kind)
+            noise = self._noise[kind].standard_normal((n, 3)) * sensor.noise_sd
+            noisy = tuple(c[i] + sensor.bias[i] + extra[i] + noise[:, i] for i in range(3))
+            raw = _times(self._Kinv[kind], noisy)  # u = K^-1 (c + b)
+            for i in range(3):
+                out[:, col + i] = np.clip(np.rint(raw[i]), *sensor.range)
+        return self._seq0 + k, out
 
     def _encode(self, seq: np.ndarray, data: np.ndarray) -> bytes:
         parts: list[bytes] = []
@@ -104,6 +163,11 @@ class FakeImu:
                         cells.append(str(row[VALUE_COLUMNS.index(name)]))
                 parts.append((fmt.delimiter.join(cells) + "\n").encode())
         return b"".join(parts)
+
+    def read_samples(self) -> tuple[np.ndarray, np.ndarray]:
+        """The samples made since the last read: sequence numbers and the nine raw counts."""
+        with self._lock:
+            return self._samples()
 
     def read_available(self) -> bytes:
         with self._lock:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+from collections import deque
 from dataclasses import dataclass, field
 
 from stations.maestro import protocol as p
@@ -12,6 +13,8 @@ from stations.sim.physics import GimbalPhysics
 _ARGS = {p.SET_TARGET: 3, p.SET_SPEED: 3, p.SET_ACCELERATION: 3, p.GET_POSITION: 1,
          p.GET_MOVING_STATE: 0, p.GET_ERRORS: 0, p.GO_HOME: 0}
 _PROTOCOL_ERROR = 1 << p.ERROR_BITS.index("serial_protocol_error")
+#: Commands remembered for tests and inspection: the latest ones only, so a long run stays bounded.
+COMMANDS_KEPT = 512
 
 
 @dataclass
@@ -71,7 +74,7 @@ class FakeMaestro:
         self._out = bytearray()
         self._lock = threading.Lock()
         self.answering = True
-        self.commands_seen: list[tuple[int, bytes]] = []
+        self.commands_seen: deque[tuple[int, bytes]] = deque(maxlen=COMMANDS_KEPT)
 
     def hang(self) -> None:
         """Stop answering, as a Maestro that lost power or USB does."""

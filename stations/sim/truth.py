@@ -1,6 +1,13 @@
-"""The simulated units' true sensor parameters and the environment they sit in."""
+"""The simulated units' true sensor parameters and the environment they sit in.
+
+Everything the fake IMU does to a unit's samples is written here, so the truth file is the whole truth:
+the gains and biases of eq. 1, and what the fits do not model (gyro bias drift with a warm-up, the
+sample-rate error of the unit's oscillator, a unit sitting rotated in its slot).
+"""
 
 from __future__ import annotations
+
+from typing import Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -30,12 +37,24 @@ class SensorTruth(_Model):
 
 
 class UnitTruth(_Model):
+    """One unit. ``gyro.bias`` is the gyro bias when the unit is put in its slot (the start of its run);
+    afterwards it drifts: ``b(t) = bias + drift t + warmup (1 - exp(-t / tau)) + random walk``."""
+
     accel: SensorTruth
     gyro: SensorTruth
     mag: SensorTruth
-    #: Gyro bias drift, deg/s per s (linear, as eq. 8 assumes, plus a small random walk).
+    #: Linear gyro bias drift, deg/s per s (what eq. 8 interpolates exactly).
     gyro_drift_dps_per_s: list[float] = [0.0, 0.0, 0.0]
+    #: Exponential warm-up of the gyro bias (deg/s, reached after a few ``gyro_warmup_tau_s``): a drift
+    #: eq. 8's straight line does not follow exactly.
+    gyro_warmup_dps: list[float] = [0.0, 0.0, 0.0]
+    gyro_warmup_tau_s: float = Field(default=40.0, gt=0)
     gyro_random_walk_dps: float = 0.0
+    #: The unit's sample rate is the nominal rate times ``1 + rate_error_ppm * 1e-6`` (its oscillator);
+    #: it still reports the nominal rate.
+    rate_error_ppm: float = 0.0
+    #: How the unit sits in its slot, on top of the gimbal's ``mounting_deg`` (fixed-axis x, y, z degrees).
+    mounting_error_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 class Environment(_Model):
@@ -53,7 +72,8 @@ class UnitSpread(_Model):
     gyro_counts_per_dps: float = 65.5  # +-500 deg/s, 16 bit
     mag_counts_per_field: float = 534.0  # 0.49 G at 1090 LSB/G
     gain_spread: float = 0.03  # relative sd of each gain
-    cross_axis: float = 0.0  # sd of off-diagonal gain terms, relative
+    #: sd of the off-diagonal gain terms, relative to the nominal gain (symmetric: cross-axis sensitivity)
+    cross_axis: float = 0.002
     accel_bias_sd_mps2: float = 0.25
     gyro_bias_sd_dps: float = 2.0
     mag_bias_sd: float = 0.3  # hard iron, field units
@@ -61,7 +81,13 @@ class UnitSpread(_Model):
     gyro_noise_dps: float = 0.11  # 0.01 deg/s/sqrt(Hz)
     mag_noise: float = 0.006  # ~3 mG
     gyro_drift_sd_dps_per_s: float = 0.005
+    #: sd of the gyro bias warm-up amplitude and its time constant: over a 6 s rotation window its
+    #: curvature moves the integral by well under 1e-5 of the angle.
+    gyro_warmup_sd_dps: float = 0.2
+    gyro_warmup_tau_s: float = 40.0
     gyro_random_walk_dps: float = 0.0005
+    #: sd of the units' sample-rate error (crystal tolerance), ppm.
+    rate_error_sd_ppm: float = 30.0
 
 
 def random_unit(rng: np.random.Generator, spread: UnitSpread, env: Environment) -> UnitTruth:
@@ -85,5 +111,15 @@ def random_unit(rng: np.random.Generator, spread: UnitSpread, env: Environment) 
                         bias=(spread.mag_bias_sd * rng.standard_normal(3)).tolist(),
                         noise_sd=spread.mag_noise, range=(-2048, 2047)),
         gyro_drift_dps_per_s=(spread.gyro_drift_sd_dps_per_s * rng.standard_normal(3)).tolist(),
+        gyro_warmup_dps=(spread.gyro_warmup_sd_dps * rng.standard_normal(3)).tolist(),
+        gyro_warmup_tau_s=spread.gyro_warmup_tau_s,
         gyro_random_walk_dps=spread.gyro_random_walk_dps,
+        rate_error_ppm=float(spread.rate_error_sd_ppm * rng.standard_normal()),
     )
+
+
+def calibration_truth(truth: UnitTruth) -> dict[str, Any]:
+    """The unit's true eq. 1 parameters as calibration.json states them: per sensor ``gain`` (3x3, output
+    units per count) and ``bias`` (``b``, output units; the gyro's at the start of the run)."""
+    return {kind: {"gain": s.gain, "bias": s.bias}
+            for kind, s in (("accel", truth.accel), ("gyro", truth.gyro), ("mag", truth.mag))}

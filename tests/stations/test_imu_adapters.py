@@ -10,6 +10,7 @@ from stations.gimbal import GimbalConfig
 from stations.imu.config import open_imu
 from stations.imu.framed import FRAME_BYTES, FrameDecoder, FrameFormat, crc16, encode_frame
 from stations.imu.line import LineFormat, parse_line
+from stations.sim.truth import UnitSpread
 from stations.sim.world import SimConfig, SimWorld
 from tests.stations.conftest import ManualClock
 
@@ -59,7 +60,9 @@ def test_frame_decoder_resyncs_over_garbage_and_bad_crc() -> None:
 
 @pytest.mark.parametrize("adapter", [LineFormat(), FrameFormat()], ids=["line", "framed"])
 def test_garbage_is_counted_and_skipped(adapter: LineFormat | FrameFormat, manual_clock: ManualClock) -> None:
-    world = SimWorld("adapters", SimConfig(garbage_every=50), GimbalConfig(), {0: adapter}, manual_clock).register()
+    exact_rate = UnitSpread(rate_error_sd_ppm=0.0)  # 256 samples per simulated second exactly
+    world = SimWorld("adapters", SimConfig(garbage_every=50, spread=exact_rate), GimbalConfig(), {0: adapter},
+                     manual_clock).register()
     try:
         imu = open_imu("linecalsim://adapters/imu0", adapter)
         imu.read_available()  # the device starts streaming

@@ -74,7 +74,7 @@ def test_angles_outside_the_range_are_refused_not_clamped(fake: tuple[FakeMaestr
     gimbal = Gimbal(GimbalConfig(), driver, ScaledClock(20.0))
     with pytest.raises(AngleOutOfRangeError, match=r"tilt angle 95 deg is outside the axis range -90\.\.90"):
         gimbal.command(Pose(tilt_deg=95))
-    assert maestro.commands_seen == []  # nothing moved
+    assert not maestro.commands_seen  # nothing moved
     driver.close()
 
 

@@ -1,0 +1,94 @@
+"""Named faults of the simulated station, for tests and demonstrations (the ``faults`` list of
+``[simulator]``). Each is a physical misbehaviour of the hardware, never a branch in the agent:
+
+- ``servo-short``: an obstruction stops the servo ``short_deg`` before its target on every move of
+  ``gimbal_axis`` spanning at least ``min_span_deg`` (by default the pan axis's 180 deg z rotation turns
+  150 deg), while the Maestro's pulse reaches the target and reports it;
+- ``moved-pose``: a loose axis at one pose of the grid: every time the gimbal is sent to ``pose`` (or
+  the first ``visits`` times), the platform swings by ``amplitude_deg`` about ``gimbal_axis`` and back,
+  ``after_s`` after the pulses arrive (inside the dwell that follows the settle time) for ``duration_s``;
+- ``rate-error``: the unit in ``slot`` samples ``fraction`` faster than its nominal rate (2 %), which it
+  still reports;
+- ``mounted-rotated``: the unit in ``slot`` sits rotated by ``rotation_deg`` (fixed-axis x, y, z; 90 deg
+  about z by default) in its slot, while the station configuration says it is mounted as usual;
+- ``lag``: the agent stalls: simulated time jumps by ``lag_s`` inside the agent's next sleep after a
+  move of ``gimbal_axis`` spanning at least ``min_span_deg`` starts (by default during the z rotation's
+  move), as when a real agent's thread is starved while the hardware goes on. Needs the in-process
+  virtual clock.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from shared.wire.messages import Pose
+
+GimbalAxis = Literal["pan", "roll", "tilt"]
+
+
+class _Fault(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class ServoShort(_Fault):
+    name: Literal["servo-short"] = "servo-short"
+    gimbal_axis: GimbalAxis = "pan"
+    short_deg: float = Field(default=30.0, gt=0)
+    min_span_deg: float = Field(default=120.0, gt=0)
+
+
+class MovedPose(_Fault):
+    name: Literal["moved-pose"] = "moved-pose"
+    pose: Pose = Pose(roll_deg=45.0, tilt_deg=45.0)
+    gimbal_axis: GimbalAxis = "roll"
+    amplitude_deg: float = Field(default=3.0, gt=0)
+    after_s: float = Field(default=0.6, ge=0)
+    duration_s: float = Field(default=0.4, gt=0)
+    #: How many visits of the pose swing (0: every one).
+    visits: int = Field(default=0, ge=0)
+
+
+class RateError(_Fault):
+    name: Literal["rate-error"] = "rate-error"
+    slot: int = Field(default=0, ge=0)
+    fraction: float = Field(default=0.02, gt=-0.5, lt=0.5)
+
+
+class MountedRotated(_Fault):
+    name: Literal["mounted-rotated"] = "mounted-rotated"
+    slot: int = Field(default=0, ge=0)
+    rotation_deg: tuple[float, float, float] = (0.0, 0.0, 90.0)
+
+
+class Lag(_Fault):
+    name: Literal["lag"] = "lag"
+    lag_s: float = Field(default=5.0, gt=0)
+    gimbal_axis: GimbalAxis = "pan"
+    min_span_deg: float = Field(default=120.0, gt=0)
+
+
+Fault = Annotated[ServoShort | MovedPose | RateError | MountedRotated | Lag, Field(discriminator="name")]
+
+_BY_NAME: dict[str, type[ServoShort | MovedPose | RateError | MountedRotated | Lag]] = {
+    "servo-short": ServoShort, "moved-pose": MovedPose, "rate-error": RateError,
+    "mounted-rotated": MountedRotated, "lag": Lag,
+}
+FAULT_NAMES: tuple[str, ...] = tuple(_BY_NAME)
+
+
+def fault_named(name: str, slot: int = 0) -> ServoShort | MovedPose | RateError | MountedRotated | Lag:
+    """The named fault with its defaults; ``slot`` for the faults of one unit."""
+    try:
+        cls = _BY_NAME[name]
+    except KeyError:
+        raise ValueError(f"unknown fault {name!r}; the simulator knows {', '.join(FAULT_NAMES)}") from None
+    if cls in (RateError, MountedRotated):
+        return cls(slot=slot)
+    return cls()
+
+
+def fault_slot(fault: ServoShort | MovedPose | RateError | MountedRotated | Lag) -> int | None:
+    """The slot a fault of one unit affects; None for a fault of the gimbal (every unit on it)."""
+    return fault.slot if isinstance(fault, RateError | MountedRotated) else None
