@@ -4,6 +4,12 @@ A run publishes ``RunStarted``, one ``Segment`` per static pose and three per gy
 before, rotation, still after), then ``RunCompleted`` with the number of sample blocks per slot. Any
 device error aborts the run with ``RunAborted`` and its reason; a run is never reported complete
 unless every segment was measured.
+
+Each segment carries the station clock at its first and end marks and how long it was expected to last,
+so the solver can check durations and sample rates. A static pose, and the still windows of a rotation,
+must be still: the spread of each slot's raw gyro and accelerometer samples is checked against the
+``[stillness]`` limits; a segment that moved is measured once more, and if it moves again the run is
+aborted with the pose, the slot and the figures.
 """
 
 from __future__ import annotations
@@ -34,13 +40,32 @@ from stations.gimbal import Gimbal
 from stations.imu.base import ImuSource
 from stations.maestro.driver import ServoController
 from stations.publisher import StationPublisher
-from stations.reader import SlotReader
-from stations.routine import GridStep, RotationStep, Routine, rotation_sign
+from stations.reader import SegmentStats, SlotReader
+from stations.routine import GridStep, RotationStep, Routine, _axis_dps, rotation_sign
 
 log = logging.getLogger("linecal.station")
 
+
+class NotStillError(LinecalError):
+    """A unit moved during a segment that must be still, in both measurements of it."""
+
+
 def _utc() -> str:
     return datetime.now(UTC).isoformat(timespec="milliseconds")
+
+
+def _angles(pose: Pose) -> str:
+    return f"pan {pose.pan_deg:g}, roll {pose.roll_deg:g}, tilt {pose.tilt_deg:g} deg"
+
+
+@dataclass(frozen=True)
+class _Mark:
+    """A segment boundary: the station clock, each slot's next sequence number and the statistics of the
+    samples since the mark before."""
+
+    t_s: float
+    seq: dict[int, int]
+    stats: dict[int, SegmentStats]
 
 
 @dataclass(frozen=True)
@@ -117,32 +142,71 @@ class StationAgent:
             self._check_abort()
 
     # -- segments ------------------------------------------------------------------------------------
-    def _marks(self) -> dict[int, int]:
-        return {slot: r.mark() for slot, r in self.readers.items()}
+    def _mark(self) -> _Mark:
+        marks = {slot: r.mark() for slot, r in self.readers.items()}
+        # the clock is read as the marks are taken: what the devices had sent by now
+        return _Mark(self.clock.now(), {s: m[0] for s, m in marks.items()}, {s: m[1] for s, m in marks.items()})
 
-    def _segment(self, run_id: str, kind: SegmentKind, pose: Pose, first: dict[int, int],
-                 rotation: tuple[str, float] | None = None) -> dict[int, int]:
-        """Publish the segment from ``first`` to now; returns its end, where a following segment starts."""
-        end = self._marks()
-        for slot in first:
-            if end[slot] <= first[slot]:
+    def _check_samples(self, kind: SegmentKind, pose: Pose, first: _Mark, end: _Mark) -> None:
+        for slot in first.seq:
+            if end.seq[slot] <= first.seq[slot]:
                 raise DeviceError(f"IMU slot {slot} delivered no samples during a {kind.value} segment at {pose}; "
                                   "check its cable and that it streams.")
+
+    def _moving(self, end: _Mark) -> list[str]:
+        """Per slot, what shows the unit was not still during the segment that ended at ``end``."""
+        lim = self.config.stillness
+        found = []
+        for slot, st in sorted(end.stats.items()):
+            if st.count < 2:
+                continue
+            parts = []
+            for what, sd, limit in (("gyro", st.sd[3:6], lim.gyro_sd_max_counts),
+                                    ("accelerometer", st.sd[0:3], lim.accel_sd_max_counts)):
+                if float(sd.max()) > limit:
+                    parts.append(f"{what} sd {' '.join(f'{v:.1f}' for v in sd)} counts (x y z; limit {limit:g})")
+            if parts:
+                found.append(f"slot {slot}: " + ", ".join(parts))
+        return found
+
+    def _segment(self, run_id: str, kind: SegmentKind, pose: Pose, first: _Mark, end: _Mark, expected_s: float | None,
+                 rotation: tuple[str, float] | None = None) -> None:
+        """Publish the segment from ``first`` to ``end``."""
+        self._check_samples(kind, pose, first, end)
         self.publisher.event(Segment(
             run_id=run_id, index=self._segments_done, step=self._step, kind=kind, pose=pose,
             rotation_axis=rotation[0] if rotation else None,  # type: ignore[arg-type]
             rotation_angle_deg=rotation[1] if rotation else None,
-            ranges=[SlotRange(slot=s, first_seq=first[s], end_seq=end[s]) for s in sorted(first)],
+            ranges=[SlotRange(slot=s, first_seq=first.seq[s], end_seq=end.seq[s]) for s in sorted(first.seq)],
+            t_first_s=first.t_s, t_end_s=end.t_s, expected_s=expected_s,
         ))
         self._segments_done += 1
-        return end
+
+    def _not_still(self, where: str, first_try: list[str], again: list[str]) -> NotStillError:
+        return NotStillError(
+            f"{where} was not still, measured twice: first {'; '.join(first_try)}; again {'; '.join(again)}. "
+            "The gimbal moves during the dwell: check its axes for play or a loose unit, or vibration near it "
+            "(the limits are the [stillness] section of the station file).")
 
     def _grid(self, run_id: str, step: GridStep) -> None:
-        for pose in step.poses():
-            here = self._move(pose, "static")
-            first = self._marks()
-            self._wait(step.dwell_s)
-            self._segment(run_id, SegmentKind.STATIC, here, first)
+        poses = step.poses()
+        for index, pose in enumerate(poses):
+            moved: list[str] = []
+            for attempt in range(2):  # a pose found moving is measured once more
+                here = self._move(pose, "static")
+                first = self._mark()
+                self._wait(step.dwell_s)
+                end = self._mark()
+                self._check_samples(SegmentKind.STATIC, here, first, end)
+                moving = self._moving(end)
+                if not moving:
+                    self._segment(run_id, SegmentKind.STATIC, here, first, end, step.dwell_s)
+                    break
+                where = f"static pose {index} of {len(poses)} in step {self._step} ({_angles(pose)})"
+                if attempt:
+                    raise self._not_still(where, moved, moving)
+                moved = moving
+                log.warning("%s moved during its dwell (%s); measuring it again", where, "; ".join(moving))
 
     def _rotation(self, run_id: str, step: RotationStep) -> None:
         sign = rotation_sign(step, self.config.gimbal.mounting_deg)
@@ -151,15 +215,45 @@ class StationAgent:
         end_q = ax.to_qus(step.end_deg, step.gimbal_axis)
         angle = sign * (ax.to_deg(end_q) - ax.to_deg(start_q))  # what the quantised targets really turn
         rotation = (step.axis, angle)
-        start = self._move(step.start_pose(), "still")
-        first = self._marks()
-        self._wait(step.still_s)
-        # the three segments are contiguous: each starts where the one before it ended
-        first = self._segment(run_id, SegmentKind.STILL_BEFORE, start, first, rotation)
-        end = self._move(step.end_pose(), f"rotation {step.axis}")
-        first = self._segment(run_id, SegmentKind.ROTATION, end, first, rotation)
-        self._wait(step.still_s)
-        self._segment(run_id, SegmentKind.STILL_AFTER, end, first, rotation)
+        move_s = self.expected_move_s(step.gimbal_axis, abs(ax.to_deg(end_q) - ax.to_deg(start_q)))
+        moved: list[str] = []
+        for attempt in range(2):  # a rotation whose still windows moved is measured once more
+            start = self._move(step.start_pose(), "still")
+            m0 = self._mark()
+            self._wait(step.still_s)
+            m1 = self._mark()
+            self._check_samples(SegmentKind.STILL_BEFORE, start, m0, m1)
+            moving = self._moving(m1)
+            where = f"the still window before rotation {step.axis} in step {self._step} ({_angles(step.start_pose())})"
+            if not moving:
+                # the three segments are contiguous: each starts where the one before it ended
+                end = self._move(step.end_pose(), f"rotation {step.axis}")
+                m2 = self._mark()
+                self._check_samples(SegmentKind.ROTATION, end, m1, m2)
+                self._wait(step.still_s)
+                m3 = self._mark()
+                self._check_samples(SegmentKind.STILL_AFTER, end, m2, m3)
+                moving = self._moving(m3)
+                where = f"the still window after rotation {step.axis} in step {self._step} ({_angles(step.end_pose())})"
+                if not moving:
+                    self._segment(run_id, SegmentKind.STILL_BEFORE, start, m0, m1, step.still_s, rotation)
+                    self._segment(run_id, SegmentKind.ROTATION, end, m1, m2, move_s, rotation)
+                    self._segment(run_id, SegmentKind.STILL_AFTER, end, m2, m3, step.still_s, rotation)
+                    return
+            if attempt:
+                raise self._not_still(where, moved, moving)
+            moved = moving
+            log.warning("%s was not still (%s); measuring the rotation again", where, "; ".join(moving))
+
+    def expected_move_s(self, gimbal_axis: str, span_deg: float) -> float | None:
+        """How long a move of ``span_deg`` on the axis should take, from Set Target to the end of the settle
+        time: the Maestro's pulse ramp at the axis speed, the settle time and one poll. None without a
+        speed limit (the servo's own slew rate is not configured)."""
+        dps = _axis_dps(self.config.gimbal, gimbal_axis)
+        if dps is None:
+            return None
+        g = self.config.gimbal
+        return span_deg / dps + g.settle_s + g.poll_s
 
     def _wait_for_solver(self) -> None:
         waited = 0.0

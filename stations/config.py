@@ -40,6 +40,17 @@ class SlotConfig(_Model):
     block_samples: int = Field(default=128, ge=1, le=65536)
 
 
+class StillnessConfig(_Model):
+    """How still a unit must be in a static pose and the still windows of a gyro rotation: the standard
+    deviation of each raw channel about the segment's mean, raw counts. The defaults suit 16-bit MEMS
+    (MPU-9250 class: white noise about 7 gyro counts at +-500 deg/s, 55 accelerometer counts at +-2 g):
+    a part four times noisier passes, a platform that swings by half a degree during a 1 s dwell does
+    not (the gyro sees it; the accelerometer limit catches a swing of about 6 deg, or vibration)."""
+
+    gyro_sd_max_counts: float = Field(default=50.0, gt=0)
+    accel_sd_max_counts: float = Field(default=300.0, gt=0)
+
+
 class StationConfig(_Model):
     station: str
     line: str = "line"
@@ -49,6 +60,7 @@ class StationConfig(_Model):
     slots: list[SlotConfig] = Field(min_length=1)
     #: Path of a routine TOML file (relative to the station file), or the report's routine by default.
     routine_file: Path | None = None
+    stillness: StillnessConfig = StillnessConfig()
     simulator: SimConfig | None = None
 
     @field_validator("station", "line")

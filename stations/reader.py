@@ -1,17 +1,23 @@
-"""One thread per IMU slot: reads the adapter continuously and publishes the run's samples in blocks."""
+"""One thread per IMU slot: reads the adapter continuously and publishes the run's samples in blocks.
+
+The reader also keeps running statistics of the raw channels since the last mark (count, mean, sum of
+squared deviations), so the agent can tell whether a unit was still during a segment without holding
+its samples.
+"""
 
 from __future__ import annotations
 
 import logging
 import threading
 from collections.abc import Callable
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from shared.errors import LinecalError
 from shared.wire.samples import SampleBlockHeader
 from stations.clock import Clock
-from stations.imu.base import ImuSource
+from stations.imu.base import N_VALUES, ImuSource
 
 log = logging.getLogger("linecal.station")
 
@@ -19,6 +25,42 @@ log = logging.getLogger("linecal.station")
 _POLL_S = 0.002
 
 BlockSink = Callable[[SampleBlockHeader, np.ndarray, np.ndarray], None]
+
+
+@dataclass(frozen=True)
+class SegmentStats:
+    """The raw samples of one segment, per channel (ax ay az gx gy gz mx my mz): count, mean and standard
+    deviation about the mean (raw counts; 0 with fewer than two samples)."""
+
+    count: int
+    mean: np.ndarray
+    sd: np.ndarray
+
+
+@dataclass
+class RunningStats:
+    """Welford's running mean and M2, merged a block at a time (Chan et al.), for the nine channels."""
+
+    count: int = 0
+    mean: np.ndarray = field(default_factory=lambda: np.zeros(N_VALUES))
+    m2: np.ndarray = field(default_factory=lambda: np.zeros(N_VALUES))
+
+    def add(self, data: np.ndarray) -> None:
+        n_b = len(data)
+        if n_b == 0:
+            return
+        x = np.asarray(data, dtype=float)
+        mean_b = x.mean(axis=0)
+        m2_b = ((x - mean_b) ** 2).sum(axis=0)
+        n = self.count + n_b
+        delta = mean_b - self.mean
+        self.mean = self.mean + delta * (n_b / n)
+        self.m2 = self.m2 + m2_b + delta**2 * (self.count * n_b / n)
+        self.count = n
+
+    def snapshot(self) -> SegmentStats:
+        sd = np.sqrt(self.m2 / (self.count - 1)) if self.count > 1 else np.zeros(N_VALUES)
+        return SegmentStats(self.count, self.mean.copy(), sd)
 
 
 class SlotReader:
@@ -40,6 +82,7 @@ class SlotReader:
         self._pending_data: list[np.ndarray] = []
         self._pending_n = 0
         self._first_seen = threading.Event()
+        self._stats = RunningStats()
         self.error: str | None = None
         self._thread = threading.Thread(target=self._loop, name=f"imu slot {slot}", daemon=True)
 
@@ -68,6 +111,7 @@ class SlotReader:
                 return False
             self._first_seen.set()
             self._next_seq = int(block.seq[-1]) + 1
+            self._stats.add(block.data)
             if self._run is None:
                 return True  # between runs the device keeps streaming; nothing is published
             self._pending_seq.append(block.seq)
@@ -92,8 +136,9 @@ class SlotReader:
         self._blocks += 1
         self._sink(header, seq, data)
 
-    def mark(self) -> int:
-        """The device sequence number of the next sample: a segment boundary.
+    def mark(self) -> tuple[int, SegmentStats]:
+        """The device sequence number of the next sample, a segment boundary, and the statistics of the
+        samples since the previous mark (which start again from here).
 
         Everything the device has sent so far is read first, so the boundary is now, not the time of the
         reader's last pass.
@@ -104,7 +149,9 @@ class SlotReader:
             self.error = f"IMU slot {self.slot}: {exc}"
             self._on_error(self.error)
         with self._lock:
-            return self._next_seq
+            stats = self._stats.snapshot()
+            self._stats = RunningStats()
+            return self._next_seq, stats
 
     def begin_run(self, run_id: str, serial: str) -> None:
         with self._lock:

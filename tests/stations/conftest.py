@@ -1,8 +1,23 @@
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
 
+import numpy as np
 import pytest
+
+from shared.wire.messages import GimbalState, RunAborted, RunCompleted, RunStarted, Segment
+from shared.wire.samples import SampleBlockHeader
+from stations.agent import StationAgent
+from stations.clock import VirtualClock
+from stations.config import MaestroConfig, SlotConfig, StationConfig, StillnessConfig
+from stations.imu.config import open_imu
+from stations.imu.framed import FrameFormat
+from stations.imu.line import LineFormat
+from stations.maestro.driver import MaestroDriver
+from stations.routine import Routine
+from stations.sim.world import SimConfig, SimWorld
 
 
 class ManualClock:
@@ -28,3 +43,92 @@ class ManualClock:
 @pytest.fixture
 def manual_clock() -> ManualClock:
     return ManualClock()
+
+
+@dataclass
+class RecordingPublisher:
+    """Stands in for the bus: keeps every block and event the agent publishes."""
+
+    blocks: dict[int, list[tuple[np.ndarray, np.ndarray]]] = field(default_factory=dict)
+    events: list[RunStarted | Segment | RunCompleted | RunAborted] = field(default_factory=list)
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def solver_present(self, timeout_s: float = 2.0) -> bool:
+        return True
+
+    def samples(self, header: SampleBlockHeader, seq: np.ndarray, data: np.ndarray) -> None:
+        with self._lock:
+            self.blocks.setdefault(header.slot, []).append((seq.copy(), data.copy()))
+
+    def event(self, event: RunStarted | Segment | RunCompleted | RunAborted) -> None:
+        self.events.append(event)
+
+    def state(self, state: GimbalState) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+    def segments(self) -> list[Segment]:
+        return [e for e in self.events if isinstance(e, Segment)]
+
+    def raw(self, slot: int) -> tuple[np.ndarray, np.ndarray]:
+        """Every published sample of the slot, in order: sequence numbers and raw counts."""
+        with self._lock:
+            parts = self.blocks.get(slot, [])
+            return (np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]))
+
+
+@dataclass
+class SimAgent:
+    agent: StationAgent
+    world: SimWorld
+    clock: VirtualClock
+    publisher: RecordingPublisher
+
+
+def short_routine(dwell_s: float = 0.5, still_s: float = 1.0) -> Routine:
+    """Four poses (one of them the ``moved-pose`` default) and a 180 deg rotation about x and z."""
+    from stations.routine import GridStep, RotationStep
+
+    return Routine(name="short", steps=[
+        GridStep(roll_deg=[0.0, 45.0], tilt_deg=[0.0, 45.0], dwell_s=dwell_s),
+        RotationStep(axis="x", gimbal_axis="roll", start_deg=-90, end_deg=90, still_s=still_s),
+        RotationStep(axis="z", gimbal_axis="pan", start_deg=-90, end_deg=90, still_s=still_s),
+    ])
+
+
+@pytest.fixture
+def sim_agent() -> Iterator[Callable[..., SimAgent]]:
+    """A station agent with its real drivers on a simulated gimbal, publishing to a recorder (no bus)."""
+    made: list[tuple[SimAgent, SimWorld]] = []
+    count = 0
+
+    def make(routine: Routine | None = None, *, time_scale: float = 2000.0, block_samples: int = 128,
+             stillness: StillnessConfig | None = None, **sim: object) -> SimAgent:
+        nonlocal count
+        count += 1
+        name = f"agent{count}"
+        config = StationConfig(
+            station=name, maestro=MaestroConfig(port=f"linecalsim://{name}/maestro", timeout_s=1.0),
+            slots=[SlotConfig(slot=0, port=f"linecalsim://{name}/imu0", block_samples=block_samples),
+                   SlotConfig(slot=1, port=f"linecalsim://{name}/imu1", adapter=FrameFormat(),
+                              block_samples=block_samples)],
+            stillness=stillness or StillnessConfig(),
+            simulator=SimConfig(time_scale=time_scale, **sim),  # type: ignore[arg-type]
+        )
+        assert config.simulator is not None
+        clock = VirtualClock(time_scale)
+        adapters: dict[int, LineFormat | FrameFormat] = {s.slot: s.adapter for s in config.slots}
+        world = SimWorld(name, config.simulator, config.gimbal, adapters, clock).register()
+        servos = MaestroDriver(config.maestro.port, timeout_s=config.maestro.timeout_s)
+        imus = {s.slot: open_imu(s.port, s.adapter) for s in config.slots}
+        pub = RecordingPublisher()
+        agent = StationAgent(config, servos, imus, pub, clock, routine or short_routine())  # type: ignore[arg-type]
+        made.append((SimAgent(agent, world, clock, pub), world))
+        return made[-1][0]
+
+    yield make
+    for sa, world in made:
+        sa.agent.close()
+        world.unregister()
