@@ -1,4 +1,9 @@
-"""``linecal demo``: a whole line in one process, with live progress and a summary against the truth."""
+"""``linecal demo``: a whole line in one process, with live progress and a summary against the truth.
+
+``--fault NAME`` injects one of the simulator's named faults into gimbal-01 (into its slot 0 for a
+fault of one unit); the demo then succeeds when exactly the units the fault affects are not PASS and
+every other unit passes. The simulator's truth is written to ``<out>/sim-truth.json``.
+"""
 
 from __future__ import annotations
 
@@ -12,16 +17,64 @@ from typing import Any
 
 import numpy as np
 
+#: The simulator's named faults, as ``stations.sim.faults.FAULT_NAMES`` (a test keeps them equal). Not
+#: imported: every ``linecal`` command registers this parser, and the services import little at start.
+FAULTS = ("servo-short", "moved-pose", "rate-error", "mounted-rotated", "lag")
+#: The station the demo's fault goes into, and the slot of a fault of one unit.
+FAULTY_STATION = "gimbal-01"
+FAULTY_SLOT = 0
+
+Unit = tuple[str, int]  # (station, slot)
+
 
 def register(sub: Any) -> None:
     d = sub.add_parser("demo", help="run a simulated line in-process: router, stations, solver, results")
     d.add_argument("--stations", type=int, default=4, help="simulated gimbals (default 4)")
     d.add_argument("--slots", type=int, default=2, help="IMUs per gimbal (default 2)")
-    d.add_argument("--time-scale", type=float, default=25.0, help="simulated seconds per real second (default 25)")
+    d.add_argument("--time-scale", type=float, default=25.0,
+                   help="simulated seconds per real second at most (default 25); a busy machine is slower, "
+                        "the data are the same")
     d.add_argument("--out", type=Path, default=Path("linecal-out"), help="results directory (default linecal-out)")
     d.add_argument("--seed", type=int, default=1)
     d.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    d.add_argument("--fault", choices=FAULTS, default=None,
+                   help=f"inject a simulator fault into {FAULTY_STATION} (slot {FAULTY_SLOT} for rate-error and "
+                        "mounted-rotated); the demo then succeeds when exactly the affected units fail")
     d.set_defaults(handler=_run_demo)
+
+
+def affected_units(fault: str | None, station: str, slots: int) -> set[Unit]:
+    """The units a fault injected into ``station`` should make fail: one slot's, or all the gimbal's."""
+    from stations.sim.faults import fault_named, fault_slot
+
+    if fault is None:
+        return set()
+    slot = fault_slot(fault_named(fault, FAULTY_SLOT))
+    return {(station, slot)} if slot is not None else {(station, s) for s in range(slots)}
+
+
+def judge(passed: dict[Unit, bool], affected: set[Unit], fault: str | None) -> tuple[bool, str]:
+    """Did the line catch what it should: every unit PASS without a fault; with one, exactly the affected
+    units not PASS. Returns the verdict and a sentence saying so."""
+    failed = {u for u, ok in passed.items() if not ok}
+
+    def names(units: set[Unit]) -> str:
+        return ", ".join(f"{st} slot {slot}" for st, slot in sorted(units)) or "none"
+
+    if fault is None:
+        if not failed:
+            return True, "all units PASS"
+        return False, f"NOT all units passed ({names(failed)}): see the table above"
+    if failed == affected:
+        return True, (f"fault {fault}: exactly the affected unit(s) ({names(affected)}) did not pass and every "
+                      "other unit passed")
+    missed, extra = affected - failed, failed - affected
+    parts = []
+    if missed:
+        parts.append(f"not caught: {names(missed)} passed")
+    if extra:
+        parts.append(f"unaffected unit(s) failed: {names(extra)}")
+    return False, f"fault {fault}: {'; '.join(parts)}"
 
 
 def _bar(frac: float, width: int = 24) -> str:
@@ -59,8 +112,8 @@ def _run_demo(args: argparse.Namespace) -> int:
     import logging
 
     from linecal.inprocess import InProcessLine
-    from shared.records import Verdict
     from shared.wire.results import RunReport
+    from stations.sim.faults import fault_named
 
     if args.stations < 1 or args.slots < 1:
         print("linecal demo: --stations and --slots must be at least 1", file=sys.stderr)
@@ -68,13 +121,15 @@ def _run_demo(args: argparse.Namespace) -> int:
     # The services log to stdout; in the demo only warnings, so the progress stays readable.
     logging.getLogger().setLevel(logging.INFO if args.verbose else logging.WARNING)
     t_start = time.monotonic()
-    print(f"linecal demo: {args.stations} station(s) x {args.slots} IMU(s), time scale {args.time_scale:g}x, "
-          f"results in {args.out}")
+    fault_note = f", fault {args.fault} in {FAULTY_STATION}" if args.fault else ""
+    print(f"linecal demo: {args.stations} station(s) x {args.slots} IMU(s), time scale {args.time_scale:g}x"
+          f"{fault_note}, results in {args.out}")
     line = InProcessLine(args.out.resolve(), plots=not args.no_plots)
     try:
         names = [f"gimbal-{i + 1:02d}" for i in range(args.stations)]
         for i, n in enumerate(names):
-            line.add_station(n, args.slots, args.time_scale, seed=args.seed * 1000 + i)
+            faults = [fault_named(args.fault, FAULTY_SLOT)] if args.fault and n == FAULTY_STATION else []
+            line.add_station(n, args.slots, args.time_scale, seed=args.seed * 1000 + i, faults=faults)
         print(f"router on {line.endpoint}; solver and results service up; running the report's routine:")
         done = threading.Event()
         prog = threading.Thread(target=_progress, args=(line, names, done, sys.stdout.isatty()), daemon=True)
@@ -82,6 +137,8 @@ def _run_demo(args: argparse.Namespace) -> int:
         outcomes = line.run_all(close_after=True)
         done.set()
         prog.join()
+        truth_file = args.out / "sim-truth.json"
+        line.write_sim_truth(truth_file)
         print("routines done; the solver fits the units, the results service writes records and plots ...",
               flush=True)
         reports: dict[str, RunReport] = {}
@@ -97,41 +154,74 @@ def _run_demo(args: argparse.Namespace) -> int:
         answered = ("acked", "rejected")
         delivery.wait_until(lambda: sum(delivery.counters[k] for k in answered) >= n_units and not delivery.pending,
                             max(1.0, deadline - time.monotonic()))
-        ok = _summary(line, names, outcomes, reports)
+        passed, worst = _summary(line, names, outcomes, reports, args.slots)
         acked = delivery.counters["acked"]  # stored or duplicate
-        print(f"\n{acked} calibration record(s) written under {args.out}; "
+        print(f"\n{acked} calibration record(s) written under {args.out}, the simulator's truth in {truth_file}; "
               f"`linecal results list --out {args.out}` lists them. Took {time.monotonic() - t_start:.1f} s.")
-        all_pass = ok and acked == args.stations * args.slots and all(
-            u.verdict is Verdict.PASS for r in reports.values() for u in r.units)
-        print("all units PASS" if all_pass else "NOT all units passed: see the table above")
-        return 0 if all_pass else 1
+        if worst is not None:
+            print(f"largest gain error against the truth: {worst[0] * 100:.3f} % ({worst[1]})")
+        ok, message = judge(passed, affected_units(args.fault, FAULTY_STATION, args.slots), args.fault)
+        if acked != n_units:
+            ok = False
+            message += f"; only {acked} of {n_units} fitted unit(s) have a record"
+        print(message)
+        return 0 if ok else 1
     finally:
         line.close()
 
 
-def _summary(line: Any, names: list[str], outcomes: dict[str, Any], reports: dict[str, Any]) -> bool:
+def failed_checks(line: Any, unit: Any) -> list[str]:
+    """The unit's failed checks as ``sensor.check``: from its report, or else from its stored record."""
+    from shared.records import SensorCalibration
+
+    if unit.failed_checks:
+        return list(unit.failed_checks)
+    record = line.results.store.latest(unit.unit_serial) if line.results is not None else None
+    if record is None:
+        return []
+    return [f"{kind}.{c.name}" for kind in ("accel", "mag", "gyro")
+            if isinstance(cal := getattr(record, kind), SensorCalibration) for c in cal.checks if not c.passed]
+
+
+def _summary(line: Any, names: list[str], outcomes: dict[str, Any], reports: dict[str, Any],
+             slots: int) -> tuple[dict[Unit, bool], tuple[float, str] | None]:
+    """Print one row per unit; returns whether each unit passed and the largest gain error (with where)."""
+    from shared.records import Verdict
+
     print(f"\n{'unit':<22}{'station':<11}{'verdict':<8}{'accel gain (mm/s^2/count)':<28}"
           f"{'gyro gain (mdps/count)':<26}{'accel rms':>10}{'max gain err vs truth':>23}")
-    ok = True
+    passed: dict[Unit, bool] = {}
+    worst: tuple[float, str] | None = None
     for n in names:
         rep = reports.get(n)
         if rep is None or rep.status != "fitted":
-            ok = False
             reason = rep.reason if rep else outcomes[n].reason or "no report from the solver"
-            print(f"{'-':<22}{n:<11}{'ERROR':<8}{reason}")
+            print(f"{'-':<22}{n:<11}{'ERROR':<8}run failed: {reason}")
+            passed.update({(n, s): False for s in range(slots)})
             continue
         world = line.stations[n].world
         for u in rep.units:
             truth = world.truth[u.slot]
             errs = []
-            for gain, t in ((u.accel_gain, truth.accel), (u.gyro_gain, truth.gyro), (u.mag_gain, truth.mag)):
+            for kind, gain, t in (("accel", u.accel_gain, truth.accel), ("gyro", u.gyro_gain, truth.gyro),
+                                  ("mag", u.mag_gain, truth.mag)):
                 if gain is not None and None not in gain:
-                    errs.append(np.max(np.abs(np.array(gain) / np.diag(t.K) - 1)))
+                    err = np.abs(np.array(gain) / np.diag(t.K) - 1)
+                    errs.append(float(err.max()))
+                    if worst is None or errs[-1] > worst[0]:
+                        worst = (errs[-1], f"{u.unit_serial} {kind} {'xyz'[int(err.argmax())]}")
             a = " ".join(f"{g * 1e3:.4f}" for g in u.accel_gain) if u.accel_gain else "-"
             g = " ".join(f"{x * 1e3:.3f}" for x in u.gyro_gain if x is not None) if u.gyro_gain else "-"
             rms = f"{u.accel_rms:.4f}" if u.accel_rms is not None else "-"
-            err = f"{max(errs) * 100:.3f} %" if len(errs) == 3 else "-"
-            print(f"{u.unit_serial:<22}{n:<11}{u.verdict.value:<8}{a:<28}{g:<26}{rms:>10}{err:>23}")
-            for r in u.reasons:
-                print(f"{'':<41}{r}")
-    return ok
+            err_text = f"{max(errs) * 100:.3f} %" if len(errs) == 3 else "-"
+            print(f"{u.unit_serial:<22}{n:<11}{u.verdict.value:<8}{a:<28}{g:<26}{rms:>10}{err_text:>23}")
+            passed[(n, u.slot)] = u.verdict is Verdict.PASS
+            if u.verdict is not Verdict.PASS:
+                checks = failed_checks(line, u)
+                if checks:
+                    print(f"{'':<41}failed checks: {', '.join(checks)}")
+                for r in u.reasons:
+                    print(f"{'':<41}{r}")
+        for s in range(slots):
+            passed.setdefault((n, s), False)  # a unit the report left out did not pass
+    return passed, worst

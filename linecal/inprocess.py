@@ -6,12 +6,15 @@ Used by ``linecal demo``, the integration tests and the line benchmark; every pa
 
 from __future__ import annotations
 
+import json
 import logging
 import queue
 import threading
+from collections.abc import Sequence
 from contextlib import suppress
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import zenoh
 
@@ -19,6 +22,7 @@ from linecal.netutil import free_loopback_endpoint
 from services.results.service import ResultsConfig, ResultsService
 from services.solver.fitting import FitSettings
 from services.solver.service import SolverConfig, SolverService
+from shared.atomic import write_text_atomic
 from shared.bus import BusConfig, open_session
 from shared.wire.keys import LineKeys
 from shared.wire.messages import GimbalState
@@ -28,19 +32,22 @@ from stations.config import MaestroConfig, SlotConfig, StationConfig
 from stations.imu.framed import FrameFormat
 from stations.imu.line import LineFormat
 from stations.runner import Station, build_station
+from stations.sim.faults import Fault
+from stations.sim.truth import calibration_truth
 from stations.sim.world import SimConfig
 
 log = logging.getLogger("linecal.demo")
 
 
-def sim_station_config(name: str, line: str, endpoint: str, slots: int, time_scale: float, seed: int) -> StationConfig:
-    """A simulated gimbal with ``slots`` IMUs, alternating line and framed adapters."""
+def sim_station_config(name: str, line: str, endpoint: str, slots: int, time_scale: float, seed: int,
+                       faults: Sequence[Fault] = ()) -> StationConfig:
+    """A simulated gimbal with ``slots`` IMUs, alternating line and framed adapters, and the given faults."""
     return StationConfig(
         station=name, line=line, bus=BusConfig(connect=[endpoint]),
         maestro=MaestroConfig(port=f"linecalsim://{name}/maestro", timeout_s=1.0),
         slots=[SlotConfig(slot=i, port=f"linecalsim://{name}/imu{i}",
                           adapter=LineFormat() if i % 2 == 0 else FrameFormat()) for i in range(slots)],
-        simulator=SimConfig(time_scale=time_scale, seed=seed),
+        simulator=SimConfig(time_scale=time_scale, seed=seed, faults=list(faults)),
     )
 
 
@@ -94,10 +101,24 @@ class InProcessLine:
             mag_field=self.fit.mag_field))
         return self.results
 
-    def add_station(self, name: str, slots: int, time_scale: float, seed: int) -> Station:
-        st = build_station(sim_station_config(name, self.line, self.endpoint, slots, time_scale, seed))
+    def add_station(self, name: str, slots: int, time_scale: float, seed: int, faults: Sequence[Fault] = ()) -> Station:
+        st = build_station(sim_station_config(name, self.line, self.endpoint, slots, time_scale, seed, faults))
         self.stations[name] = st
         return st
+
+    def sim_truth(self) -> dict[str, dict[str, Any]]:
+        """The simulator's true eq. 1 parameters of every unit of the latest runs, by unit serial, in
+        calibration.json's terms (``stations.sim.truth.calibration_truth``)."""
+        out: dict[str, dict[str, Any]] = {}
+        for st in self.stations.values():
+            if st.world is not None:
+                for slot, serial in st.serials.items():
+                    out[serial] = calibration_truth(st.world.truth[slot])
+        return out
+
+    def write_sim_truth(self, path: Path) -> None:
+        """``sim_truth`` as one JSON object, written atomically."""
+        write_text_atomic(path, json.dumps(self.sim_truth(), indent=1) + "\n")
 
     def run_all(self, run_index: int = 0, close_after: bool = False) -> dict[str, RunOutcome]:
         """Run every station once, in parallel; returns each station's outcome."""

@@ -32,14 +32,18 @@ def records(out: Path) -> list[CalibrationRecord]:
     return [load_record(p.read_text()) for p in sorted(out.glob("*/*/calibration.json"))]
 
 
-def assert_matches_truth(line: InProcessLine, record: CalibrationRecord, rtol: float = 2e-3) -> None:
+def assert_matches_truth(line: InProcessLine, record: CalibrationRecord, rtol: float = 2e-3,
+                         gyro_rtol: float = 3e-3) -> None:
+    """Gains within ``rtol`` of the simulator's truth; the gyro's within ``gyro_rtol``, as the simulated
+    servos really turn 180 +- up to 0.38 deg (pot non-linearity), up to 0.21 % of a gyro gain."""
     world = line.stations[record.station].world
     assert world is not None
     truth = world.truth[record.slot]
     for kind in ("accel", "mag", "gyro"):
         cal = getattr(record, kind)
         assert isinstance(cal, SensorCalibration), getattr(cal, "reason", "")
-        np.testing.assert_allclose(np.array(cal.gain, dtype=float), np.diag(getattr(truth, kind).K), rtol=rtol,
+        np.testing.assert_allclose(np.array(cal.gain, dtype=float), np.diag(getattr(truth, kind).K),
+                                   rtol=gyro_rtol if kind == "gyro" else rtol,
                                    err_msg=f"{record.unit_serial} {kind}")
 
 
