@@ -283,6 +283,8 @@ class GimbalPhysics:
             ax = next(a for a in self.axes if a.channel == channel)
             span = abs(ax.commanded_deg(new) - ax.commanded_deg(ch.target))
             ch.target = new
+            if not ch.speed:
+                ch.out = new  # no speed limit: the Maestro's pulse jumps at once
             self._rest = False
             ax.stop_deg = None
             stall = self._stalls.get(ax.name)

@@ -40,7 +40,7 @@ def test_sleep_advances_simulated_time_by_exactly_the_time_asked() -> None:
 
 def test_sleeps_are_paced_to_the_time_scale_and_never_catch_up_faster() -> None:
     real = FakeRealTime()
-    c = clock(real, scale=10.0, credit_real_s=0.05)
+    c = clock(real, scale=10.0)  # up to 50 ms of the caller's own work are credited
     c.sleep(1.0)
     assert real.waited == pytest.approx(0.1)  # 1 simulated second at 10x
     real.t += 0.03  # the caller works for 30 ms between sleeps: credited

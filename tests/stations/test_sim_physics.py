@@ -119,8 +119,13 @@ def test_a_unit_samples_at_its_own_rate() -> None:
         slow += len(w.imus[1].read_samples()[0])
     assert slow == 25600
     assert fast in (25612, 25613)  # 256 Hz * (1 + 500 ppm) over 100 simulated seconds
-    rates = [random_unit(np.random.default_rng(i), UnitSpread(), Environment()).rate_error_ppm for i in range(400)]
-    assert 22 < np.std(rates) < 38  # the default spread: sd 30 ppm
+
+
+def test_the_default_spread_of_the_mismatches() -> None:
+    units = [random_unit(np.random.default_rng(i), UnitSpread(), Environment()) for i in range(400)]
+    assert 22 < np.std([u.rate_error_ppm for u in units]) < 38  # sd 30 ppm
+    assert 0.15 < np.std([u.gyro_warmup_dps for u in units]) < 0.27  # sd 0.2 deg/s
+    assert {u.gyro_warmup_tau_s for u in units} == {40.0}
 
 
 def test_gyro_rates_integrate_to_the_angle_actually_turned_not_the_commanded_one() -> None:
