@@ -171,8 +171,7 @@ class StationAgent:
 
     def _segment(self, run_id: str, kind: SegmentKind, pose: Pose, first: _Mark, end: _Mark, expected_s: float | None,
                  rotation: tuple[str, float] | None = None) -> None:
-        """Publish the segment from ``first`` to ``end``."""
-        self._check_samples(kind, pose, first, end)
+        """Publish the segment from ``first`` to ``end`` (checked by ``_check_samples``)."""
         self.publisher.event(Segment(
             run_id=run_id, index=self._segments_done, step=self._step, kind=kind, pose=pose,
             rotation_axis=rotation[0] if rotation else None,  # type: ignore[arg-type]
@@ -185,8 +184,8 @@ class StationAgent:
     def _not_still(self, where: str, first_try: list[str], again: list[str]) -> NotStillError:
         return NotStillError(
             f"{where} was not still, measured twice: first {'; '.join(first_try)}; again {'; '.join(again)}. "
-            "The gimbal moves during the dwell: check its axes for play or a loose unit, or vibration near it "
-            "(the limits are the [stillness] section of the station file).")
+            "The gimbal moves where it should be still: check its axes for play, a loose unit in its slot, or "
+            "vibration near it (the limits are the [stillness] section of the station file).")
 
     def _grid(self, run_id: str, step: GridStep) -> None:
         poses = step.poses()

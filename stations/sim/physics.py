@@ -146,7 +146,6 @@ class GimbalPhysics:
             cmd = axis.commanded_deg(home)
             axis.angle = cmd + axis.pot(cmd)
             self.axes.append(axis)
-        self._by_name = {a.name: a for a in self.axes}
         self._stalls = {s.axis: s for s in stalls}
         self._wobbles = wobbles
         self._wobble_pending: Wobble | None = None
