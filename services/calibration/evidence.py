@@ -52,9 +52,14 @@ def rotation_checks(rotations: Mapping[int, tuple[np.ndarray | None, float]], ac
             continue
         # A full turn of 360 deg leaves the field where it was: compare the unwrapped angle itself.
         error = got.angle_deg - commanded if abs(commanded) >= 180 else wrap_deg(got.angle_deg - commanded)
-        # Without the unit's calibration (a file alone) the measurement is itself uncertain: widen by 3 sd.
-        band = tol + (3 * got.sd_deg if np.isfinite(got.sd_deg) else 0.0)
-        sd = f", sd {got.sd_deg:.2f} deg: limit widened to {band:.2f}" if got.sd_deg else ""
+        # The limit holds for a field wholly perpendicular to the axis. A field only partly so (the Earth
+        # field's horizontal part, 0.34 of it at 70 deg inclination) turns on a smaller circle, where the
+        # same calibration error (cross-axis terms a diagonal model leaves out) moves the angle 1/share as
+        # much: the limit is divided by the share. Without the unit's calibration (a file alone) the
+        # measurement is itself uncertain: it is widened by 3 sd.
+        band = tol / got.perpendicular + (3 * got.sd_deg if np.isfinite(got.sd_deg) else 0.0)
+        sd = f", sd {got.sd_deg:.2f} deg" if got.sd_deg else ""
+        sd += f"; limit {band:.2f} deg" if band != tol else ""
         out.append(Window(low=-band, high=band).check(
             name, error, "deg",
             f"turned {got.angle_deg:.2f} deg by the {got.sensor} ({got.method}{sd}; {got.perpendicular:.2f} of "
