@@ -93,8 +93,9 @@ def check_gyro_rotation(raw: FloatArray, axis: int, what: str) -> None:
     if biggest != axis and turned[biggest] > 3 * turned[axis]:
         raise FitRefusedError(
             f"{what}: the file rotates about {AXES[biggest]}, not {AXES[axis]} (the {AXES[biggest]} rate integrates "
-            f"to {turned[biggest] / max(turned[axis], 1e-12):.0f}x the {AXES[axis]} one); give the axis it turned "
-            f"about (--axis {AXES[biggest]}) or the file of the {AXES[axis]} rotation."
+            f"to {turned[biggest] / max(turned[axis], 1e-12):.0f}x the {AXES[axis]} one). For a file, give the axis it "
+            f"turned about (--axis {AXES[biggest]}) or the {AXES[axis]} rotation's file; on the line, the unit is "
+            "not seated as the station's mounting says, or the routine turns another axis than it names."
         )
     u = raw[:, axis]
     start, end = u[0], u[-1]

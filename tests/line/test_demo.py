@@ -64,3 +64,27 @@ def test_demo_with_a_moved_pose_fails_exactly_that_gimbal_and_writes_the_truth(
         if kind != "gyro":
             np.testing.assert_allclose(np.array(cal.bias, dtype=float), truth["SIM-gimbal-02-000-0"][kind]["bias"],
                                        atol=0.05)
+
+
+@pytest.mark.parametrize(("fault", "check"), [
+    ("servo-short", "gyro.rotation_angle_"),  # the rotation stopped 30 deg short: eq. 7 alone says gain +20 %
+    ("rate-error", "unit.sample_period"),     # the IMU runs 2 % fast
+    ("mounted-rotated", "unit.pose_angle_max"),  # seated 90 deg off: its gyro axes are not the ones turned
+    ("lag", "unit.segment_time"),             # the agent stalled mid-rotation
+])
+def test_each_fault_fails_only_its_units_naming_the_check(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                          fault: str, check: str) -> None:
+    out = tmp_path / "out"
+    code = main(["demo", "--stations", "2", "--slots", "2", "--fault", fault, "--no-plots", "--time-scale", "1000",
+                 "--out", str(out)])
+    text = capsys.readouterr().out
+    assert code == 0, text
+    affected = {f"SIM-gimbal-01-000-{slot}" for _, slot in affected_units(fault, "gimbal-01", 2)}
+    records = {r.unit_serial: r for r in (load_record(p.read_text()) for p in out.glob("*/*/calibration.json"))}
+    assert len(records) == 4
+    for serial, rec in records.items():
+        if serial in affected:
+            assert rec.verdict.value in ("FAIL", "ERROR"), serial
+            assert any(name.startswith(check) for name in rec.failed_checks()), (serial, rec.failed_checks())
+        else:
+            assert rec.verdict.value == "PASS", (serial, rec.failed_checks())
