@@ -114,49 +114,50 @@ def timing_checks(t: Timing | None, limits: CheckLimits) -> list[LimitCheck]:
     return out
 
 
-def _worst(stills: list[Stillness], values: np.ndarray) -> tuple[float, Stillness]:
+def _spread(name: str, items: list[Stillness], sd_counts: list[np.ndarray], gain: np.ndarray, limit: float,
+            unit: str) -> LimitCheck:
+    """The largest spread of any axis over the segments, in output units with the unit's own gains."""
+    values = np.array([np.max(sd * gain) for sd in sd_counts])
     i = int(np.argmax(values))
-    return float(values[i]), stills[i]
+    return Window(high=limit).check(name, float(values[i]), unit,
+                                    f"worst: segment {items[i].segment} ({items[i].kind})")
+
+
+def _trend(static: list[Stillness], gain: np.ndarray, limit: float) -> LimitCheck:
+    """Each static pose's mean rate against the run's bias trend: the bias drifts slowly over a run, a pose
+    whose mean rate leaves that trend was moving."""
+    x = np.array([s.mid_seq for s in static])
+    means = np.array([s.gyro_mean for s in static])
+    design = np.column_stack([np.ones_like(x), x - x.mean()])
+    coef, *_ = np.linalg.lstsq(design, means, rcond=None)
+    resid = np.max(np.abs(means - design @ coef) * gain, axis=1)
+    i = int(np.argmax(resid))
+    return Window(high=limit).check("still_gyro_rate", float(resid[i]), "deg/s",
+                                    f"worst: segment {static[i].segment}, against the run's bias trend")
 
 
 def stillness_checks(stills: tuple[Stillness, ...], gyro: Calibration | None, accel: Calibration | None,
                      limits: CheckLimits) -> list[LimitCheck]:
     """Every static pose and still window: gyro rate spread, static poses' rates against the run's bias trend,
     accelerometer spread (all in output units, with the unit's own gains)."""
-    out: list[LimitCheck] = []
     items = list(stills)
-    if not items:
-        return [not_done("still_gyro_sd", "no static samples", "deg/s")]
-    if gyro is None:
-        out.append(not_done("still_gyro_sd", "the gyroscope has no calibration", "deg/s"))
-        out.append(not_done("still_gyro_rate", "the gyroscope has no calibration", "deg/s"))
+    static = [s for s in items if s.kind == "static"]
+    out: list[LimitCheck] = []
+    if gyro is None or not items:
+        why = "the gyroscope has no calibration" if items else "no static samples"
+        out += [not_done("still_gyro_sd", why, "deg/s"), not_done("still_gyro_rate", why, "deg/s")]
     else:
         k = np.abs(np.diag(gyro[0]))
-        sd = np.array([np.max(s.gyro_sd * k) for s in items])
-        v, s = _worst(items, sd)
-        out.append(Window(high=limits.still_gyro_sd_max_dps).check(
-            "still_gyro_sd", v, "deg/s", f"worst: segment {s.segment} ({s.kind})"))
-        static = [s for s in items if s.kind == "static"]
-        if len(static) >= 3:
-            # The bias drifts slowly over a run: a pose is moving if its mean rate leaves the run's trend.
-            x = np.array([s.mid_seq for s in static])
-            means = np.array([s.gyro_mean for s in static])
-            design = np.column_stack([np.ones_like(x), x - x.mean()])
-            coef, *_ = np.linalg.lstsq(design, means, rcond=None)
-            resid = np.max(np.abs(means - design @ coef) * k, axis=1)
-            v, s = _worst(static, resid)
-            out.append(Window(high=limits.still_gyro_rate_max_dps).check(
-                "still_gyro_rate", v, "deg/s", f"worst: segment {s.segment}, against the run's bias trend"))
-        else:
-            out.append(not_done("still_gyro_rate", "fewer than 3 static poses", "deg/s"))
-    if accel is None:
-        out.append(not_done("still_accel_sd", "the accelerometer has no calibration", "m/s^2"))
+        out.append(_spread("still_gyro_sd", items, [s.gyro_sd for s in items], k, limits.still_gyro_sd_max_dps,
+                           "deg/s"))
+        out.append(_trend(static, k, limits.still_gyro_rate_max_dps) if len(static) >= 3
+                   else not_done("still_gyro_rate", "fewer than 3 static poses", "deg/s"))
+    if accel is None or not items:
+        why = "the accelerometer has no calibration" if items else "no static samples"
+        out.append(not_done("still_accel_sd", why, "m/s^2"))
     else:
-        ka = np.abs(np.diag(accel[0]))
-        sd = np.array([np.max(s.accel_sd * ka) for s in items])
-        v, s = _worst(items, sd)
-        out.append(Window(high=limits.still_accel_sd_max_mps2).check(
-            "still_accel_sd", v, "m/s^2", f"worst: segment {s.segment} ({s.kind})"))
+        out.append(_spread("still_accel_sd", items, [s.accel_sd for s in items], np.abs(np.diag(accel[0])),
+                           limits.still_accel_sd_max_mps2, "m/s^2"))
     return out
 
 
