@@ -86,6 +86,8 @@ class UnitDataset:
     mounting_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
     stillness: tuple[Stillness, ...] = ()
     timing: Timing | None = None
+    #: Whether the device numbers its samples (None: not known).
+    counter: bool | None = None
 
     def files(self) -> dict[str, str]:
         """The report's dataset files: name -> CSV text."""

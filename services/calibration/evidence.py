@@ -164,5 +164,10 @@ def stillness_checks(stills: tuple[Stillness, ...], gyro: Calibration | None, ac
 def unit_checks(d: UnitDataset, accel: SensorResult, gyro: SensorResult, limits: CheckLimits) -> list[LimitCheck]:
     """The unit-level checks of a line dataset: pose consistency, timing, stillness."""
     acc = calibration_of(accel)
-    return [*pose_checks(d, acc, limits), *timing_checks(d.timing, limits),
-            *stillness_checks(d.stillness, calibration_of(gyro), acc, limits)]
+    out = [*pose_checks(d, acc, limits), *timing_checks(d.timing, limits),
+           *stillness_checks(d.stillness, calibration_of(gyro), acc, limits)]
+    if d.counter is False:
+        out.append(not_done("sample_counter", "the device does not number its samples: a sample lost whole "
+                                              "cannot be seen (the gyro integral would come out short); give the "
+                                              "adapter a counter column if the device has one"))
+    return out

@@ -288,7 +288,7 @@ class RunAssembler:
             unit_serial=info.unit_serial, slot=slot, poses_deg=np.asarray(poses, dtype=float).reshape(-1, 3),
             accel=np.asarray(accel, dtype=float).reshape(-1, 3), mag=np.asarray(mag, dtype=float).reshape(-1, 3),
             gyro=gyro, rate_hz=info.rate_hz, ranges=ranges, problems=problems,
-            mounting_deg=run.started.mounting_deg, stillness=tuple(still), timing=timing,
+            mounting_deg=run.started.mounting_deg, stillness=tuple(still), timing=timing, counter=info.counter,
         )
 
 

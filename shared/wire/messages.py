@@ -33,6 +33,9 @@ class SlotInfo(Frozen):
     accel_range: tuple[int, int] | None = None
     gyro_range: tuple[int, int] | None = None
     mag_range: tuple[int, int] | None = None
+    #: Whether the device numbers its samples (a counter column or field): without one, samples lost whole
+    #: cannot be seen. ``None``: the station did not say.
+    counter: bool | None = None
 
 
 class SegmentKind(StrEnum):

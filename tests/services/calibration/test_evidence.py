@@ -92,3 +92,17 @@ def test_stillness_catches_a_moving_pose() -> None:
     # a bias that drifts steadily over the run is no motion
     drifting = tuple(_still(i, gyro_mean=3.0 * i) for i in range(20))
     assert _by_name(stillness_checks(drifting, gyro, accel, LIMITS))["still_gyro_rate"].passed
+
+
+def test_a_dataset_without_a_sample_counter_says_so(rng: np.random.Generator) -> None:
+    from dataclasses import replace
+
+    from services.calibration.evidence import unit_checks
+    from shared.records import FitFailure
+    from shared.sensor_model import GainModel
+
+    d = _dataset(_accel_raw(rng, np.eye(3)))
+    none = FitFailure(sensor=SensorKind.ACCEL, model=GainModel.DIAGONAL, reason="x")
+    names = {c.name: c for c in unit_checks(replace(d, counter=False), none, none, LIMITS)}
+    assert names["sample_counter"].passed is None and "lost whole" in names["sample_counter"].detail
+    assert "sample_counter" not in {c.name for c in unit_checks(replace(d, counter=True), none, none, LIMITS)}
