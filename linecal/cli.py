@@ -18,6 +18,7 @@ _COMMAND_MODULES = (
     "stations.cli",
     "services.cli",
     "linecal.demo_cli",
+    "linecal.deploy_cli",
 )
 
 

@@ -1,0 +1,300 @@
+"""The line's credentials and the router's access rules: only the line may speak on the line.
+
+``make_line_security`` writes, for one line: a certificate authority, the router's TLS certificate, a
+user/password and a client certificate for every identity (each station, the solver, the results service, a
+console), the router's json5 (TLS listen endpoint, mutual TLS, the usrpwd dictionary, an ``access_control``
+block that denies everything not granted below) and one client json5 per identity with its credentials and the
+CA inline (so an identity's whole secret is one file). Files holding secrets are written 0600.
+
+What each identity may do (``B`` = ``linecal/v1/<line>``):
+
+* station ``<sid>``: put and declare liveliness tokens under ``B/station/<sid>/**``; see the solvers' alive
+  tokens (``B/solver/*/alive``).
+* solver: subscribe to every station's samples, events and alive tokens; declare its alive token, the
+  ``B/solver/status`` queryable and publish ``B/solver/reports``; the only identity that may query
+  ``B/results/store``.
+* results: the only identity that may declare the ``B/results/*`` queryables and the results alive token.
+* console: subscribe to station states and solver reports; query ``B/results/latest/*`` and the solver status.
+
+Certificates are made with the ``openssl`` command (present on every Linux line server), so the package needs
+no extra dependency. The rules were checked on eclipse-zenoh 1.10 (Python router session and ``zenohd``
+take the same router file).
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+import secrets
+import shutil
+import subprocess
+import tempfile
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from shared.errors import ConfigError
+from shared.wire.keys import LineKeys, check_chunk
+
+Role = Literal["station", "solver", "results", "console"]
+ROUTER_FILE = "router.json5"
+DICTIONARY_FILE = "users.txt"
+CA_CERT_FILE = "ca.pem"
+CA_KEY_FILE = "ca.key"
+#: Days a generated certificate stays valid (CA and leaf alike); rerun ``linecal deploy certs`` before then.
+DEFAULT_VALID_DAYS = 3650
+#: Bytes of randomness in a generated password (256 bits).
+PASSWORD_BYTES = 32
+
+_INGRESS = ["ingress"]
+_EGRESS = ["egress"]
+
+
+@dataclass(frozen=True)
+class Identity:
+    """One user of the bus. ``name`` is its Zenoh user name and certificate common name."""
+
+    name: str
+    role: Role
+    station: str | None = None
+
+    @property
+    def client_file(self) -> str:
+        return f"client-{self.name}.json5"
+
+
+def line_identities(stations: Sequence[str]) -> list[Identity]:
+    """Every identity of a line: one per station (named like the station), then solver, results, console."""
+    if not stations:
+        raise ConfigError("a line needs at least one station; give e.g. --stations gimbal-01,gimbal-02")
+    seen: set[str] = set()
+    out: list[Identity] = []
+    for sid in stations:
+        check_chunk(sid, "station id")
+        if sid in seen:
+            raise ConfigError(f"station {sid!r} is given twice; give each station once")
+        if sid in ("solver", "results", "console"):
+            raise ConfigError(f"station id {sid!r} is the name of a service identity; rename the station")
+        seen.add(sid)
+        out.append(Identity(sid, "station", sid))
+    out += [Identity("solver", "solver"), Identity("results", "results"), Identity("console", "console")]
+    return out
+
+
+def _rule(rule_id: str, messages: Iterable[str], flows: list[str], key_exprs: Iterable[str]) -> dict[str, Any]:
+    return {"id": rule_id, "messages": list(messages), "flows": flows, "permission": "allow",
+            "key_exprs": list(key_exprs)}
+
+
+def identity_rules(keys: LineKeys, who: Identity) -> list[dict[str, Any]]:
+    """The ``access_control`` rules granted to one identity (everything else is denied)."""
+    b = keys.base
+    n = who.name
+    see_tokens = ["declare_liveliness_subscriber", "liveliness_query"]
+    tokens_in = ["liveliness_token", "reply"]  # a liveliness query is answered with replies
+    if who.role == "station":
+        own = f"{b}/station/{who.station}/**"
+        return [
+            _rule(f"{n}-own-keys", ["put", "delete", "liveliness_token"], _INGRESS, [own]),
+            _rule(f"{n}-see-solvers", see_tokens, _INGRESS, [keys.solvers_alive]),
+            _rule(f"{n}-solver-tokens", tokens_in, _EGRESS, [keys.solvers_alive]),
+        ]
+    if who.role == "solver":
+        stations = [keys.all_stations(leaf) for leaf in ("samples", "events")]
+        return [
+            _rule(f"{n}-subscribe-stations", ["declare_subscriber"], _INGRESS, stations),
+            _rule(f"{n}-station-data", ["put", "delete"], _EGRESS, stations),
+            _rule(f"{n}-see-stations", see_tokens, _INGRESS, [keys.all_stations("alive")]),
+            _rule(f"{n}-station-tokens", tokens_in, _EGRESS, [keys.all_stations("alive")]),
+            _rule(f"{n}-own-token", ["liveliness_token"], _INGRESS, [keys.solvers_alive]),
+            _rule(f"{n}-reports", ["put", "delete"], _INGRESS, [f"{b}/solver/reports"]),
+            _rule(f"{n}-status-queryable", ["declare_queryable", "reply"], _INGRESS, [keys.solver_status]),
+            _rule(f"{n}-status-queries", ["query"], _EGRESS, [keys.solver_status]),
+            _rule(f"{n}-store", ["query"], _INGRESS, [keys.results_store]),
+            _rule(f"{n}-store-replies", ["reply"], _EGRESS, [keys.results_store]),
+            _rule(f"{n}-see-results", see_tokens, _INGRESS, [keys.results_alive]),
+            _rule(f"{n}-results-token", tokens_in, _EGRESS, [keys.results_alive]),
+        ]
+    if who.role == "results":
+        served = [keys.results_store, keys.results_latest_all]
+        return [
+            _rule(f"{n}-queryables", ["declare_queryable", "reply"], _INGRESS, served),
+            _rule(f"{n}-queries", ["query"], _EGRESS, served),
+            _rule(f"{n}-own-token", ["liveliness_token"], _INGRESS, [keys.results_alive]),
+        ]
+    watched = [keys.all_stations("state"), f"{b}/solver/reports"]
+    asked = [keys.results_latest_all, keys.solver_status]
+    alive = [keys.all_stations("alive"), keys.solvers_alive, keys.results_alive]
+    return [
+        _rule(f"{n}-subscribe", ["declare_subscriber"], _INGRESS, watched),
+        _rule(f"{n}-watched", ["put", "delete"], _EGRESS, watched),
+        _rule(f"{n}-ask", ["query"], _INGRESS, asked),
+        _rule(f"{n}-answers", ["reply"], _EGRESS, asked),
+        _rule(f"{n}-see-alive", see_tokens, _INGRESS, alive),
+        _rule(f"{n}-alive-tokens", tokens_in, _EGRESS, alive),
+    ]
+
+
+def access_control(line: str, identities: Sequence[Identity]) -> dict[str, Any]:
+    """The router's ``access_control`` block: default deny, one subject and one policy per identity."""
+    keys = LineKeys(line)
+    rules: list[dict[str, Any]] = []
+    subjects: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+    for who in identities:
+        mine = identity_rules(keys, who)
+        rules += mine
+        # both the password's user name and the certificate's common name must be this identity's
+        subjects.append({"id": f"subject-{who.name}", "usernames": [who.name],
+                         "cert_common_names": [who.name]})
+        policies.append({"id": f"policy-{who.name}", "rules": [r["id"] for r in mine],
+                         "subjects": [f"subject-{who.name}"]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
+
+
+# --- certificates -------------------------------------------------------------------------------------
+
+
+def _openssl(*args: str, cwd: Path) -> None:
+    exe = shutil.which("openssl")
+    if exe is None:
+        raise ConfigError("the openssl command is not installed; install it (e.g. apt-get install openssl) "
+                          "to make the line's certificates")
+    done = subprocess.run([exe, *args], cwd=cwd, capture_output=True, text=True, check=False)
+    if done.returncode != 0:
+        raise ConfigError(f"openssl {args[0]} failed: {done.stderr.strip()}")
+
+
+def _make_ca(work: Path, line: str, days: int) -> None:
+    _openssl("req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes",
+             "-keyout", CA_KEY_FILE, "-out", CA_CERT_FILE, "-days", str(days), "-subj", f"/CN=linecal {line} CA",
+             "-extensions", "v3_ca", "-config", str(_req_config(work)), cwd=work)
+
+
+def _req_config(work: Path) -> Path:
+    """A minimal openssl configuration, so the system's openssl.cnf cannot change what is made."""
+    conf = work / "req.cnf"
+    conf.write_text("[req]\ndistinguished_name=dn\nprompt=no\n[dn]\n[v3_ca]\n"
+                    "basicConstraints=critical,CA:TRUE,pathlen:0\nkeyUsage=critical,keyCertSign,cRLSign\n"
+                    "subjectKeyIdentifier=hash\n")
+    return conf
+
+
+def _make_leaf(work: Path, name: str, common_name: str, usage: str, sans: Sequence[str], days: int) -> None:
+    ext = work / f"{name}.ext"
+    lines = ["basicConstraints=critical,CA:FALSE", "keyUsage=critical,digitalSignature",
+             f"extendedKeyUsage={usage}"]
+    if sans:
+        lines.append("subjectAltName=" + ",".join(sans))
+    ext.write_text("\n".join(lines) + "\n")
+    _openssl("req", "-new", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes",
+             "-keyout", f"{name}.key", "-out", f"{name}.csr", "-subj", f"/CN={common_name}",
+             "-config", str(_req_config(work)), cwd=work)
+    _openssl("x509", "-req", "-in", f"{name}.csr", "-CA", CA_CERT_FILE, "-CAkey", CA_KEY_FILE,
+             "-set_serial", str(secrets.randbits(63)), "-days", str(days), "-extfile", ext.name,
+             "-out", f"{name}.pem", cwd=work)
+
+
+def _b64(path: Path) -> str:
+    return base64.b64encode(path.read_bytes()).decode("ascii")
+
+
+def _write(path: Path, text: str, secret: bool) -> None:
+    """Write a file whole; a secret one is created 0600 (never readable by others, not even for a moment)."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.unlink(missing_ok=True)
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600 if secret else 0o644)
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+@dataclass(frozen=True)
+class LineSecurity:
+    """What ``make_line_security`` wrote: the router file, the client file and password of each identity."""
+
+    out: Path
+    router_file: Path
+    dictionary_file: Path
+    ca_file: Path
+    client_files: dict[str, Path]
+    passwords: dict[str, str]
+
+
+def make_line_security(line: str, stations: Sequence[str], out: Path, *, router_host: str = "linecal-server",
+                       install_dir: Path | None = None, port: int = 7447,
+                       valid_days: int = DEFAULT_VALID_DAYS) -> LineSecurity:
+    """Make the line's CA, certificates, passwords and Zenoh files in ``out`` (created; must hold no earlier
+    CA: credentials are never overwritten by accident). ``install_dir`` is where the router will read
+    ``users.txt`` (default: ``out`` itself); ``router_host`` is the name clients connect to, which the
+    router's certificate carries besides localhost and 127.0.0.1."""
+    check_chunk(line, "line name")
+    identities = line_identities(stations)
+    if valid_days < 1:
+        raise ConfigError(f"certificates must be valid for at least 1 day, not {valid_days}")
+    if not 0 < port < 65536:
+        raise ConfigError(f"port {port} is not a TCP port; expected 1..65535")
+    host_kind = "IP" if router_host.replace(".", "").isdigit() else "DNS"
+    check_chunk(router_host, "router host name")
+    out.mkdir(parents=True, exist_ok=True)
+    if (out / CA_KEY_FILE).exists():
+        raise ConfigError(f"{out} already holds a line CA ({CA_KEY_FILE}); remove the directory to make new "
+                          "credentials, or give another --out")
+    os.chmod(out, 0o700)
+    install = (install_dir if install_dir is not None else out).absolute()
+    with tempfile.TemporaryDirectory(dir=out, prefix=".work-") as tmp:
+        work = Path(tmp)
+        _make_ca(work, line, valid_days)
+        sans = [f"{host_kind}:{router_host}", "DNS:localhost", "IP:127.0.0.1"]
+        _make_leaf(work, "router", "linecal-router", "serverAuth", sans, valid_days)
+        for who in identities:
+            _make_leaf(work, who.name, who.name, "clientAuth", [], valid_days)
+        ca_b64 = _b64(work / CA_CERT_FILE)
+        _write(out / CA_CERT_FILE, (work / CA_CERT_FILE).read_text(), secret=False)
+        _write(out / CA_KEY_FILE, (work / CA_KEY_FILE).read_text(), secret=True)
+        passwords = {who.name: secrets.token_urlsafe(PASSWORD_BYTES) for who in identities}
+        dictionary = out / DICTIONARY_FILE
+        _write(dictionary, "".join(f"{u}:{p}\n" for u, p in passwords.items()), secret=True)
+        router = {
+            "mode": "router",
+            "listen": {"endpoints": [f"tls/0.0.0.0:{port}"]},
+            "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+            "transport": {
+                "link": {"tls": {"root_ca_certificate_base64": ca_b64,
+                                 "listen_private_key_base64": _b64(work / "router.key"),
+                                 "listen_certificate_base64": _b64(work / "router.pem"),
+                                 "enable_mtls": True}},
+                "auth": {"usrpwd": {"dictionary_file": str(install / DICTIONARY_FILE)}},
+            },
+            "access_control": access_control(line, identities),
+        }
+        router_file = out / ROUTER_FILE
+        _write(router_file, _json5(f"Zenoh router of line {line!r}: TLS with client certificates, a "
+                                   f"password per identity, default-deny access control. Keep it 0600; "
+                                   f"it reads {install / DICTIONARY_FILE}.", router), secret=True)
+        clients: dict[str, Path] = {}
+        for who in identities:
+            conf = {
+                "mode": "client",
+                "connect": {"endpoints": [f"tls/{router_host}:{port}"], "timeout_ms": -1,
+                            "exit_on_failure": False},
+                "scouting": {"multicast": {"enabled": False}},
+                "transport": {
+                    "link": {"tls": {"root_ca_certificate_base64": ca_b64,
+                                     "connect_private_key_base64": _b64(work / f"{who.name}.key"),
+                                     "connect_certificate_base64": _b64(work / f"{who.name}.pem"),
+                                     "enable_mtls": True}},
+                    "auth": {"usrpwd": {"user": who.name, "password": passwords[who.name]}},
+                },
+            }
+            clients[who.name] = out / who.client_file
+            _write(clients[who.name], _json5(f"Zenoh client of {who.role} {who.name!r} on line {line!r} "
+                                             "([bus] config_file). Secret: keep it 0600.", conf), secret=True)
+    return LineSecurity(out, router_file, dictionary, out / CA_CERT_FILE, clients, passwords)
+
+
+def _json5(comment: str, doc: dict[str, Any]) -> str:
+    return f"// {comment}\n" + json.dumps(doc, indent=2) + "\n"
