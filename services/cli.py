@@ -8,6 +8,7 @@ import logging
 import math
 import re
 import signal
+import sys
 import threading
 from pathlib import Path
 from typing import Any
@@ -53,6 +54,9 @@ def register(sub: Any) -> None:
     sh.add_argument("--line", help="the line to ask (default: every line on the bus)")
     sh.add_argument("--json", action="store_true", help="the record as JSON")
     sh.set_defaults(handler=_results_show)
+    ve = acts.add_parser("verify", help="check every stored file against the sha256 kept when it was filed")
+    ve.add_argument("--out", type=Path, required=True, help="the results directory (the service's `out`)")
+    ve.set_defaults(handler=_results_verify)
 
 
 def _stop_on_signals() -> threading.Event:
@@ -190,6 +194,25 @@ def _results_list(args: argparse.Namespace) -> int:
                        [[r.unit_serial, r.verdict, r.station, r.line, r.ended_at, r.run_id, r.path] for r in rows])
         print("\n".join(lines))
     print(f"{len(rows)} calibration(s) in {store.out}" + (f" for unit {args.serial}" if args.serial else ""))
+    return 0
+
+
+def _results_verify(args: argparse.Namespace) -> int:
+    """One line per file that differs from what was filed; exit 1 if any, else a summary and exit 0."""
+    from services.results.store import ResultStore
+
+    store = ResultStore(args.out, create=False)
+    try:
+        report = store.verify()
+    finally:
+        store.close()
+    for p in report.problems:
+        what = "no digests kept (filed before they were)" if p.kind == "unrecorded" else "since filing"
+        print(f"{p.kind}: {p.path} ({what})")
+    if report.problems:
+        print(f"{len(report.problems)} file(s) differ from what was filed in {store.out}", file=sys.stderr)
+        return 1
+    print(f"all {report.files} file(s) of {report.units} calibration(s) in {store.out} are as filed")
     return 0
 
 

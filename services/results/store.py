@@ -9,6 +9,7 @@ escapes ``out``. Look-ups never wait for a write's fsyncs: the index has its own
 
 from __future__ import annotations
 
+import hashlib
 import os
 import shutil
 import sqlite3
@@ -17,6 +18,7 @@ import threading
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Literal
 
 from shared.atomic import write_bytes_atomic
 from shared.errors import DataError, LinecalError
@@ -31,6 +33,31 @@ PLOTS_PENDING = ".plots-pending"
 
 class StoreClosedError(LinecalError):
     """The store is shutting down: the request is not answered, so the sender retries elsewhere or later."""
+
+
+@dataclass(frozen=True)
+class FileProblem:
+    """A unit's file that differs from what was filed: ``changed`` (other bytes), ``removed`` (filed, now
+    missing), ``added`` (present, never filed), ``unrecorded`` (a unit filed before digests were kept)."""
+
+    kind: Literal["changed", "removed", "added", "unrecorded"]
+    path: str  # relative to the results directory
+
+
+@dataclass(frozen=True)
+class VerifyReport:
+    problems: list[FileProblem]
+    units: int  # unit directories in the index
+    files: int  # files whose digest matched
+
+
+def sha256_hex(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def _recorded(name: str) -> bool:
+    """Files of a unit directory that are part of its record (hidden marks and temporaries are not)."""
+    return not name.startswith(".")
 
 
 @dataclass(frozen=True)
@@ -66,6 +93,8 @@ class ResultStore:
             unit_serial TEXT NOT NULL, run_id TEXT NOT NULL, station TEXT NOT NULL, line TEXT NOT NULL,
             verdict TEXT NOT NULL, ended_at TEXT NOT NULL, path TEXT NOT NULL, stored_at TEXT NOT NULL,
             PRIMARY KEY (unit_serial, run_id))""")
+        # the sha256 of every filed file, written in the same transaction as the unit's index row
+        self._db.execute(_FILES_TABLE)
         self._db.commit()
 
     def unit_dir(self, serial: str, run_id: str) -> Path:
@@ -89,7 +118,10 @@ class ResultStore:
                 if self.closed:
                     raise StoreClosedError("the results store is closing; send the record again")
             if (final / RECORD_FILE).exists():
-                self._index(record, final)  # an index lost with a crash is rebuilt from the files
+                # an index lost with a crash is rebuilt from the files; digests already kept stay as filed
+                on_disk = {p.name: sha256_hex(p.read_bytes()) for p in final.iterdir()
+                           if p.is_file() and _recorded(p.name)}
+                self._index(record, final, on_disk)
                 return False, final
             final.parent.mkdir(parents=True, exist_ok=True)
             tmp = Path(tempfile.mkdtemp(prefix=f".{record.run_id}.", dir=final.parent))
@@ -107,23 +139,65 @@ class ResultStore:
                 shutil.rmtree(tmp, ignore_errors=True)
                 raise
             _fsync_dir(final.parent)
-            self._index(record, final)
+            self._index(record, final, {n: sha256_hex(d) for n, d in contents.items() if _recorded(n)})
         return True, final
 
     def pending_plots(self) -> list[Path]:
         """Unit directories whose plots are still to be drawn (e.g. the service stopped first)."""
         return sorted(p.parent for p in self.out.glob(f"*/*/{PLOTS_PENDING}"))
 
-    def _index(self, record: CalibrationRecord, path: Path) -> None:
+    def _index(self, record: CalibrationRecord, path: Path, digests: dict[str, str]) -> None:
         with self._lock:
             if self.closed:
                 raise StoreClosedError("the results store is closing; send the record again")
-            self._db.execute(
-                "INSERT OR REPLACE INTO calibrations VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-                (record.unit_serial, record.run_id, record.station, record.line, record.verdict.value,
-                 record.ended_at, str(path.relative_to(self.out)), datetime.now(UTC).isoformat()),
-            )
-            self._db.commit()
+            with self._db:  # one transaction: the row and its digests, or neither
+                self._db.execute(
+                    "INSERT OR REPLACE INTO calibrations VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                    (record.unit_serial, record.run_id, record.station, record.line, record.verdict.value,
+                     record.ended_at, str(path.relative_to(self.out)), datetime.now(UTC).isoformat()),
+                )
+                _insert_digests(self._db, record.unit_serial, record.run_id, digests)
+
+    def verify(self) -> VerifyReport:
+        """Compare every indexed unit's files with the digests kept when they were filed; also report unit
+        directories the index does not know (their files are ``added``)."""
+        with self._lock:
+            if self.closed:
+                raise StoreClosedError("the results store is closed")
+            rows = self._db.execute("SELECT unit_serial, run_id, path FROM calibrations "
+                                    "ORDER BY unit_serial, run_id").fetchall()
+            kept: dict[tuple[str, str], dict[str, str]] = {}
+            for serial, run_id, name, digest in self._db.execute(
+                    "SELECT unit_serial, run_id, name, sha256 FROM files"):
+                kept.setdefault((serial, run_id), {})[name] = digest
+        problems: list[FileProblem] = []
+        matched = 0
+        indexed: set[str] = set()
+        for serial, run_id, rel in rows:
+            indexed.add(rel)
+            unit = self.out / rel
+            filed = kept.get((serial, run_id))
+            present = {p.name: p for p in unit.iterdir() if p.is_file() and _recorded(p.name)} \
+                if unit.is_dir() else {}
+            if filed is None:
+                problems.append(FileProblem("unrecorded", rel))
+                continue
+            for name in sorted(filed.keys() | present.keys()):
+                where = f"{rel}/{name}"
+                if name not in present:
+                    problems.append(FileProblem("removed", where))
+                elif name not in filed:
+                    problems.append(FileProblem("added", where))
+                elif sha256_hex(present[name].read_bytes()) != filed[name]:
+                    problems.append(FileProblem("changed", where))
+                else:
+                    matched += 1
+        for unit in sorted(p for p in self.out.glob("*/*") if p.is_dir() and _recorded(p.name)):
+            rel = str(unit.relative_to(self.out))
+            if rel not in indexed:
+                problems += [FileProblem("added", f"{rel}/{p.name}") for p in sorted(unit.iterdir())
+                             if p.is_file() and _recorded(p.name)]
+        return VerifyReport(problems, len(rows), matched)
 
     def list(self, serial: str | None = None) -> list[IndexRow]:
         q = "SELECT unit_serial, run_id, station, line, verdict, ended_at, path FROM calibrations"
@@ -161,6 +235,17 @@ class ResultStore:
                 self._db.close()
 
 
+_FILES_TABLE = """CREATE TABLE IF NOT EXISTS files (
+    unit_serial TEXT NOT NULL, run_id TEXT NOT NULL, name TEXT NOT NULL, sha256 TEXT NOT NULL,
+    PRIMARY KEY (unit_serial, run_id, name))"""
+
+
+def _insert_digests(db: sqlite3.Connection, serial: str, run_id: str, digests: dict[str, str]) -> None:
+    # OR IGNORE: a digest, once kept, is what was filed; storing the run again must not bless edited files
+    db.executemany("INSERT OR IGNORE INTO files VALUES (?, ?, ?, ?)",
+                   [(serial, run_id, name, digest) for name, digest in sorted(digests.items())])
+
+
 def _fsync_dir(path: Path) -> None:
     fd = os.open(path, os.O_RDONLY)
     try:
@@ -179,6 +264,17 @@ def draw_plots(unit_dir: Path, accel_field: float, mag_field: float) -> int:
     pngs = unit_plots(record, files, accel_field, mag_field)
     for name, data in pngs.items():
         write_bytes_atomic(unit_dir / name, data)
+    # the plots are filed too: their digests join the unit's (this worker has its own index connection)
+    index = unit_dir.parent.parent / INDEX_FILE
+    if index.is_file():
+        db = sqlite3.connect(index, timeout=30.0)
+        try:
+            with db:
+                db.execute(_FILES_TABLE)
+                _insert_digests(db, record.unit_serial, record.run_id,
+                                {name: sha256_hex(data) for name, data in pngs.items()})
+        finally:
+            db.close()
     (unit_dir / PLOTS_PENDING).unlink(missing_ok=True)
     _fsync_dir(unit_dir)
     return len(pngs)

@@ -1,0 +1,100 @@
+"""Records that can be checked later: the index keeps a sha256 of every filed file; ``results verify``
+names each file changed, removed or added since filing."""
+
+from __future__ import annotations
+
+import sqlite3
+from pathlib import Path
+
+import pytest
+
+from linecal.cli import main
+from services.results.store import INDEX_FILE, PLOTS_PENDING, FileProblem, ResultStore, sha256_hex
+from tests.shared.test_records import _record
+
+DATA = b"ax,ay,az\n1,2,3\n"
+
+
+def _filed(tmp_path: Path) -> Path:
+    store = ResultStore(tmp_path)
+    store.store(_record(), {"accelMagData.csv": DATA, "gyroXData.csv": b"t,gx\n0,1\n"}, plots_pending=True)
+    store.store(_record(unit_serial="U2", run_id="r2"), {"accelMagData.csv": DATA})
+    store.close()
+    return tmp_path
+
+
+def _verify(out: Path, capsys: pytest.CaptureFixture[str]) -> tuple[int, list[str]]:
+    code = main(["results", "verify", "--out", str(out)])
+    return code, capsys.readouterr().out.splitlines()
+
+
+def test_digests_are_kept_with_the_index_row(tmp_path: Path) -> None:
+    out = _filed(tmp_path)
+    db = sqlite3.connect(out / INDEX_FILE)
+    kept = dict(db.execute("SELECT name, sha256 FROM files WHERE unit_serial = 'U1'").fetchall())
+    assert kept == {"accelMagData.csv": sha256_hex(DATA),
+                    "gyroXData.csv": sha256_hex(b"t,gx\n0,1\n"),
+                    "calibration.json": sha256_hex((out / "U1/r1/calibration.json").read_bytes())}
+    assert PLOTS_PENDING not in kept  # a mark, not part of the record
+
+
+def test_untouched_records_verify(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code, lines = _verify(_filed(tmp_path), capsys)
+    assert code == 0
+    assert lines == [f"all 5 file(s) of 2 calibration(s) in {tmp_path.resolve()} are as filed"]
+
+
+def test_a_changed_file_is_named(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = _filed(tmp_path)
+    (out / "U1/r1/accelMagData.csv").write_bytes(DATA.replace(b"3", b"4"))  # same length, other bytes
+    assert _verify(out, capsys) == (1, ["changed: U1/r1/accelMagData.csv (since filing)"])
+
+
+def test_a_removed_file_is_named(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = _filed(tmp_path)
+    (out / "U2/r2/calibration.json").unlink()
+    assert _verify(out, capsys) == (1, ["removed: U2/r2/calibration.json (since filing)"])
+
+
+def test_added_files_are_named_also_in_units_the_index_does_not_know(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = _filed(tmp_path)
+    (out / "U1/r1/extra.csv").write_bytes(b"x")
+    (out / "U9/r9").mkdir(parents=True)
+    (out / "U9/r9/calibration.json").write_bytes(b"{}")
+    code, lines = _verify(out, capsys)
+    assert (code, lines) == (1, ["added: U1/r1/extra.csv (since filing)",
+                                 "added: U9/r9/calibration.json (since filing)"])
+
+
+def test_storing_a_run_again_does_not_bless_an_edited_file(tmp_path: Path) -> None:
+    out = _filed(tmp_path)
+    (out / "U2/r2/accelMagData.csv").write_bytes(b"forged")
+    store = ResultStore(out)
+    store.store(_record(unit_serial="U2", run_id="r2"), {"accelMagData.csv": b"forged"})
+    assert store.verify().problems == [FileProblem("changed", "U2/r2/accelMagData.csv")]
+    store.close()
+
+
+def test_a_unit_filed_before_digests_is_reported(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = _filed(tmp_path)
+    db = sqlite3.connect(out / INDEX_FILE)
+    with db:
+        db.execute("DELETE FROM files WHERE unit_serial = 'U2'")
+    db.close()
+    assert _verify(out, capsys) == (1, ["unrecorded: U2/r2 (no digests kept (filed before they were))"])
+
+
+def test_plots_drawn_after_filing_are_filed_too(tmp_path: Path) -> None:
+    from services.results.store import draw_plots
+    from tests.services.results.units import store_request
+
+    store = ResultStore(tmp_path)
+    req = store_request("U7")
+    _, unit = store.store(req.record, {k: v.encode() for k, v in req.files.items()}, plots_pending=True)
+    assert draw_plots(unit, 9.81, 50.0) == 5
+    report = store.verify()
+    assert report.problems == [] and report.files == len(req.files) + 1 + 5
+    (unit / "accel.png").write_bytes(b"not the plot")
+    assert store.verify().problems == [FileProblem("changed", "U7/" + req.record.run_id + "/accel.png")]
+    store.close()
