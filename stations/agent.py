@@ -10,6 +10,16 @@ so the solver can check durations and sample rates. A static pose, and the still
 must be still: the spread of each slot's raw gyro and accelerometer samples is checked against the
 ``[stillness]`` limits; a segment that moved is measured once more, and if it moves again the run is
 aborted with the pose, the slot and the figures.
+
+The agent supervises its devices. An IMU whose port fails (a read error, the port gone) or a Maestro that
+fails during a run aborts the run in progress; the device is then closed and opened again from the
+configuration (as at start-up), after a backoff that doubles from ``backoff_first_s`` to ``backoff_max_s``
+(``[supervision]``), while the gimbal state says ``degraded`` with the reason. A run started while a device
+is down waits for it. After ``reopen_attempts`` failed attempts in a row the agent gives up (``lost``):
+the station command exits with its own code so that the service manager starts it afresh.
+
+A run may leave slots empty: only the slots given a unit take part in it; the others keep streaming,
+unpublished.
 """
 
 from __future__ import annotations
@@ -18,6 +28,8 @@ import logging
 import threading
 import time
 import uuid
+from collections.abc import Callable
+from contextlib import suppress
 from dataclasses import dataclass
 from datetime import UTC, datetime
 
@@ -36,10 +48,11 @@ from shared.wire.messages import (
     SlotRange,
 )
 from stations.clock import Clock
-from stations.config import StationConfig
+from stations.config import SlotConfig, StationConfig
 from stations.gimbal import Gimbal
 from stations.imu.base import ImuSource
-from stations.maestro.driver import ServoController
+from stations.imu.config import open_imu
+from stations.maestro.driver import MaestroDriver, ServoController
 from stations.publisher import StationPublisher
 from stations.reader import SegmentStats, SlotReader
 from stations.routine import GridStep, RotationStep, Routine, _axis_dps, rotation_sign
@@ -69,6 +82,17 @@ class _Mark:
     stats: dict[int, SegmentStats]
 
 
+def open_slot_imu(slot: SlotConfig) -> ImuSource:
+    """The IMU of a slot, opened from its configuration (at start-up and when it is opened again)."""
+    return open_imu(slot.port, slot.adapter)
+
+
+def open_maestro(config: StationConfig) -> MaestroDriver:
+    """The station's Maestro, opened from its configuration (at start-up and when it is opened again)."""
+    m = config.maestro
+    return MaestroDriver(m.port, device=m.device, baudrate=m.baudrate, timeout_s=m.timeout_s)
+
+
 @dataclass(frozen=True)
 class RunOutcome:
     run_id: str
@@ -77,8 +101,13 @@ class RunOutcome:
 
 
 class StationAgent:
+    """``reopen_imu`` and ``reopen_servos`` open a device again after it failed (by default from the
+    configuration, as ``build_station`` does at start-up)."""
+
     def __init__(self, config: StationConfig, servos: ServoController, imus: dict[int, ImuSource],
-                 publisher: StationPublisher, clock: Clock, routine: Routine | None = None) -> None:
+                 publisher: StationPublisher, clock: Clock, routine: Routine | None = None, *,
+                 reopen_imu: Callable[[SlotConfig], ImuSource] = open_slot_imu,
+                 reopen_servos: Callable[[StationConfig], ServoController] = open_maestro) -> None:
         self.config = config
         self.clock = clock
         self.gimbal = Gimbal(config.gimbal, servos, clock)
@@ -88,6 +117,25 @@ class StationAgent:
         self.product = load_product(config.product_file) if config.product_file is not None else None
         self._abort = threading.Event()
         self._abort_reason = ""
+        self._reopen_imu = reopen_imu
+        self._reopen_servos = reopen_servos
+        #: Why the Maestro is down (None while it works).
+        self._servos_down: str | None = None
+        self._healthy = threading.Event()  # every device works
+        self._healthy.set()
+        self._trouble = threading.Event()  # a device failed: the supervision thread looks
+        self._closing = threading.Event()  # shutdown: ends every wait of the agent and its supervision
+        self._stop_reason = ""
+        #: Set when the agent gave up reopening a device (``lost_reason`` says which and why).
+        self.lost = threading.Event()
+        self.lost_reason = ""
+        #: Called (from the supervision thread) when the agent gives up.
+        self.on_lost: Callable[[], None] | None = None
+        self._degraded_reason = ""
+        self._active: dict[int, SlotReader] = {}
+        self._last_target = Pose()
+        self._last_reported = Pose()
+        self._state_lock = threading.Lock()
         self.readers = {
             s.slot: SlotReader(config.station, s.slot, imus[s.slot], publisher.samples, clock, s.block_samples,
                                self._device_failed)
@@ -99,27 +147,166 @@ class StationAgent:
         self._last_state = 0.0
         for r in self.readers.values():
             r.start()
+        self._supervisor = threading.Thread(target=self._supervise, name=f"supervision {config.station}",
+                                            daemon=True)
+        self._supervisor.start()
 
     def _device_failed(self, reason: str) -> None:
+        """A device failed (a reader's callback, or the gimbal): abort the run, let supervision reopen it."""
+        self._healthy.clear()
+        self._abort_reason = self._abort_reason or reason
+        self._abort.set()
+        self._trouble.set()
+
+    def _servos_failed(self, reason: str) -> None:
+        if self._servos_down is None:
+            self._servos_down = reason
+        self._device_failed(reason)
+
+    def abort(self, reason: str) -> None:
+        """Stop the current run at once (operator)."""
         self._abort_reason = reason
         self._abort.set()
 
-    def abort(self, reason: str) -> None:
-        """Stop the current run at once (operator or shutdown)."""
-        self._device_failed(reason)
+    def shutdown(self, reason: str) -> None:
+        """Stop for good (a stop signal): the run in progress, a wait for a device or the solver and the
+        reopen backoff all end at once; no run starts after this."""
+        self._stop_reason = reason
+        self._closing.set()
+        self._trouble.set()
+        self.abort(reason)
+
+    @property
+    def healthy(self) -> bool:
+        return self._healthy.is_set()
+
+    # -- supervision ---------------------------------------------------------------------------------
+    def _down(self) -> dict[str, str]:
+        """The devices that are down, by name, with the reason."""
+        down = {f"imu{slot}": r.error for slot, r in self.readers.items() if r.error is not None}
+        if self._servos_down is not None:
+            down["maestro"] = self._servos_down
+        return down
+
+    def _reopen(self, name: str) -> str | None:
+        """Open the device ``name`` again from the configuration; None when it worked, else why not."""
+        try:
+            if name == "maestro":
+                with suppress(Exception):  # the old port may fail to close as well
+                    self.servos.close()
+                servos = self._reopen_servos(self.config)
+                probe = getattr(servos, "probe", None)
+                if probe is not None:
+                    try:
+                        probe()  # open is not enough: a Maestro must answer on it
+                    except BaseException:
+                        servos.close()
+                        raise
+                self.servos = servos
+                self.gimbal.servos = servos
+                self._servos_down = None
+            else:
+                slot = int(name[3:])
+                cfg = next(s for s in self.config.slots if s.slot == slot)
+                self.readers[slot].replace(self._reopen_imu(cfg))
+        except (LinecalError, OSError) as exc:
+            return str(exc)
+        log.info("%s opened again", name)
+        return None
+
+    def _supervise(self) -> None:
+        sup = self.config.supervision
+        failed = 0
+        backoff_s = sup.backoff_first_s
+        while not self._closing.is_set():
+            self._trouble.wait()
+            if self._closing.is_set():
+                return
+            self._trouble.clear()
+            down = self._down()
+            if not down:
+                failed, backoff_s = 0, sup.backoff_first_s
+                if not self._healthy.is_set():
+                    self._degraded_reason = ""
+                    self._healthy.set()
+                    log.info("station %s: every device works again", self.config.station)
+                    self._publish_health()
+                continue
+            self._healthy.clear()
+            self._degraded_reason = "; ".join(down.values())
+            self._publish_health()
+            log.warning("station %s degraded (%s): opening again in %g s", self.config.station,
+                        self._degraded_reason, backoff_s)
+            if not self.clock.sleep(backoff_s, self._closing):
+                return
+            still = {name: why for name in down if (why := self._reopen(name)) is not None}
+            if still:
+                failed += 1
+                backoff_s = min(backoff_s * 2, sup.backoff_max_s)
+                self._degraded_reason = "; ".join(f"{name}: {why}" for name, why in still.items())
+                log.warning("station %s: reopen attempt %d of %d failed: %s", self.config.station, failed,
+                            sup.reopen_attempts, self._degraded_reason)
+                if failed >= sup.reopen_attempts:
+                    self._give_up(failed)
+                    return
+            else:
+                failed, backoff_s = 0, sup.backoff_first_s
+            self._trouble.set()  # look again: retry what is still down, or confirm that all is well
+
+    def _give_up(self, attempts: int) -> None:
+        self.lost_reason = (
+            f"station {self.config.station} gave up after {attempts} failed attempts in a row to open its devices "
+            f"again ({self._degraded_reason}); check the cables and ports (the limit is reopen_attempts in "
+            "[supervision] of the station file)")
+        log.error("%s", self.lost_reason)
+        self.lost.set()
+        self._abort_reason = self._abort_reason or self.lost_reason
+        self._abort.set()
+        self._publish_health()
+        if self.on_lost is not None:
+            self.on_lost()
+
+    def _publish_health(self) -> None:
+        try:
+            self._publish_state(self._last_target, self._last_reported, False,
+                                "degraded" if self._degraded_reason else "idle", force=True)
+        except LinecalError as exc:  # the bus is gone too: the log still says it
+            log.error("could not publish the station's health: %s", exc)
+
+    def _wait_devices(self, slots: list[int]) -> None:
+        """Wait until the Maestro and the IMUs of ``slots`` work; a stop, an abort or giving up end it."""
+        logged = False
+        while True:
+            self._check_abort()
+            if self.lost.is_set():
+                raise DeviceError(self.lost_reason)
+            down = self._down()
+            busy = [name for name in down if name == "maestro" or int(name[3:]) in slots]
+            if not busy:  # a device of an empty slot may stay down: this run does not need it
+                return
+            if not logged and busy:
+                log.warning("run waits for its devices: %s", "; ".join(down[n] for n in busy))
+                logged = True
+            self._abort.wait(0.1)  # the supervision thread reopens them; polling keeps this wait simple
 
     # -- state ---------------------------------------------------------------------------------------
     def _publish_state(self, target: Pose, reported: Pose, moving: bool, phase: str, force: bool = False) -> None:
-        now = time.monotonic()
-        if not force and now - self._last_state < 0.05:
-            return
-        self._last_state = now
+        with self._state_lock:  # the run and the supervision thread both publish it
+            now = time.monotonic()
+            if not force and now - self._last_state < 0.05:
+                return
+            self._last_state = now
+            self._last_target, self._last_reported = target, reported
+            reason = self._degraded_reason
+            self.publisher.state(self._state(target, reported, moving, phase, reason))
+
+    def _state(self, target: Pose, reported: Pose, moving: bool, phase: str, reason: str) -> GimbalState:
         expected = max(self.routine.segments_expected(), 1)
-        self.publisher.state(GimbalState(
+        return GimbalState(
             station=self.config.station, run_id=self._run_id, target=target, reported=reported, moving=moving,
             step=self._step, steps=len(self.routine.steps), progress=min(self._segments_done / expected, 1.0),
-            phase=phase, t_s=self.clock.now(),
-        ))
+            phase=phase, t_s=self.clock.now(), health="degraded" if reason else "ok", degraded_reason=reason,
+        )
 
     def _move(self, pose: Pose, phase: str) -> Pose:
         def on_poll(reported: Pose, moving: bool) -> None:
@@ -128,14 +315,17 @@ class StationAgent:
 
         try:
             arrived = self.gimbal.move(pose, self._abort, on_poll)
-        except DeviceError:
+        except DeviceError as exc:
             self._check_abort()
+            self._servos_failed(str(exc))
             raise
         self._check_abort()
         self._publish_state(pose, arrived, False, phase, force=True)
         return arrived
 
     def _check_abort(self) -> None:
+        if self._closing.is_set():
+            raise DeviceError(self._stop_reason or "the station is stopping")
         if self._abort.is_set():
             raise DeviceError(self._abort_reason or "run aborted")
 
@@ -145,15 +335,18 @@ class StationAgent:
 
     # -- segments ------------------------------------------------------------------------------------
     def _mark(self) -> _Mark:
-        marks = {slot: r.mark() for slot, r in self.readers.items()}
+        marks = {slot: r.mark() for slot, r in self._active.items()}
         # the clock is read as the marks are taken: what the devices had sent by now
         return _Mark(self.clock.now(), {s: m[0] for s, m in marks.items()}, {s: m[1] for s, m in marks.items()})
 
     def _check_samples(self, kind: SegmentKind, pose: Pose, first: _Mark, end: _Mark) -> None:
         for slot in first.seq:
             if end.seq[slot] <= first.seq[slot]:
-                raise DeviceError(f"IMU slot {slot} delivered no samples during a {kind.value} segment at {pose}; "
-                                  "check its cable and that it streams.")
+                reason = (f"IMU slot {slot} delivered no samples during a {kind.value} segment at {pose}; "
+                          "check its cable and that it streams.")
+                self._check_abort()  # a reader that failed says why itself
+                self.readers[slot].fail(reason)  # a silent device is opened again too
+                raise DeviceError(reason)
 
     def _moving(self, end: _Mark) -> list[str]:
         """Per slot, what shows the unit was not still during the segment that ended at ``end``."""
@@ -263,34 +456,44 @@ class StationAgent:
                 log.warning("no solver on the bus of line %s: waiting before starting the run (start the solver "
                             "service, or check the station's line name and router)", self.config.line)
                 waited = 0.0
-            if self._abort.wait(1.0):
+            if self._abort.wait(1.0) or self._closing.is_set():
                 self._check_abort()
             waited += 1.0
 
     # -- run -----------------------------------------------------------------------------------------
     def run(self, serials: dict[int, str]) -> RunOutcome:
-        """Run the routine once for the units in the slots (slot -> unit serial)."""
+        """Run the routine once for the units in ``serials`` (slot -> unit serial); slots not in it are empty
+        and take no part in the run."""
         cfg = self.config
-        missing = [s.slot for s in cfg.slots if s.slot not in serials]
-        if missing:
-            raise LinecalError(f"no unit serial for slot(s) {missing}; give one per slot")
+        unknown = sorted(set(serials) - set(self.readers))
+        if unknown or not serials:
+            raise LinecalError(f"no unit serial for any slot of station {cfg.station}; give at least one" if not serials
+                               else f"slot(s) {unknown} are not slots of station {cfg.station} (its slots: "
+                               f"{sorted(self.readers)})")
+        slots = sorted(serials)
         run_id = f"{cfg.station}-{datetime.now(UTC):%Y%m%dT%H%M%S}-{uuid.uuid4().hex[:6]}"
         self._run_id = run_id
         self._segments_done = 0
         self._abort.clear()
         self._abort_reason = ""
-        for r in self.readers.values():
-            if r.error:
-                self._abort_reason = r.error
-                self._abort.set()
+        self._active = {slot: self.readers[slot] for slot in slots}
         try:
             self._check_abort()
+            self._wait_devices(slots)
             self._wait_for_solver()
-            for slot, r in self.readers.items():
+            for slot, r in self._active.items():
                 if not r.wait_first_sample(max(self.clock.real_seconds(5.0), 2.0)):
-                    raise DeviceError(f"IMU slot {slot} sends no samples; check its port and that it streams")
-            self.gimbal.configure()
-            for slot, r in self.readers.items():
+                    self._check_abort()
+                    reason = f"IMU slot {slot} sends no samples; check its port and that it streams"
+                    r.fail(reason)
+                    raise DeviceError(reason)
+            try:
+                self.gimbal.configure()
+            except DeviceError as exc:
+                self._check_abort()
+                self._servos_failed(str(exc))
+                raise
+            for slot, r in self._active.items():
                 r.begin_run(run_id, serials[slot])
             self.publisher.event(RunStarted(
                 station=cfg.station, line=cfg.line, run_id=run_id, started_at=_utc(),
@@ -298,7 +501,7 @@ class StationAgent:
                 routine=self.routine.model_dump(mode="json"), software_version=__version__,
                 slots=[SlotInfo(slot=s.slot, unit_serial=serials[s.slot], rate_hz=self.readers[s.slot].source.rate_hz,
                                 accel_range=s.accel_range, gyro_range=s.gyro_range, mag_range=s.mag_range)
-                       for s in cfg.slots],
+                       for s in cfg.slots if s.slot in serials],
                 segments_expected=self.routine.segments_expected(), mounting_deg=cfg.gimbal.mounting_deg,
                 product=self.product.model_dump(mode="json") if self.product is not None else None,
             ))
@@ -309,7 +512,7 @@ class StationAgent:
                     self._grid(run_id, step)
                 else:
                     self._rotation(run_id, step)
-            blocks = {slot: r.end_run() for slot, r in self.readers.items()}
+            blocks = {slot: r.end_run() for slot, r in self._active.items()}
             self.publisher.event(RunCompleted(run_id=run_id, ended_at=_utc(), segments=self._segments_done,
                                               blocks=blocks))
             self._publish_state(Pose(), Pose(), False, "done", force=True)
@@ -327,8 +530,12 @@ class StationAgent:
             return RunOutcome(run_id, False, reason)
         finally:
             self._run_id = None
+            self._active = {}
 
     def close(self) -> None:
+        self._closing.set()
+        self._trouble.set()
+        self._supervisor.join(timeout=10)
         for r in self.readers.values():
             r.stop()
         self.servos.close()

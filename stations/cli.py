@@ -20,16 +20,26 @@ log = logging.getLogger("linecal.station")
 
 #: How often the batch-file wait looks for the file (seconds); a stop signal ends the wait at once.
 BATCH_POLL_S = 0.5
+#: Exit code of ``linecal station`` when the agent gave up reopening a device ([supervision]
+#: reopen_attempts): EX_TEMPFAIL of sysexits, so a service manager's restart-on-failure starts it afresh.
+EXIT_DEVICES_LOST = 75
+
+_STATION_EPILOG = (
+    "exit codes: 0 done (or stopped by SIGTERM), 1 a batch failed, 2 bad options or configuration, "
+    "130 stopped by SIGINT, "
+    f"{EXIT_DEVICES_LOST} a device (IMU or Maestro port) stayed down after reopen_attempts attempts in a row "
+    "([supervision] of the station file); a service manager should restart the station then.")
 
 
 def register(sub: Any) -> None:
-    st = sub.add_parser("station", help="run the station agent of one gimbal (headless)")
+    st = sub.add_parser("station", help="run the station agent of one gimbal (headless)", epilog=_STATION_EPILOG)
     st.add_argument("--config", type=Path, required=True, help="station file (TOML)")
     st.add_argument("--connect", action="append", metavar="ENDPOINT",
                     help="router endpoint, e.g. tcp/10.0.0.1:7447 (overrides the file)")
     st.add_argument("--runs", type=int, default=1, help="batches of units to run (0: until stopped)")
     st.add_argument("--serial", action="append", default=[], metavar="SLOT=SERIAL",
-                    help="unit serial in a slot (simulated stations make their own)")
+                    help="unit serial in a slot, at least one; a slot not given is left empty (simulated stations "
+                         "make their own)")
     st.add_argument("--serials-file", type=Path, metavar="FILE",
                     help="before each run, wait for FILE (lines SLOT=SERIAL, e.g. written by a barcode scanner), "
                          "read it and remove it; a bad file is kept as FILE.rejected")
@@ -132,14 +142,6 @@ def parse_batch(text: str, slots: list[int], name: str) -> Batch:
     return Batch(serials, sorted(empty))
 
 
-def require_every_slot(serials: dict[int, str], slots: list[int], where: str) -> None:
-    """The station agent runs a batch only with a unit in every slot (it cannot leave a slot out yet)."""
-    missing = [s for s in slots if s not in serials]
-    if missing:
-        raise DataError(f"{where}: slot {', '.join(map(str, missing))} has no unit, but this station runs only "
-                        f"with a unit in every slot ({', '.join(map(str, slots))}); give a serial for each")
-
-
 def _reject(path: Path, reason: str) -> None:
     kept = path.with_name(path.name + ".rejected")
     try:
@@ -166,7 +168,6 @@ def next_batch(path: Path, slots: list[int], stop: threading.Event) -> dict[int,
             if now == seen:  # unchanged since the last look: the writer is done with it
                 try:
                     batch = parse_batch(path.read_text(encoding="utf-8"), slots, path.name)
-                    require_every_slot(batch.serials, slots, path.name)
                 except (DataError, UnicodeDecodeError) as exc:
                     _reject(path, str(exc))
                     seen = None
@@ -201,11 +202,9 @@ def _run_station(args: argparse.Namespace) -> int:
     serials = parse_serial_args(args.serial, slots) if args.serial else None
     if serials is not None and args.serials_file:
         raise ConfigError("give the units either with --serial or with --serials-file, not both")
-    if serials is not None:
-        require_every_slot(serials, slots, "--serial")
-    elif args.serials_file is None and config.simulator is None:
-        raise ConfigError(f"no unit serials: pass --serial SLOT=SERIAL for every slot ({', '.join(map(str, slots))}) "
-                          "or --serials-file FILE")
+    if serials is None and args.serials_file is None and config.simulator is None:
+        raise ConfigError(f"no unit serials: pass --serial SLOT=SERIAL for each slot with a unit (slots "
+                          f"{', '.join(map(str, slots))}) or --serials-file FILE")
     if args.serials_file is not None and not args.serials_file.parent.is_dir():
         raise ConfigError(f"--serials-file {args.serials_file}: the folder {args.serials_file.parent} does not exist; "
                           "create it (the systemd unit's RuntimeDirectory does) or give another path")
@@ -224,8 +223,9 @@ def _run_station(args: argparse.Namespace) -> int:
         name = signal.Signals(signum).name
         stopped_by.append(name)
         stop.set()
-        station.agent.abort(f"the station was stopped ({name}) during the run")
+        station.agent.shutdown(f"the station was stopped ({name})")
 
+    station.agent.on_lost = stop.set  # a device stayed down: end the batch-file wait too
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, on_signal)
     try:
@@ -236,11 +236,15 @@ def _run_station(args: argparse.Namespace) -> int:
                 break
             outcome = station.run(i, batch)
             if stop.is_set():
-                break  # aborted on request: not a failed batch
+                break  # aborted on request or the agent gave up: not a failed batch
             failures += not outcome.completed
             i += 1
     finally:
         station.close()
+    if station.agent.lost.is_set() and not stopped_by:
+        log.error("exiting with code %d so that the station is started afresh: %s", EXIT_DEVICES_LOST,
+                  station.agent.lost_reason)
+        return EXIT_DEVICES_LOST
     if stopped_by:
         log.info("stopping (%s)", stopped_by[0])
         return 130 if stopped_by[0] == "SIGINT" else 0

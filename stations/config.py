@@ -51,6 +51,17 @@ class StillnessConfig(_Model):
     accel_sd_max_counts: float = Field(default=300.0, gt=0)
 
 
+class SupervisionConfig(_Model):
+    """How the agent reopens a failed device (an IMU or the Maestro port): it waits ``backoff_first_s``,
+    doubling after each failed attempt up to ``backoff_max_s`` (station clock), and after
+    ``reopen_attempts`` failed attempts in a row it gives up: the station command then exits with its
+    own code, so the service manager restarts it."""
+
+    reopen_attempts: int = Field(default=20, ge=1)
+    backoff_first_s: float = Field(default=0.5, gt=0)
+    backoff_max_s: float = Field(default=10.0, gt=0)
+
+
 class StationConfig(_Model):
     station: str
     line: str = "line"
@@ -64,6 +75,7 @@ class StationConfig(_Model):
     #: see shared/products/); without one the solver's default applies, and with neither a unit is UNRATED.
     product_file: Path | None = None
     stillness: StillnessConfig = StillnessConfig()
+    supervision: SupervisionConfig = SupervisionConfig()
     simulator: SimConfig | None = None
 
     @field_validator("station", "line")

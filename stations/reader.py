@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 import threading
 from collections.abc import Callable
+from contextlib import suppress
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -75,6 +76,7 @@ class SlotReader:
         self._on_error = on_error
         self._lock = threading.Lock()
         self._stop = threading.Event()
+        self._wake = threading.Event()  # a replaced source or stop ends the wait of a reader that is down
         self._next_seq = 0
         self._run: tuple[str, str] | None = None  # (run id, unit serial)
         self._blocks = 0
@@ -83,6 +85,7 @@ class SlotReader:
         self._pending_n = 0
         self._first_seen = threading.Event()
         self._stats = RunningStats()
+        #: Why the device is down (None while it works); set by ``fail``, cleared by ``replace``.
         self.error: str | None = None
         self._thread = threading.Thread(target=self._loop, name=f"imu slot {slot}", daemon=True)
 
@@ -94,18 +97,46 @@ class SlotReader:
 
     def _loop(self) -> None:
         while not self._stop.is_set():
-            try:
-                self._read_once()
-                # pause even when data came: a busy reader would keep mark() from the lock
-                self._stop.wait(_POLL_S)
-            except LinecalError as exc:  # device or bus: the run cannot go on, the agent aborts it
-                self.error = f"IMU slot {self.slot}: {exc}"
-                log.error("%s", self.error)
-                self._on_error(self.error)
+            if self.error is not None:
+                # down: the agent's supervision opens the device again and hands it over (``replace``)
+                self._wake.wait()
+                self._wake.clear()
+                continue
+            self._read_once()
+            # pause even when data came: a busy reader would keep mark() from the lock
+            self._stop.wait(_POLL_S)
+
+    def fail(self, reason: str) -> None:
+        """The device is not usable (``reason`` says why): close it and tell the agent, once per outage."""
+        with self._lock:
+            if self.error is not None:
                 return
+            self.error = f"IMU slot {self.slot}: {reason}"
+            with suppress(Exception):  # a port that is gone may fail to close as well
+                self.source.close()
+        log.error("%s", self.error)
+        self._on_error(self.error)
+
+    def replace(self, source: ImuSource) -> None:
+        """Read ``source`` (the device opened again) from now on; its sequence numbers start afresh."""
+        with self._lock:
+            self.source = source
+            self._stats = RunningStats()
+            self._first_seen.clear()
+            self.error = None
+        self._wake.set()
 
     def _read_once(self) -> bool:
+        try:
+            return self._read_locked()
+        except (LinecalError, OSError) as exc:  # OSError: a port that vanished (EIO), not wrapped by pyserial
+            self.fail(str(exc))
+            return False
+
+    def _read_locked(self) -> bool:
         with self._lock:
+            if self.error is not None:
+                return False
             block = self.source.read_available()
             if len(block) == 0:
                 return False
@@ -143,11 +174,7 @@ class SlotReader:
         Everything the device has sent so far is read first, so the boundary is now, not the time of the
         reader's last pass.
         """
-        try:
-            self._read_once()
-        except LinecalError as exc:
-            self.error = f"IMU slot {self.slot}: {exc}"
-            self._on_error(self.error)
+        self._read_once()
         with self._lock:
             stats = self._stats.snapshot()
             self._stats = RunningStats()
@@ -173,5 +200,7 @@ class SlotReader:
 
     def stop(self) -> None:
         self._stop.set()
+        self._wake.set()
         self._thread.join(timeout=2)
-        self.source.close()
+        with self._lock, suppress(Exception):
+            self.source.close()

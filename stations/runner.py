@@ -11,11 +11,9 @@ import zenoh
 
 from shared.bus import open_session, watch_bus
 from shared.errors import LinecalError
-from stations.agent import RunOutcome, StationAgent
+from stations.agent import RunOutcome, StationAgent, open_maestro, open_slot_imu
 from stations.clock import Clock, ScaledClock, VirtualClock
 from stations.config import StationConfig
-from stations.imu.config import open_imu
-from stations.maestro.driver import MaestroDriver
 from stations.publisher import StationPublisher
 from stations.sim.world import SimWorld
 
@@ -72,9 +70,8 @@ def build_station(config: StationConfig, session: zenoh.Session | None = None) -
             log.info("station %s: connecting to the bus %s", config.station, config.bus.connect or config.bus.listen)
             session = open_session(config.bus)
             watch = watch_bus(session, f"station {config.station}")
-        m = config.maestro
-        servos = MaestroDriver(m.port, device=m.device, baudrate=m.baudrate, timeout_s=m.timeout_s)
-        imus = {s.slot: open_imu(s.port, s.adapter) for s in config.slots}
+        servos = open_maestro(config)
+        imus = {s.slot: open_slot_imu(s) for s in config.slots}
         agent = StationAgent(config, servos, imus, StationPublisher(session, config.line, config.station), clock)
     except BaseException:
         if world is not None:

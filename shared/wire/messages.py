@@ -119,3 +119,7 @@ class GimbalState(Frozen):
     progress: float = Field(ge=0.0, le=1.0)
     phase: str
     t_s: float
+    #: "ok", or "degraded" while a device of the station (an IMU port, the Maestro) is down and being
+    #: reopened; ``degraded_reason`` then says which and why.
+    health: Literal["ok", "degraded"] = "ok"
+    degraded_reason: str = ""

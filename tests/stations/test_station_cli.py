@@ -61,8 +61,8 @@ def test_bad_batch_files_are_kept_and_a_signal_ends_the_wait(tmp_path: Path, rou
         batch.write_text("0=IMU-0042\n1=IMU 0043\n")
         station.wait_for(r"next-batch rejected.*'IMU 0043'")
         assert not batch.exists() and (tmp_path / "next-batch.rejected").read_text() == "0=IMU-0042\n1=IMU 0043\n"
-        batch.write_text("0=IMU-0042\n1=\n")  # slot 1 empty: this agent needs a unit in every slot
-        station.wait_for(r"next-batch rejected.*slot 1")
+        batch.write_text("0=IMU-0042\n0=IMU-0043\n")
+        station.wait_for(r"next-batch rejected.*slot 0 twice")
         assert station.p.poll() is None  # still waiting for a good file
         station.p.send_signal(sig)
         assert station.p.wait(timeout=10) == code, "\n".join(station.lines)
