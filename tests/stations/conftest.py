@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import queue
 import threading
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -51,6 +52,8 @@ class RecordingPublisher:
 
     blocks: dict[int, list[tuple[np.ndarray, np.ndarray]]] = field(default_factory=dict)
     events: list[RunStarted | Segment | RunCompleted | RunAborted] = field(default_factory=list)
+    #: Every gimbal state published, in order (the run's and the supervision's).
+    states: queue.Queue[GimbalState] = field(default_factory=queue.Queue)
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
     def solver_present(self, timeout_s: float = 2.0) -> bool:
@@ -64,7 +67,7 @@ class RecordingPublisher:
         self.events.append(event)
 
     def state(self, state: GimbalState) -> None:
-        pass
+        self.states.put(state)
 
     def close(self) -> None:
         pass
