@@ -500,7 +500,8 @@ class StationAgent:
                 routine_name=self.routine.name, routine_hash=self.routine.digest(),
                 routine=self.routine.model_dump(mode="json"), software_version=__version__,
                 slots=[SlotInfo(slot=s.slot, unit_serial=serials[s.slot], rate_hz=self.readers[s.slot].source.rate_hz,
-                                accel_range=s.accel_range, gyro_range=s.gyro_range, mag_range=s.mag_range)
+                                accel_range=s.accel_range, gyro_range=s.gyro_range, mag_range=s.mag_range,
+                                counter=s.adapter.has_counter)
                        for s in cfg.slots if s.slot in serials],
                 segments_expected=self.routine.segments_expected(), mounting_deg=cfg.gimbal.mounting_deg,
                 product=self.product.model_dump(mode="json") if self.product is not None else None,

@@ -27,6 +27,11 @@ class FrameFormat(BaseModel):
     rate_hz: float = Field(default=256.0, gt=0)
     baudrate: int = 921600
 
+    @property
+    def has_counter(self) -> bool:
+        """Every frame carries the device's 32-bit sample counter."""
+        return True
+
 
 def crc16(data: bytes) -> int:
     return binascii.crc_hqx(data, 0xFFFF)

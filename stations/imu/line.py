@@ -32,6 +32,11 @@ class LineFormat(BaseModel):
     #: Width of the device's sample counter (the ``seq`` column) in bits; it wraps at ``2**seq_bits``.
     seq_bits: int = Field(default=16, ge=1, le=62)
 
+    @property
+    def has_counter(self) -> bool:
+        """The lines carry the device's sample counter, so a lost sample shows as a gap."""
+        return "seq" in self.columns
+
     @model_validator(mode="after")
     def _complete(self) -> LineFormat:
         missing = [c for c in VALUE_COLUMNS if c not in self.columns]

@@ -107,3 +107,22 @@ def test_malformed_messages_on_every_key_are_rejected_and_counted(make_line: Cal
     replies = list(s.get(keys.results_latest("no-such-unit"), timeout=5.0))
     assert replies and replies[0].err is not None
     assert isinstance(s, zenoh.Session)
+
+
+def test_a_record_says_when_its_device_has_no_sample_counter(make_line) -> None:  # type: ignore[no-untyped-def]
+    from linecal.inprocess import sim_station_config
+    from stations.imu.line import LineFormat
+    from stations.runner import build_station
+
+    line = make_line(plots=False)
+    cfg = sim_station_config("nc", line.line, line.endpoint, 1, TIME_SCALE, seed=5)
+    no_seq = LineFormat(columns=("tag", "ax", "ay", "az", "gx", "gy", "gz", "mx", "my", "mz"))
+    cfg = cfg.model_copy(update={"slots": [cfg.slots[0].model_copy(update={"adapter": no_seq})]})
+    st = build_station(cfg)
+    line.stations["nc"] = st
+    assert st.run(0).completed
+    acked(line, 1)
+    (rec,) = records(line.out)
+    (note,) = [c for c in rec.checks if c.name == "sample_counter"]
+    assert note.passed is None and "lost whole" in note.detail
+    assert rec.verdict.value == "PASS"  # a note, not a failure
