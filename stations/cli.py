@@ -25,7 +25,8 @@ BATCH_POLL_S = 0.5
 EXIT_DEVICES_LOST = 75
 
 _STATION_EPILOG = (
-    "exit codes: 0 done (or stopped by SIGTERM), 1 a batch failed, 2 bad options or configuration, "
+    "exit codes: 0 done (every run fitted by the solver, or stopped by SIGTERM), 1 a batch failed or its units "
+    "were not fitted (the log says why), 2 bad options or configuration, "
     "130 stopped by SIGINT, "
     f"{EXIT_DEVICES_LOST} a device (IMU or Maestro port) stayed down after reopen_attempts attempts in a row "
     "([supervision] of the station file); a service manager should restart the station then.")
@@ -37,6 +38,9 @@ def register(sub: Any) -> None:
     st.add_argument("--connect", action="append", metavar="ENDPOINT",
                     help="router endpoint, e.g. tcp/10.0.0.1:7447 (overrides the file)")
     st.add_argument("--runs", type=int, default=1, help="batches of units to run (0: until stopped)")
+    st.add_argument("--report-timeout-s", type=float, default=120.0,
+                    help="how long to wait for the solver's report on each completed run (default 120); a run "
+                         "without one counts as failed; 0: do not wait")
     st.add_argument("--serial", action="append", default=[], metavar="SLOT=SERIAL",
                     help="unit serial in a slot, at least one; a slot not given is left empty (simulated stations "
                          "make their own)")
@@ -192,6 +196,23 @@ def _with_state_dir(config: Any, state_dir: Path) -> Any:
     return config.model_copy(update={"simulator": sim.model_copy(update={"truth_out": state_dir / sim.truth_out.name})})
 
 
+def _filed(station: Any, run_id: str, timeout_s: float) -> bool:
+    """Wait for the solver's report on a completed run and log what became of its units; False if the run
+    was not fitted or no report came (the session stays open meanwhile, so nothing unsent is dropped)."""
+    if timeout_s <= 0:
+        return True
+    report = station.agent.publisher.wait_report(run_id, timeout_s)
+    if report is None:
+        log.error("run %s: no report from the solver within %g s: its units may not be filed; look at the "
+                  "solver's log and `linecal solver --status`, then run them again if needed", run_id, timeout_s)
+        return False
+    if report.status != "fitted":
+        log.error("run %s was not fitted: %s; run the units again", run_id, report.reason)
+        return False
+    log.info("run %s fitted: %s", run_id, ", ".join(f"{u.unit_serial} {u.verdict.value}" for u in report.units))
+    return True
+
+
 def _run_station(args: argparse.Namespace) -> int:
     from stations.config import load_station
     from stations.runner import build_station
@@ -237,7 +258,7 @@ def _run_station(args: argparse.Namespace) -> int:
             outcome = station.run(i, batch)
             if stop.is_set():
                 break  # aborted on request or the agent gave up: not a failed batch
-            failures += not outcome.completed
+            failures += not (outcome.completed and _filed(station, outcome.run_id, args.report_timeout_s))
             i += 1
     finally:
         station.close()

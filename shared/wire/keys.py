@@ -57,6 +57,11 @@ class LineKeys:
         return f"{self.base}/solver/*/alive"
 
     @property
+    def solver_reports(self) -> str:
+        """One report per finished run (fitted, with each unit's verdict, or failed with the reason)."""
+        return f"{self.base}/solver/reports"
+
+    @property
     def solver_status(self) -> str:
         return f"{self.base}/solver/status"
 

@@ -45,18 +45,23 @@ def test_router_services_and_two_stations_as_processes(tmp_path: Path) -> None:
     d = copy_deploy(tmp_path, free_port())
     procs: list[Proc] = []
     try:
-        _, results, _ = start_line_server(d, procs)
+        _, results, solver = start_line_server(d, procs)
         stations = [Proc("station", "--config", str(sim_station(d, n, seed)), "--runs", "1", name=n)
                     for n, seed in (("sim-01", 1), ("sim-02", 2))]
         procs += stations
         for st in stations:
             st.wait_for(r"station sim-0\d ready")
         for st in stations:
-            assert st.p.wait(timeout=120) == 0, "\n".join(st.lines[-20:])
+            assert st.p.wait(timeout=180) == 0, "\n".join(st.lines[-20:])
+            # a station exits only once the solver reported its run fitted, and says what became of its units
+            assert st.wait_for(r"run \S+ fitted: SIM-sim-0\d-000-0 PASS, SIM-sim-0\d-000-1 PASS")
         out = tmp_path / "state" / "results"
         for name in ("sim-01", "sim-02"):
             for slot in (0, 1):
-                results.wait_for(rf"stored SIM-{name}-000-{slot} ")
+                try:
+                    results.wait_for(rf"stored SIM-{name}-000-{slot} ")
+                except AssertionError as exc:  # say what the solver made of the run
+                    raise AssertionError(f"{exc}\nsolver:\n" + "\n".join(solver.lines[-30:])) from None
         for name in ("sim-01", "sim-02"):
             _check_against_truth(out, d / f"{name}-truth.json", name)
         status = Proc("solver", "--config", str(d / "solver.toml"), "--status", name="status")

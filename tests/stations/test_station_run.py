@@ -139,7 +139,48 @@ time_scale = {TIME_SCALE}
 """)
     batch = tmp_path / "next-batch"
     batch.write_text("0=IMU-0042\n")
-    assert main(["station", "--config", str(station_file), "--runs", "1", "--serials-file", str(batch)]) == 0
+    # this bus has a run assembler, not a solver: nobody reports on the run, so the station does not wait
+    assert main(["station", "--config", str(station_file), "--runs", "1", "--serials-file", str(batch),
+                 "--report-timeout-s", "0"]) == 0
     assert not batch.exists()  # consumed: the next batch needs a new file
     ready = outcomes.get(timeout=30)
     assert isinstance(ready, RunReady) and [d.unit_serial for d in ready.datasets] == ["IMU-0042"]
+
+
+def test_cli_station_fails_a_batch_the_solver_did_not_fit(router: str, outcomes: queue.Queue[Outcome],
+                                                          client: Callable[[], zenoh.Session], tmp_path: Path,
+                                                          caplog: pytest.LogCaptureFixture) -> None:
+    """A completed routine is not a filed unit: the station waits for the solver's word and exits 1 when the
+    run was not fitted, saying why."""
+    from shared.wire.messages import EVENT, RunCompleted
+    from shared.wire.results import RunReport
+
+    keys = LineKeys("test")
+    s = client()
+    reports = s.declare_publisher(keys.solver_reports)
+
+    def on_event(sample: zenoh.Sample) -> None:
+        event = EVENT.validate_json(sample.payload.to_bytes())
+        if isinstance(event, RunCompleted):  # a solver that lost some of the run's blocks
+            reports.put(RunReport(station="cli2", run_id=event.run_id, status="failed",
+                                  reason="slot 0: 1 of 20 sample blocks lost").model_dump_json().encode())
+
+    sub = s.declare_subscriber(keys.station("cli2", "events"), on_event)
+    station_file = tmp_path / "station.toml"
+    station_file.write_text(f"""
+station = "cli2"
+line = "test"
+[bus]
+connect = ["{router}"]
+[maestro]
+port = "linecalsim://cli2/maestro"
+[[slots]]
+slot = 0
+port = "linecalsim://cli2/imu0"
+[simulator]
+time_scale = {TIME_SCALE}
+""")
+    assert main(["station", "--config", str(station_file), "--runs", "1", "--serial", "0=IMU-7",
+                 "--report-timeout-s", "60"]) == 1
+    assert "was not fitted: slot 0: 1 of 20 sample blocks lost" in caplog.text
+    sub.undeclare()
