@@ -348,6 +348,13 @@ class StationAgent:
                 self.readers[slot].fail(reason)  # a silent device is opened again too
                 raise DeviceError(reason)
 
+    def _dwell(self, kind: SegmentKind, pose: Pose, first: _Mark, seconds: float) -> tuple[_Mark, list[str]]:
+        """Wait ``seconds`` at ``pose``: the segment's end mark, and what shows the unit was not still."""
+        self._wait(seconds)
+        end = self._mark()
+        self._check_samples(kind, pose, first, end)
+        return end, self._moving(end)
+
     def _moving(self, end: _Mark) -> list[str]:
         """Per slot, what shows the unit was not still during the segment that ended at ``end``."""
         lim = self.config.stillness
@@ -389,10 +396,7 @@ class StationAgent:
             for attempt in range(2):  # a pose found moving is measured once more
                 here = self._move(pose, "static")
                 first = self._mark()
-                self._wait(step.dwell_s)
-                end = self._mark()
-                self._check_samples(SegmentKind.STATIC, here, first, end)
-                moving = self._moving(end)
+                end, moving = self._dwell(SegmentKind.STATIC, here, first, step.dwell_s)
                 if not moving:
                     self._segment(run_id, SegmentKind.STATIC, here, first, end, step.dwell_s)
                     break
@@ -414,20 +418,14 @@ class StationAgent:
         for attempt in range(2):  # a rotation whose still windows moved is measured once more
             start = self._move(step.start_pose(), "still")
             m0 = self._mark()
-            self._wait(step.still_s)
-            m1 = self._mark()
-            self._check_samples(SegmentKind.STILL_BEFORE, start, m0, m1)
-            moving = self._moving(m1)
+            m1, moving = self._dwell(SegmentKind.STILL_BEFORE, start, m0, step.still_s)
             where = f"the still window before rotation {step.axis} in step {self._step} ({_angles(step.start_pose())})"
             if not moving:
                 # the three segments are contiguous: each starts where the one before it ended
                 end = self._move(step.end_pose(), f"rotation {step.axis}")
                 m2 = self._mark()
                 self._check_samples(SegmentKind.ROTATION, end, m1, m2)
-                self._wait(step.still_s)
-                m3 = self._mark()
-                self._check_samples(SegmentKind.STILL_AFTER, end, m2, m3)
-                moving = self._moving(m3)
+                m3, moving = self._dwell(SegmentKind.STILL_AFTER, end, m2, step.still_s)
                 where = f"the still window after rotation {step.axis} in step {self._step} ({_angles(step.end_pose())})"
                 if not moving:
                     self._segment(run_id, SegmentKind.STILL_BEFORE, start, m0, m1, step.still_s, rotation)
