@@ -121,22 +121,28 @@ def test_a_maestro_that_stops_answering_aborts_the_run(make_station: Callable[..
     assert "aborted" in failed.reason and failed.serials
 
 
-def test_cli_station_takes_its_batch_from_a_serials_file(router: str, outcomes: queue.Queue[Outcome],
-                                                         tmp_path: Path) -> None:
-    station_file = tmp_path / "station.toml"
-    station_file.write_text(f"""
-station = "cli1"
+def _sim_station_file(tmp_path: Path, name: str, router: str) -> Path:
+    """A one-slot simulated station's file, as an operator would write it, on the test's router."""
+    path = tmp_path / "station.toml"
+    path.write_text(f"""
+station = "{name}"
 line = "test"
 [bus]
 connect = ["{router}"]
 [maestro]
-port = "linecalsim://cli1/maestro"
+port = "linecalsim://{name}/maestro"
 [[slots]]
 slot = 0
-port = "linecalsim://cli1/imu0"
+port = "linecalsim://{name}/imu0"
 [simulator]
 time_scale = {TIME_SCALE}
 """)
+    return path
+
+
+def test_cli_station_takes_its_batch_from_a_serials_file(router: str, outcomes: queue.Queue[Outcome],
+                                                         tmp_path: Path) -> None:
+    station_file = _sim_station_file(tmp_path, "cli1", router)
     batch = tmp_path / "next-batch"
     batch.write_text("0=IMU-0042\n")
     # this bus has a run assembler, not a solver: nobody reports on the run, so the station does not wait
@@ -166,20 +172,7 @@ def test_cli_station_fails_a_batch_the_solver_did_not_fit(router: str, outcomes:
                                   reason="slot 0: 1 of 20 sample blocks lost").model_dump_json().encode())
 
     sub = s.declare_subscriber(keys.station("cli2", "events"), on_event)
-    station_file = tmp_path / "station.toml"
-    station_file.write_text(f"""
-station = "cli2"
-line = "test"
-[bus]
-connect = ["{router}"]
-[maestro]
-port = "linecalsim://cli2/maestro"
-[[slots]]
-slot = 0
-port = "linecalsim://cli2/imu0"
-[simulator]
-time_scale = {TIME_SCALE}
-""")
+    station_file = _sim_station_file(tmp_path, "cli2", router)
     assert main(["station", "--config", str(station_file), "--runs", "1", "--serial", "0=IMU-7",
                  "--report-timeout-s", "60"]) == 1
     assert "was not fitted: slot 0: 1 of 20 sample blocks lost" in caplog.text

@@ -207,6 +207,15 @@ class Fitters:
     gyro: GyroFitter
 
 
+def _gain_cells(res: object, model: GainModel, cells: list[tuple[int, int]]) -> tuple[list[float], list[float]]:
+    """The estimate and reported sd of the gain matrix entries ``cells`` of one fit."""
+    assert isinstance(res, SensorCalibration), getattr(res, "reason", res)
+    g, s = np.array(res.gain, dtype=float), np.array(res.quality.gain_std, dtype=float)
+    if model is GainModel.DIAGONAL:
+        g, s = np.diag(g), np.diag(s)
+    return [float(g[i, j]) for i, j in cells], [float(s[i, j]) for i, j in cells]
+
+
 def run_case(case: Case, n_fits: int, seed: int, fitters: Fitters | None = None) -> Estimates:
     """Fit ``n_fits`` noisy datasets of the case's unit as one batch; the data depend on seed and case."""
     fitters = fitters or Fitters(FieldFitter(), GyroFitter())
@@ -223,12 +232,9 @@ def run_case(case: Case, n_fits: int, seed: int, fitters: Fitters | None = None)
         true = np.array([K[i, j] for i, j in cells])
         est, sd = [], []
         for res in results:
-            assert isinstance(res, SensorCalibration), getattr(res, "reason", res)
-            g, s = np.array(res.gain, dtype=float), np.array(res.quality.gain_std, dtype=float)
-            if case.model is GainModel.DIAGONAL:
-                g, s = np.diag(g), np.diag(s)
-            est.append([g[i, j] for i, j in cells])
-            sd.append([s[i, j] for i, j in cells])
+            g, s = _gain_cells(res, case.model, cells)
+            est.append(g)
+            sd.append(s)
     else:
         datasets, m = field_datasets(rng, case, n_fits)
         results = fitters.field.fit([FieldJob(case.sensor, raw, field=m, model=case.model) for raw in datasets])
@@ -238,12 +244,10 @@ def run_case(case: Case, n_fits: int, seed: int, fitters: Fitters | None = None)
         true = np.r_[[K[i, j] for i, j in cells], b]
         est, sd = [], []
         for res in results:
-            assert isinstance(res, SensorCalibration), getattr(res, "reason", res)
-            g, s = np.array(res.gain, dtype=float), np.array(res.quality.gain_std, dtype=float)
-            if case.model is GainModel.DIAGONAL:
-                g, s = np.diag(g), np.diag(s)
-            est.append(np.r_[[g[i, j] for i, j in cells], res.bias])
-            sd.append(np.r_[[s[i, j] for i, j in cells], res.quality.bias_std])
+            g, s = _gain_cells(res, case.model, cells)
+            assert isinstance(res, SensorCalibration)
+            est.append(np.r_[g, res.bias])
+            sd.append(np.r_[s, res.quality.bias_std])
     return Estimates(case, tuple(names), tuple(kinds), true, np.array(est, dtype=float), np.array(sd, dtype=float))
 
 
