@@ -10,6 +10,7 @@ it. A record without a product is UNRATED, never PASS. File layout (every key op
     [mag]              #   cross_axis_max_rel, rms_max, max_abs_residual_max, gain_sd_max_rel, bias_sd_max
     [gyro]
     [checks]           # CheckLimits: the independent checks' limits
+    [writer]           # Writer: how the parameters get into the unit (for the routine's verification)
 """
 
 from __future__ import annotations
@@ -20,11 +21,48 @@ import tomllib
 from importlib import resources
 from pathlib import Path
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from shared.errors import ConfigError
 from shared.fileconfig import describe_validation_error
 from shared.limits import CheckLimits, Limits, SensorLimits
+
+
+class OutputLsb(BaseModel):
+    """How a written unit reports calibrated values: output units per count of each sensor."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    accel: float = Field(gt=0)  # m/s^2 per count
+    mag: float = Field(gt=0)  # field units per count
+    gyro: float = Field(gt=0)  # deg/s per count
+
+
+class Writer(BaseModel):
+    """What stores a calibration in a unit over its port: a Python entry point ``module:function`` (called
+    with the slot's port, see ``stations/writer.py``) or a command (its arguments, with ``{port}``,
+    ``{serial}`` and ``{parameters}``, a JSON file of ``UnitParameters``, replaced; the station closes the
+    port while it runs). Once written, the unit reports calibrated values in ``output_lsb`` counts."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    entry_point: str | None = Field(default=None, pattern=r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$")
+    command: list[str] | None = Field(default=None, min_length=1)
+    output_lsb: OutputLsb
+    #: Longest a write may take, s.
+    timeout_s: float = Field(default=10.0, gt=0)
+
+    @model_validator(mode="after")
+    def _one(self) -> Writer:
+        if (self.entry_point is None) == (self.command is None):
+            raise ValueError("a writer names either an entry_point (module:function) or a command, one of them")
+        return self
+
+    def describe(self) -> str:
+        return self.entry_point if self.entry_point is not None else " ".join(self.command or [])
+
+
+#: Check limits added after products were first hashed: left out of the digest at their default, so a
+#: product that does not set them keeps its digest.
+_NEW_CHECK_DEFAULTS = ("verify_field_magnitude_max_rel", "verify_gravity_angle_max_deg", "verify_dip_spread_max_deg")
 
 
 class Product(BaseModel):
@@ -35,13 +73,22 @@ class Product(BaseModel):
     mag: SensorLimits = SensorLimits()
     gyro: SensorLimits = SensorLimits()
     checks: CheckLimits = CheckLimits()
+    #: How the line writes the parameters into a unit; None: the verification applies them on the line.
+    writer: Writer | None = None
 
     def limits(self) -> Limits:
         return Limits(accel=self.accel, mag=self.mag, gyro=self.gyro, checks=self.checks)
 
     def digest(self) -> str:
         """``sha256:`` of the product's canonical JSON: the same limits give the same digest on every machine."""
-        canonical = json.dumps(self.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+        doc = self.model_dump(mode="json")
+        if doc["writer"] is None:
+            del doc["writer"]
+        defaults = CheckLimits().model_dump(mode="json")
+        for key in _NEW_CHECK_DEFAULTS:
+            if doc["checks"][key] == defaults[key]:
+                del doc["checks"][key]
+        canonical = json.dumps(doc, sort_keys=True, separators=(",", ":"))
         return "sha256:" + hashlib.sha256(canonical.encode()).hexdigest()
 
 

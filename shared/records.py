@@ -115,11 +115,40 @@ class FitFailure(Frozen):
     reason: str
 
 
+class VerificationPose(Frozen):
+    """One verification pose as the unit read it, calibrated: what it measured and what the pose predicts."""
+
+    pose_deg: tuple[float, float, float]  # pan, roll, tilt
+    accel_mps2: list[float]  # calibrated mean over the dwell
+    mag: list[float]
+    gyro_dps: list[float]
+    accel_magnitude_error_rel: float
+    mag_magnitude_error_rel: float
+    gravity_angle_deg: float  # calibrated gravity against the pose's prediction
+    dip_deg: float  # angle between gravity and the Earth field
+    #: The move from the pose before: the angle it turned (kinematics) and the gyro's integral over it.
+    move_angle_deg: float | None = None
+    move_gyro_deg: float | None = None
+
+
+class Verification(Frozen):
+    """The routine's verification phase for this unit: the parameters written (or applied on the line) and
+    read back at poses the fit did not use (the report's Figures 5 and 6 as a gate); its checks are the
+    record's ``verify_*`` checks."""
+
+    #: ``unit``: read from the unit's own calibrated output after the write; ``raw``: the new calibration
+    #: applied on the line to raw counts (the product names no writer).
+    output: str
+    writer: str = ""
+    reason: str = ""
+    poses: list[VerificationPose] = []
+
+
 FORMAT = "linecal.calibration"
-#: 2 added the product, the unit-level independent checks and the UNRATED verdict; version 1 records
-#: (no product, no unit checks) still load.
-FORMAT_VERSION = 2
-KNOWN_VERSIONS = (1, 2)
+#: 2 added the product, the unit-level independent checks and the UNRATED verdict; 3 the verification
+#: phase (``verification``). Version 1 and 2 records still load.
+FORMAT_VERSION = 3
+KNOWN_VERSIONS = (1, 2, 3)
 
 SensorResult = SensorCalibration | FitFailure
 
@@ -153,13 +182,17 @@ class CalibrationRecord(Frozen):
     #: The site the line configured (``shared/site.py``) and the gravity its accelerometer fit used (eq. 6's
     #: ``m``); ``None``: no site, the solver's configured ``accel_field``.
     site: SiteValues | None = None
+    #: The verification phase (written parameters read back at poses the fit did not use); ``None``: the
+    #: routine has none.
+    verification: Verification | None = None
 
     @model_serializer(mode="wrap")
     def _without_unset_site(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
-        # a record made without a site is written exactly as before the field existed
+        # a record made without a site (or a verification) is written exactly as before the field existed
         doc: dict[str, Any] = handler(self)
-        if doc.get("site") is None:
-            doc.pop("site", None)
+        for key in ("site", "verification"):
+            if doc.get(key) is None:
+                doc.pop(key, None)
         return doc
 
     @staticmethod

@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from shared.errors import ConfigError, LinecalError
 from shared.fileconfig import describe_validation_error
@@ -134,6 +134,48 @@ class SettleDetection(_Model):
     gyro_dps_per_count: float | None = Field(default=None, gt=0)
 
 
+class VerifyPhase(_Model):
+    """The routine's last phase: once the solver's fit of the run is back, the station writes it into each
+    unit (the product's ``[writer]``; without one the calibration is applied on the line) and reads the
+    calibrated output at poses the fit did not use, ``dwell_s`` each. Each pose differs from the one before
+    in one gimbal axis, so the move between them is a rotation about one axis whose angle the gyro's
+    integral must give (see ``services/calibration/verification.py``)."""
+
+    poses_deg: list[list[float]] = Field(min_length=2)
+    dwell_s: float = Field(default=1.0, gt=0)
+    #: How long the station waits for the solver's fit (real seconds) before it gives the phase up.
+    fit_wait_s: float = Field(default=300.0, gt=0)
+
+    @field_validator("poses_deg")
+    @classmethod
+    def _one_axis_moves(cls, v: list[list[float]]) -> list[list[float]]:
+        for i, p in enumerate(v):
+            if len(p) != 3 or not all(np.isfinite(p)):
+                raise ValueError(f"verification pose {i} is {p}: every pose is [pan, roll, tilt], three finite "
+                                 "numbers of degrees")
+        for i in range(1, len(v)):
+            turned = [n for n, a, b in zip(AXIS_NAMES, v[i - 1], v[i], strict=True) if a != b]
+            if len(turned) != 1:
+                raise ValueError(f"verification poses {i - 1} and {i} ({v[i - 1]} -> {v[i]}) differ in "
+                                 f"{len(turned)} gimbal axes ({', '.join(turned) or 'none'}); each move of the "
+                                 "verification turns one axis, so that the gyro's integral over it can be checked")
+        return v
+
+    def poses(self) -> list[Pose]:
+        return [Pose(pan_deg=p, roll_deg=r, tilt_deg=t) for p, r, t in self.poses_deg]
+
+
+def pose_rotation_deg(a: Pose, b: Pose) -> float:
+    """The angle between two gimbal poses (the same for any mounting: it multiplies both from the right)."""
+    Ra = sensor_to_world(a.pan_deg, a.roll_deg, a.tilt_deg, np.eye(3))
+    Rb = sensor_to_world(b.pan_deg, b.roll_deg, b.tilt_deg, np.eye(3))
+    c = (float(np.trace(Ra.T @ Rb)) - 1.0) / 2.0
+    return math.degrees(math.acos(max(-1.0, min(1.0, c))))
+
+
+#: A verification pose nearer than this to a pose the fit uses is that pose again: not independent evidence.
+VERIFY_MIN_SEPARATION_DEG = 5.0
+
 Step = Annotated[GridStep | PosesStep | RotationStep, Field(discriminator="kind")]
 
 #: Fields added to the format after routines were first hashed: left out of the digest at their default, so
@@ -147,11 +189,33 @@ class Routine(_Model):
     steps: list[Step] = Field(min_length=1)
     #: Settle detection after every move; None: the gimbal's fixed ``settle_s``.
     settle: SettleDetection | None = None
+    #: Write the fit into the units and read it back at poses the fit did not use; None: no verification.
+    verify: VerifyPhase | None = None
+
+    @model_validator(mode="after")
+    def _verify_poses_unused(self) -> Routine:
+        if self.verify is None:
+            return self
+        used: list[tuple[str, Pose]] = []
+        for i, step in enumerate(self.steps):
+            if isinstance(step, RotationStep):
+                used += [(f"step {i}'s start", step.start_pose()), (f"step {i}'s end", step.end_pose())]
+            else:
+                used += [(f"step {i} pose {j}", p) for j, p in enumerate(step.poses())]
+        for k, v in enumerate(self.verify.poses()):
+            for where, p in used:
+                if (angle := pose_rotation_deg(v, p)) < VERIFY_MIN_SEPARATION_DEG:
+                    raise ValueError(f"verification pose {k} {self.verify.poses_deg[k]} is {angle:.1f} deg from "
+                                     f"{where} ({_angles(p)}), a pose the fit uses; verification poses must be at "
+                                     f"least {VERIFY_MIN_SEPARATION_DEG:g} deg from every one, or they prove nothing "
+                                     "the fit did not already see")
+        return self
 
     def digest(self) -> str:
         doc = self.model_dump(mode="json")
-        if doc["settle"] is None:
-            del doc["settle"]
+        for key in ("settle", "verify"):
+            if doc[key] is None:
+                del doc[key]
         for step in doc["steps"]:
             for key, default in _NEW_STEP_DEFAULTS.items():
                 if key in step and step[key] == default:
@@ -160,12 +224,23 @@ class Routine(_Model):
         return "sha256:" + hashlib.sha256(canonical.encode()).hexdigest()
 
     def segments_expected(self) -> int:
+        """Segments of the fit (``RunCompleted``); the verification poses come after and are not counted."""
         return sum(3 if isinstance(s, RotationStep) else len(s.poses()) for s in self.steps)
 
 
-def default_routine() -> Routine:
+def _angles(pose: Pose) -> str:
+    return f"pan {pose.pan_deg:g}, roll {pose.roll_deg:g}, tilt {pose.tilt_deg:g} deg"
+
+
+#: The verification of the shipped routines: four poses between the grid's (roll and tilt off its 45 deg
+#: steps), each move turning one axis: roll 90 deg, tilt 80 deg, pan 90 deg.
+DEFAULT_VERIFY_POSES_DEG = [[0.0, 20.0, 30.0], [0.0, 110.0, 30.0], [0.0, 110.0, -50.0], [90.0, 110.0, -50.0]]
+
+
+def default_routine(verify: bool = True) -> Routine:
     """The report's script: pan omitted (UK field inclination ~70 deg), roll -180:45:180, tilt -90:45:90,
-    1 s means; then 180 deg rotations about x, y and z with 2 s stationary means."""
+    1 s means; then 180 deg rotations about x, y and z with 2 s stationary means; then (``verify``) the
+    verification of the written calibration at four poses the fit does not use (the report's Figures 5-6)."""
     return Routine(
         name="madgwick-2010",
         description="Madgwick 2010, section 6: 45-pose grid, then x, y, z rotations of 180 deg",
@@ -175,6 +250,7 @@ def default_routine() -> Routine:
             RotationStep(axis="y", gimbal_axis="tilt", start_deg=-90, end_deg=90),
             RotationStep(axis="z", gimbal_axis="pan", start_deg=-90, end_deg=90),
         ],
+        verify=VerifyPhase(poses_deg=DEFAULT_VERIFY_POSES_DEG) if verify else None,
     )
 
 
@@ -313,8 +389,10 @@ class RoutinePlan:
     static: list[PlannedPose]
     rotations: list[PlannedRotation]
     #: Estimated time of one run: every move (the slowest axis, half a poll, the settle), dwell and still
-    #: window.
+    #: window, the verification's included (not the wait for the solver's fit before it).
     cycle_s: float
+    #: The verification phase's share of ``cycle_s``.
+    verify_s: float = 0.0
 
 
 def _detected_settle_s(s: SettleDetection, ceiling_s: float, calm_s: float) -> float:
@@ -383,7 +461,13 @@ def plan_routine(routine: Routine, gimbal: GimbalConfig, servos: ServoTiming | N
                 t += move(p) + step.dwell_s
                 still_seen = True
                 static.append(PlannedPose(p, step.dwell_s, f"step {i} {step.kind} pose {j}"))
-    return RoutinePlan(static=static, rotations=rotations, cycle_s=t)
+    t_fit = t
+    if routine.verify is not None:
+        for p in routine.verify.poses():
+            # the verification's moves settle for the whole ceiling (the agent measures the move's gyro)
+            still_seen = False if detect is not None else still_seen
+            t += move(p) + routine.verify.dwell_s
+    return RoutinePlan(static=static, rotations=rotations, cycle_s=t, verify_s=t - t_fit)
 
 
 def rotation_axis_world(step: RotationStep) -> FloatArray:
@@ -433,6 +517,9 @@ def check_routine(routine: Routine, gimbal: GimbalConfig, servos: ServoTiming | 
             check(step.end_pose(), f"step {i} (rotation {step.axis})")
             if step.start_deg == step.end_deg:
                 problems.append(f"step {i} (rotation {step.axis}): start and end angle are equal")
+    if routine.verify is not None:
+        for j, p in enumerate(routine.verify.poses()):
+            check(p, f"verification pose {j}")
     plan = plan_routine(routine, gimbal, servos)
     for planned in plan.static:  # grid and poses steps, and the still windows used as static poses
         p = planned.pose

@@ -88,13 +88,13 @@ def _write(record: object, path: Path) -> Path:
 def test_an_unknown_format_version_is_refused(demo_unit: DemoUnit, tmp_path: Path,
                                               capsys: pytest.CaptureFixture[str]) -> None:
     doc = json.loads(demo_unit.record_path.read_text())
-    doc["format_version"] = 3
+    doc["format_version"] = 4
     path = tmp_path / "calibration.json"
     path.write_text(json.dumps(doc))
     out = tmp_path / "o.csv"
     assert _apply(path, demo_unit.unit_dir / ACCEL_MAG_FILE, out) == 2
     err = capsys.readouterr().err
-    assert "format version 3" in err and "upgrade linecal" in err and str(path) in err
+    assert "format version 4" in err and "upgrade linecal" in err and str(path) in err
     assert not out.exists()
 
 

@@ -107,7 +107,58 @@ class RunAborted(Frozen):
     reason: str
 
 
-Event = Annotated[RunStarted | Segment | RunCompleted | RunAborted, Field(discriminator="type")]
+class VerifyMean(Frozen):
+    """One slot's output over a span of samples, per channel (``ax ay az gx gy gz mx my mz``): the count,
+    mean and standard deviation, in the units of the slot's ``output`` (see ``SlotVerification``)."""
+
+    count: int = Field(ge=0)
+    mean: list[float] = Field(min_length=9, max_length=9)
+    sd: list[float] = Field(min_length=9, max_length=9)
+
+
+class VerifyPose(Frozen):
+    """A verification pose: the pose reached, the still dwell there and, from the second pose on, the move
+    that led there from the pose before (its samples from the end of that dwell to the start of this one:
+    the gyro's integral over them is the rotation of the move)."""
+
+    pose: Pose
+    dwell: VerifyMean
+    move: VerifyMean | None = None
+    #: Station clock (s) at the dwell's first and end marks.
+    t_first_s: float
+    t_end_s: float
+
+
+class SlotVerification(Frozen):
+    """What one slot's unit read at the verification poses after its calibration was written."""
+
+    slot: int = Field(ge=0)
+    unit_serial: str
+    #: ``unit``: the unit's own calibrated output, counts of the product writer's ``output_lsb``; ``raw``:
+    #: raw counts, to which the solver applies the new calibration (no writer: verified on the line).
+    output: Literal["unit", "raw"]
+    #: What stored the parameters in the unit ("" for ``raw``).
+    writer: str = ""
+    #: Why the slot was not (or not completely) verified: the fit failed, the write failed, the phase was cut
+    #: short. Empty when every pose was measured.
+    reason: str = ""
+    poses: list[VerifyPose] = []
+
+
+class RunVerified(Frozen):
+    """The end of a run with a verification phase (the routine's ``[verify]``): published after
+    ``RunCompleted`` once the solver's fit was written to the units and read back at poses the fit did not
+    use. The solver files the run's records only with it."""
+
+    type: Literal["run_verified"] = "run_verified"
+    run_id: str
+    ended_at: str
+    slots: list[SlotVerification]
+    #: Why the phase did not complete for every slot (an abort, a device that failed, no fit in time).
+    reason: str = ""
+
+
+Event = Annotated[RunStarted | Segment | RunCompleted | RunAborted | RunVerified, Field(discriminator="type")]
 EVENT = TypeAdapter(Event)
 
 

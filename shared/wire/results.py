@@ -37,6 +37,22 @@ class StoreAck(_Frozen):
 UnitStatus = Literal["pending", "filed", "rejected", "failed"]
 
 
+class SensorParameters(_Frozen):
+    """One sensor's eq. 1 parameters as a unit stores them: ``c = K u - b``."""
+
+    gain: list[list[float]]  # K, 3x3 (a diagonal model's gains on the diagonal)
+    bias: list[float]  # b, output units
+    output_unit: str
+
+
+class UnitParameters(_Frozen):
+    """What a writer stores in a unit: the three sensors' parameters."""
+
+    accel: SensorParameters
+    mag: SensorParameters
+    gyro: SensorParameters
+
+
 class UnitReport(_Frozen):
     unit_serial: str
     slot: int
@@ -52,6 +68,9 @@ class UnitReport(_Frozen):
     status: UnitStatus = "pending"
     #: The results service's acknowledgement (``stored``, ``duplicate``, ``rejected``); None before it.
     ack: Literal["stored", "duplicate", "rejected"] | None = None
+    #: In the ``fitted`` report of a run with a verification phase: the parameters for the station to write
+    #: into the unit (only for a unit whose fit passed, or is unrated, with all three sensors).
+    parameters: UnitParameters | None = None
 
 
 class RunReport(_Frozen):
