@@ -139,9 +139,11 @@ class SlotVerification(Frozen):
     output: Literal["unit", "raw"]
     #: What stored the parameters in the unit ("" for ``raw``).
     writer: str = ""
-    #: Why the slot was not (or not completely) verified: the fit failed, the write failed, the phase was cut
-    #: short. Empty when every pose was measured.
+    #: Why the slot was not (or not completely) verified: the write failed, the phase was cut short, no fit
+    #: came. Empty when every pose was measured.
     reason: str = ""
+    #: Not verified because the solver gave no parameters for the unit (its fit failed: it fails already).
+    skipped: bool = False
     poses: list[VerifyPose] = []
 
 
