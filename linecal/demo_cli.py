@@ -137,7 +137,8 @@ def _run_demo(args: argparse.Namespace) -> int:
         for i, n in enumerate(names):
             faults = [fault_named(args.fault, FAULTY_SLOT)] if args.fault and n == FAULTY_STATION else []
             line.add_station(n, args.slots, args.time_scale, seed=args.seed * 1000 + i, faults=faults)
-        print(f"router on {line.endpoint}; solver and results service up; running the report's routine:")
+        print(f"router on {line.endpoint}; solver and results service up; running the report's routine, then "
+              "writing each fit into its unit and verifying it at 4 poses the fit did not use:")
         done = threading.Event()
         prog = threading.Thread(target=_progress, args=(line, names, done, sys.stdout.isatty()), daemon=True)
         prog.start()
@@ -233,13 +234,27 @@ def failed_checks(line: Any, unit: Any) -> list[str]:
             if isinstance(cal := getattr(record, kind), SensorCalibration) for c in cal.checks if not c.passed]
 
 
+def _verified(line: Any, serial: str) -> str:
+    """The stored record's verification at a glance: the worst field-magnitude error of the accelerometer and
+    magnetometer (%) and the worst gyro turn error (deg) at the poses the fit did not use."""
+    record = line.results.store.latest(serial) if line.results is not None else None
+    v = record.verification if record is not None else None
+    if v is None or not v.poses:
+        return "-" if v is None else f"not verified: {v.reason[:40]}"
+    field = max(max(abs(p.accel_magnitude_error_rel), abs(p.mag_magnitude_error_rel)) for p in v.poses)
+    turns = [abs(p.move_gyro_deg - p.move_angle_deg) for p in v.poses
+             if p.move_gyro_deg is not None and p.move_angle_deg is not None]
+    return f"{field * 100:.3f} %, {max(turns):.2f} deg" if turns else f"{field * 100:.3f} %, -"
+
+
 def _summary(line: Any, names: list[str], outcomes: dict[str, Any], reports: dict[str, Any],
              slots: int) -> tuple[dict[Unit, bool], tuple[float, str] | None]:
     """Print one row per unit; returns whether each unit passed and the largest gain error (with where)."""
     from shared.records import Verdict
 
     print(f"\n{'unit':<22}{'station':<11}{'verdict':<8}{'accel gain (mm/s^2/count)':<28}"
-          f"{'gyro gain (mdps/count)':<26}{'accel rms (m/s^2)':>18}{'max gain err vs truth':>23}")
+          f"{'gyro gain (mdps/count)':<26}{'accel rms (m/s^2)':>18}{'max gain err vs truth':>23}"
+          f"{'verified |c| err, turn err':>28}")
     passed: dict[Unit, bool] = {}
     worst: tuple[float, str] | None = None
     for n in names:
@@ -264,7 +279,8 @@ def _summary(line: Any, names: list[str], outcomes: dict[str, Any], reports: dic
             g = " ".join(f"{x * 1e3:.3f}" for x in u.gyro_gain if x is not None) if u.gyro_gain else "-"
             rms = f"{u.accel_rms:.4f}" if u.accel_rms is not None else "-"
             err_text = f"{max(errs) * 100:.3f} %" if len(errs) == 3 else "-"
-            print(f"{u.unit_serial:<22}{n:<11}{u.verdict.value:<8}{a:<28}{g:<26}{rms:>18}{err_text:>23}")
+            print(f"{u.unit_serial:<22}{n:<11}{u.verdict.value:<8}{a:<28}{g:<26}{rms:>18}{err_text:>23}"
+                  f"{_verified(line, u.unit_serial):>28}")
             passed[(n, u.slot)] = u.verdict is Verdict.PASS
             if u.verdict is not Verdict.PASS:
                 checks = failed_checks(line, u)

@@ -29,6 +29,7 @@ unpublished.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
@@ -49,11 +50,16 @@ from shared.wire.messages import (
     RunAborted,
     RunCompleted,
     RunStarted,
+    RunVerified,
     Segment,
     SegmentKind,
     SlotInfo,
     SlotRange,
+    SlotVerification,
+    VerifyMean,
+    VerifyPose,
 )
+from shared.wire.results import RunReport
 from stations.clock import Clock
 from stations.config import SlotConfig, StationConfig
 from stations.gimbal import Gimbal
@@ -62,7 +68,8 @@ from stations.imu.config import open_imu
 from stations.maestro.driver import MaestroDriver, ServoController
 from stations.publisher import StationPublisher
 from stations.reader import SegmentStats, SlotReader
-from stations.routine import GridStep, PosesStep, RotationStep, Routine, _axis_dps, rotation_sign
+from stations.routine import GridStep, PosesStep, RotationStep, Routine, VerifyPhase, _axis_dps, rotation_sign
+from stations.writer import SourcePort, write_unit
 
 log = logging.getLogger("linecal.station")
 
@@ -96,6 +103,10 @@ class _Mark:
     t_s: float
     seq: dict[int, int]
     stats: dict[int, SegmentStats]
+
+
+def _mean_of(stats: SegmentStats) -> VerifyMean:
+    return VerifyMean(count=stats.count, mean=[float(v) for v in stats.mean], sd=[float(v) for v in stats.sd])
 
 
 def open_slot_imu(slot: SlotConfig) -> ImuSource:
@@ -166,6 +177,7 @@ class StationAgent:
             for s in config.slots
         }
         self._segments_done = 0
+        self._verified_done = 0  # verification poses measured in the run
         self._step = 0
         self._run_id: str | None = None
         #: Guards the run id and the abort flag, so an abort for a run about to begin is not lost.
@@ -401,10 +413,12 @@ class StationAgent:
             self.publisher.state(self._state(target, reported, moving, phase, reason))
 
     def _state(self, target: Pose, reported: Pose, moving: bool, phase: str, reason: str) -> GimbalState:
-        expected = max(self.routine.segments_expected(), 1)
+        verify = self.routine.verify
+        expected = max(self.routine.segments_expected() + (len(verify.poses_deg) if verify else 0), 1)
+        done = self._segments_done + self._verified_done
         return GimbalState(
             station=self.config.station, run_id=self._run_id, target=target, reported=reported, moving=moving,
-            step=self._step, steps=len(self.routine.steps), progress=min(self._segments_done / expected, 1.0),
+            step=self._step, steps=len(self.routine.steps), progress=min(done / expected, 1.0),
             phase=phase, t_s=self.clock.now(), health="degraded" if reason else "ok", degraded_reason=reason,
         )
 
@@ -693,6 +707,7 @@ class StationAgent:
                                f"{sorted(self.readers)})")
         slots = sorted(serials)
         self._segments_done = 0
+        self._verified_done = 0
         with self._run_lock:
             self._run_id = run_id
             self._abort.clear()
@@ -747,10 +762,13 @@ class StationAgent:
                 else:
                     self._rotation(run_id, step)
             blocks = {slot: r.end_run() for slot, r in self._active.items()}
+            verify = self.routine.verify
             self.publisher.event(RunCompleted(run_id=run_id, ended_at=_utc(), segments=self._segments_done,
-                                              blocks=blocks))
-            self._publish_state(Pose(), Pose(), False, "done", force=True)
+                                              blocks=blocks), ends_run=verify is None)
             log.info("run %s completed: %d segments", run_id, self._segments_done)
+            if verify is not None:
+                self._verification(run_id, serials, verify)
+            self._publish_state(Pose(), Pose(), False, "done", force=True)
             return RunOutcome(run_id, True)
         except LinecalError as exc:
             for r in self.readers.values():
@@ -769,6 +787,97 @@ class StationAgent:
             self._active = {}
             with suppress(LinecalError):  # a viewer sees the station idle again (the bus may be gone)
                 self.publish_idle()
+
+    # -- verification --------------------------------------------------------------------------------
+    def _verification(self, run_id: str, serials: dict[int, str], phase: VerifyPhase) -> None:
+        """The routine's last phase: the solver's fit written into each unit (the product's writer; without
+        one the solver applies it to raw counts, on the line), then read at the verification poses, and
+        ``RunVerified`` published. Whatever goes wrong here (no fit in time, a write refused, an abort, a
+        device) is said in the event: the fit's data are good, so the run is not aborted, but its units
+        are not verified and the solver fails them."""
+        writer = self.product.writer if self.product is not None else None
+        output = "unit" if writer is not None else "raw"
+        slots = {slot: SlotVerification(slot=slot, unit_serial=serials[slot], output=output,
+                                        writer=writer.describe() if writer else "") for slot in self._active}
+        poses: dict[int, list[VerifyPose]] = {slot: [] for slot in slots}
+        reason = ""
+        try:
+            report = self._await_fit(run_id, phase.fit_wait_s)
+            if report is None:
+                raise LinecalError(f"no fit of run {run_id} from the solver within {phase.fit_wait_s:g} s "
+                                   "(fit_wait_s of the routine's [verify]); the units were not verified")
+            if report.final:  # failed: nothing was fitted, the solver has said its last word on the run
+                log.warning("run %s: no verification, the solver failed the run: %s", run_id, report.reason)
+                return
+            params = {u.unit_serial: u.parameters for u in report.units}
+            measured: list[int] = []
+            for slot, sv in slots.items():
+                p = params.get(sv.unit_serial)
+                if p is None:
+                    slots[slot] = sv.model_copy(update={"skipped": True, "reason": "no parameters from the solver "
+                                                        "(the unit's fit did not pass): not written"})
+                    continue
+                if writer is not None:
+                    try:
+                        said = write_unit(writer, SourcePort(self._source_of(slot), self._port_of(slot)),
+                                          sv.unit_serial, p, lambda slot=slot: self._released(slot))  # type: ignore[misc]
+                    except LinecalError as exc:
+                        log.error("run %s slot %d: %s", run_id, slot, exc)
+                        slots[slot] = sv.model_copy(update={"reason": str(exc)})
+                        continue
+                    log.info("run %s slot %d: calibration of %s written (%s)", run_id, slot, sv.unit_serial, said)
+                measured.append(slot)
+            if measured:
+                self._measure_verification(phase, measured, poses)
+        except LinecalError as exc:
+            reason = str(exc)
+            log.error("run %s: verification cut short: %s", run_id, reason)
+        out = [sv.model_copy(update={"poses": poses[slot]}) for slot, sv in sorted(slots.items())]
+        try:
+            self.publisher.event(RunVerified(run_id=run_id, ended_at=_utc(), slots=out, reason=reason))
+        except LinecalError as exc:
+            log.error("could not publish the verification of run %s: %s", run_id, exc)
+        if reason:
+            self._follow_to_rest()
+
+    def _await_fit(self, run_id: str, wait_s: float) -> RunReport | None:
+        """The solver's first report on the run (``fitted``, or a final ``failed``); None after ``wait_s``
+        real seconds. An abort or a stop ends the wait."""
+        deadline = time.monotonic() + wait_s
+        self._publish_state(self._last_target, self._last_reported, False, "waiting for the fit", force=True)
+        while (left := deadline - time.monotonic()) > 0:
+            self._check_abort()
+            report = self.publisher.wait_report(run_id, min(left, 0.25), final=False)
+            if report is not None:
+                return report
+        return None
+
+    def _measure_verification(self, phase: VerifyPhase, slots: list[int], out: dict[int, list[VerifyPose]]) -> None:
+        """Each verification pose: move (the whole settle: the move's samples are the gyro's rotation), then
+        the dwell's mean; the move's own samples from the second pose on. Only ``slots`` are kept."""
+        for i, pose in enumerate(phase.poses()):
+            here = self._move(pose, "verify", settle_by_gyro=False)
+            first = self._mark()  # its statistics: the move from the previous pose's dwell
+            self._wait(phase.dwell_s)
+            end = self._mark()
+            self._check_samples(SegmentKind.STATIC, here, first, end)
+            for slot in slots:
+                move = _mean_of(first.stats[slot]) if i else None
+                out[slot].append(VerifyPose(pose=here, dwell=_mean_of(end.stats[slot]), move=move,
+                                            t_first_s=first.t_s, t_end_s=end.t_s))
+            self._verified_done += 1
+
+    def _source_of(self, slot: int) -> Callable[[], object]:
+        reader = self.readers[slot]
+        return lambda: reader.source
+
+    def _port_of(self, slot: int) -> str:
+        return next(s.port for s in self.config.slots if s.slot == slot)
+
+    def _released(self, slot: int) -> contextlib.AbstractContextManager[None]:
+        """The slot's port closed for a writer command, opened again after it (from the configuration)."""
+        cfg = next(s for s in self.config.slots if s.slot == slot)
+        return self.readers[slot].released(lambda: self._reopen_imu(cfg))
 
     def close(self) -> None:
         self._closing.set()

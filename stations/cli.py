@@ -605,6 +605,8 @@ def routine_report(routine: Any, gimbal: Any, noise: Any, site: Any, product: An
     return {
         "routine": routine.name, "routine_hash": routine.digest(), **check.model_dump(),
         "static_poses": len(plan.static), "cycle_s": round(plan.cycle_s, 1), "slots": slots,
+        "verify_poses": len(routine.verify.poses_deg) if routine.verify is not None else 0,
+        "verify_s": round(plan.verify_s, 1),
         "units_per_hour": round(3600.0 * slots / plan.cycle_s, 1) if plan.cycle_s > 0 else None,
         "predicted_sd": sd,
         "predicted_sd_rel": {k: [_finite(v) for v in p.gain_rel()] for k, p in
@@ -652,6 +654,8 @@ def _print_reports(reports: list[dict[str, Any]]) -> None:
         ("static poses (of eq. 6)", [str(r["static_poses"]) for r in reports]),
         ("gyro rotations", [str(r["rotations"]) for r in reports]),
         ("cycle time (s)", [f"{r['cycle_s']:.0f}" for r in reports]),
+        ("verification (poses, s)", [f"{r['verify_poses']}, {r['verify_s']:.0f} (+ the fit's wait)" if r["verify_poses"]
+                                     else "none" for r in reports]),
         ("units per hour per gimbal", [f"{r['units_per_hour']:.0f} (slots: {r['slots']})" if r["units_per_hour"]
                                        else "-" for r in reports]),
     ]

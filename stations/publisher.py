@@ -14,7 +14,15 @@ import zenoh
 
 from shared.errors import BusError
 from shared.wire.keys import LineKeys
-from shared.wire.messages import ENCODING_JSON, GimbalState, RunAborted, RunCompleted, RunStarted, Segment
+from shared.wire.messages import (
+    ENCODING_JSON,
+    GimbalState,
+    RunAborted,
+    RunCompleted,
+    RunStarted,
+    RunVerified,
+    Segment,
+)
 from shared.wire.results import RetainedRuns, RetentionNotice, RunReport
 from shared.wire.samples import ENCODING as SAMPLES_ENCODING
 from shared.wire.samples import SampleBlockHeader, encode_block
@@ -139,9 +147,12 @@ class StationPublisher:
     def samples(self, header: SampleBlockHeader, seq: np.ndarray, data: np.ndarray) -> None:
         self._publish(header.run_id, "samples", encode_block(header, seq, data))
 
-    def event(self, event: RunStarted | Segment | RunCompleted | RunAborted) -> None:
-        self._publish(event.run_id, "events", event.model_dump_json().encode(),
-                      ends_run=isinstance(event, RunCompleted | RunAborted))
+    def event(self, event: RunStarted | Segment | RunCompleted | RunAborted | RunVerified,
+              ends_run: bool = True) -> None:
+        """Publish (and retain) a run event. ``ends_run=False``: a ``RunCompleted`` after which the run's
+        verification follows (its ``RunVerified`` ends the run)."""
+        ends = isinstance(event, RunAborted | RunVerified) or (isinstance(event, RunCompleted) and ends_run)
+        self._publish(event.run_id, "events", event.model_dump_json().encode(), ends_run=ends)
 
     def _publish(self, run_id: str, kind: MessageKind, payload: bytes, ends_run: bool = False) -> None:
         # kept first: a message the bus failed to carry can still be fetched

@@ -10,8 +10,8 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable
-from contextlib import suppress
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -90,6 +90,7 @@ class SlotReader:
         self._stats = RunningStats()
         #: Why the device is down (None while it works); set by ``fail``, cleared by ``replace``.
         self.error: str | None = None
+        self._released = False  # the port is closed for a calibration writer (``released``)
         self._thread = threading.Thread(target=self._loop, name=f"imu slot {slot}", daemon=True)
 
     def start(self) -> None:
@@ -143,6 +144,30 @@ class SlotReader:
             self.error = None
         self._wake.set()
 
+    @contextmanager
+    def released(self, reopen: Callable[[], ImuSource]) -> Iterator[None]:
+        """The device's port closed for another program (a calibration writer's command), then opened again
+        with ``reopen``; no read in between, and no failure reported for the closing."""
+        with self._lock:
+            self._released = True
+            with suppress(Exception):
+                self.source.close()
+        try:
+            yield
+        finally:
+            try:
+                source = reopen()
+            except (LinecalError, OSError) as exc:
+                with self._lock:
+                    self._released = False
+                self.error = None
+                self.fail(f"could not open the port again after the calibration writer: {exc}")
+                raise LinecalError(f"IMU slot {self.slot}: could not open its port again after the calibration "
+                                   f"writer: {exc}") from exc
+            self.replace(source)
+            with self._lock:
+                self._released = False
+
     def _read_once(self) -> bool:
         try:
             return self._read_locked()
@@ -152,7 +177,7 @@ class SlotReader:
 
     def _read_locked(self) -> bool:
         with self._lock:
-            if self.error is not None:
+            if self.error is not None or self._released:
                 return False
             block = self.source.read_available()
             if len(block) == 0:
