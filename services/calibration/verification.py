@@ -1,0 +1,197 @@
+"""The verification phase: a unit's written calibration read back at poses the fit did not use.
+
+After the fit the station writes each unit's parameters (or, without a writer, the line applies them to
+raw counts by eq. 1, ``c = K u - b``; the mean of an affine map is the map of the mean) and measures at
+the routine's ``[verify]`` poses. This is the report's Figures 5 and 6 made into a gate: once calibrated,
+the accelerometer and magnetometer read the fields' magnitudes in every orientation (Figure 5), gravity
+points where the pose says (Figure 6), the angle between gravity and the Earth field is the same wherever
+the unit points, the gyroscope reads zero at rest and its integral over each move is the angle the gimbal
+turned (each move turns one gimbal axis, so it is a rotation about one fixed axis).
+
+Every figure is a ``LimitCheck`` made by ``Window.check``: one that cannot be measured fails.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from services.calibration.crosscheck import predicted_gravity
+from shared.calibration import gain_and_bias
+from shared.errors import DataError
+from shared.kinematics import mounting_matrix, sensor_to_world
+from shared.limits import CheckLimits, Window
+from shared.product import OutputLsb
+from shared.records import CalibrationRecord, LimitCheck, SensorCalibration, Verification, VerificationPose
+from shared.sensor_model import FloatArray
+from shared.wire.messages import Pose, SlotVerification
+
+#: Channels of a ``VerifyMean``: ax ay az gx gy gz mx my mz.
+_ACCEL, _GYRO, _MAG = slice(0, 3), slice(3, 6), slice(6, 9)
+CHECK_NAMES = ("verify_accel_magnitude", "verify_mag_magnitude", "verify_gravity_angle", "verify_dip_spread",
+               "verify_gyro_rest", "verify_rotation_angle")
+
+
+def move_angle_deg(a: Pose, b: Pose) -> float:
+    """The angle between two gimbal poses (the same for any mounting: it multiplies both from the right)."""
+    Ra = sensor_to_world(a.pan_deg, a.roll_deg, a.tilt_deg, np.eye(3))
+    Rb = sensor_to_world(b.pan_deg, b.roll_deg, b.tilt_deg, np.eye(3))
+    c = (float(np.trace(Ra.T @ Rb)) - 1.0) / 2.0
+    return math.degrees(math.acos(max(-1.0, min(1.0, c))))
+
+
+def _angle_deg(a: FloatArray, b: FloatArray) -> float:
+    return math.degrees(math.atan2(float(np.linalg.norm(np.cross(a, b))), float(a @ b)))
+
+
+def _where(i: int, pose: Pose) -> str:
+    return f"pose {i} (pan {pose.pan_deg:g}, roll {pose.roll_deg:g}, tilt {pose.tilt_deg:g} deg)"
+
+
+class _Apply:
+    """Turns a slot's means into calibrated values: ``unit`` counts times the writer's lsb, or eq. 1 on raw."""
+
+    def __init__(self, output: str, record: CalibrationRecord, lsb: OutputLsb | None) -> None:
+        self.scale: dict[str, float] = {}
+        self.cal: dict[str, tuple[FloatArray, FloatArray]] = {}
+        if output == "unit":
+            if lsb is None:
+                raise DataError("the station read the unit's own calibrated output, but the product names no "
+                                "writer output_lsb to scale its counts; give the product a [writer] with "
+                                "output_lsb, or verify on the line (no writer)")
+            self.scale = {"accel": lsb.accel, "mag": lsb.mag, "gyro": lsb.gyro}
+            return
+        for name in ("accel", "mag", "gyro"):
+            cal = getattr(record, name)
+            if not isinstance(cal, SensorCalibration):
+                raise DataError(f"the station sent raw counts, but the record has no {name} calibration to apply "
+                                "(its fit was refused); the unit cannot be verified")
+            self.cal[name] = gain_and_bias(cal)
+
+    def __call__(self, name: str, mean: Sequence[float]) -> FloatArray:
+        u = np.asarray(mean, dtype=float)
+        if self.scale:
+            return u * self.scale[name]
+        K, b = self.cal[name]
+        return np.asarray(K @ u - b, dtype=float)
+
+
+def _failed(name: str, detail: str, unit: str = "") -> LimitCheck:
+    return Window().check(name, None, unit, detail)
+
+
+def verify_unit(slot: SlotVerification, record: CalibrationRecord, lsb: OutputLsb | None, rate_hz: float,
+                mounting_deg: Sequence[float], gravity_mps2: float, mag_field: float,
+                limits: CheckLimits) -> tuple[Verification, list[LimitCheck]]:
+    """The unit's verification and its checks (``verify_*``, and ``verification`` when it was not, or not
+    completely, verified): eq. 1 applied to the means (or the unit's own output), then the report's
+    Figures 5-6 as limits (calibrated field magnitudes, gravity direction after calibration).
+    ``gravity_mps2`` and ``mag_field`` are the fit's eq. 6 ``m`` of each field;
+    ``rate_hz`` the slot's sample rate (the gyro's integral over a move is ``mean * count / rate_hz``);
+    ``mounting_deg`` the units' configured mounting, for the predicted gravity direction."""
+    base = Verification(output=slot.output, writer=slot.writer, reason=slot.reason)
+    if slot.skipped:  # no parameters were given: the unit failed its fit already
+        return base, []
+    checks: list[LimitCheck] = []
+    if slot.reason:
+        checks.append(_failed("verification", f"not completely verified: {slot.reason}"))
+    if not slot.poses:
+        if not slot.reason:
+            checks.append(_failed("verification", "the station measured no verification pose for the unit"))
+        return base, checks
+    try:
+        calibrated = _Apply(slot.output, record, lsb)
+    except DataError as exc:
+        return base.model_copy(update={"reason": str(exc)}), [*checks, _failed("verification", str(exc))]
+
+    mounting = mounting_matrix(*mounting_deg)
+    poses: list[VerificationPose] = []
+    accel_err: list[tuple[float, str]] = []  # (|error|, where) per measured pose
+    mag_err: list[tuple[float, str]] = []
+    grav: list[tuple[float, str]] = []
+    gyro_rest: list[tuple[float, str]] = []
+    dips: list[tuple[float, str]] = []
+    moves: list[tuple[float, str]] = []
+    unmeasured: list[str] = []
+    missing_moves: list[str] = []
+    for i, vp in enumerate(slot.poses):
+        where = _where(i, vp.pose)
+        move_angle = move_gyro = None
+        if i > 0:
+            move_angle = move_angle_deg(slot.poses[i - 1].pose, vp.pose)
+            if vp.move is None or vp.move.count == 0:
+                missing_moves.append(f"the move to {where} has no samples")
+            else:
+                integral = calibrated("gyro", vp.move.mean[_GYRO]) * vp.move.count / rate_hz
+                move_gyro = float(np.linalg.norm(integral))
+                moves.append((abs(move_gyro - move_angle), f"the move to {where}: the gyro integrates "
+                              f"{move_gyro:.2f} deg, the gimbal turned {move_angle:.2f} deg"))
+        if vp.dwell.count == 0:
+            unmeasured.append(f"{where} has no samples")
+            continue
+        a, g, m = (calibrated(name, vp.dwell.mean[ch]) for name, ch in
+                   (("accel", _ACCEL), ("gyro", _GYRO), ("mag", _MAG)))
+        if not all(np.all(np.isfinite(x)) for x in (a, g, m)):
+            unmeasured.append(f"{where} has non-finite means")
+            continue
+        up = predicted_gravity(np.array([[vp.pose.pan_deg, vp.pose.roll_deg, vp.pose.tilt_deg]]), mounting)[0]
+        a_rel = float(np.linalg.norm(a)) / gravity_mps2 - 1.0
+        m_rel = float(np.linalg.norm(m)) / mag_field - 1.0
+        g_ang = _angle_deg(a, up)
+        dip = _angle_deg(a, m)
+        accel_err.append((abs(a_rel), f"{where}: |a| {np.linalg.norm(a):.4f} m/s^2 against {gravity_mps2:g}"))
+        mag_err.append((abs(m_rel), f"{where}: |m| {np.linalg.norm(m):.4f} against {mag_field:g}"))
+        grav.append((g_ang, f"{where}: gravity {g_ang:.2f} deg from the pose's prediction"))
+        gyro_rest.append((float(np.max(np.abs(g))), f"{where}: {np.round(g, 3).tolist()} deg/s at rest"))
+        dips.append((dip, where))
+        poses.append(VerificationPose(
+            pose_deg=(vp.pose.pan_deg, vp.pose.roll_deg, vp.pose.tilt_deg), accel_mps2=a.tolist(), mag=m.tolist(),
+            gyro_dps=g.tolist(), accel_magnitude_error_rel=a_rel, mag_magnitude_error_rel=m_rel,
+            gravity_angle_deg=g_ang, dip_deg=dip, move_angle_deg=move_angle, move_gyro_deg=move_gyro))
+
+    def worst(name: str, items: list[tuple[float, str]], high: float, unit: str, gaps: list[str]) -> LimitCheck:
+        if gaps or not items:
+            why = "; ".join(gaps) or "no pose was measured"
+            return _failed(name, f"could not be measured: {why}", unit)
+        value, where = max(items, key=lambda x: x[0])
+        return Window(high=high).check(name, value, unit, f"worst at {where}")
+
+    field_max = limits.verify_field_magnitude_max_rel
+    checks += [
+        worst("verify_accel_magnitude", accel_err, field_max, "relative", unmeasured),
+        worst("verify_mag_magnitude", mag_err, field_max, "relative", unmeasured),
+        worst("verify_gravity_angle", grav, limits.verify_gravity_angle_max_deg, "deg", unmeasured),
+    ]
+    if unmeasured or len(dips) < 2:
+        checks.append(_failed("verify_dip_spread", "could not be measured: " + (
+            "; ".join(unmeasured) or "fewer than 2 poses measured"), "deg"))
+    else:
+        lo, hi = min(dips), max(dips)
+        checks.append(Window(high=limits.verify_dip_spread_max_deg).check(
+            "verify_dip_spread", hi[0] - lo[0], "deg",
+            f"dip {lo[0]:.2f} deg at {lo[1]} to {hi[0]:.2f} deg at {hi[1]}"))
+    checks.append(worst("verify_gyro_rest", gyro_rest, limits.still_gyro_rate_max_dps, "deg/s", unmeasured))
+    checks.append(worst("verify_rotation_angle", moves, limits.rotation_angle_max_error_deg, "deg",
+                        missing_moves if len(slot.poses) > 1 else ["a single pose has no move"]))
+    return base.model_copy(update={"poses": poses}), checks
+
+
+#: Columns of ``verification.csv``, one row per verification pose (calibrated means, output units).
+CSV_COLUMNS = ("pan_deg", "roll_deg", "tilt_deg", "ax", "ay", "az", "gx", "gy", "gz", "mx", "my", "mz",
+               "accel_magnitude_error_rel", "mag_magnitude_error_rel", "gravity_angle_deg", "dip_deg",
+               "move_angle_deg", "move_gyro_deg")
+VERIFICATION_FILE = "verification.csv"
+
+
+def verification_csv(verification: Verification) -> str:
+    """The verification's poses as a dataset file (a move's figures are empty at the first pose)."""
+    rows = [",".join(CSV_COLUMNS)]
+    for p in verification.poses:
+        values: list[float | None] = [*p.pose_deg, *p.accel_mps2, *p.gyro_dps, *p.mag, p.accel_magnitude_error_rel,
+                                      p.mag_magnitude_error_rel, p.gravity_angle_deg, p.dip_deg, p.move_angle_deg,
+                                      p.move_gyro_deg]
+        rows.append(",".join("" if v is None else repr(float(v)) for v in values))
+    return "\n".join(rows) + "\n"
+
