@@ -94,13 +94,12 @@ def verify_unit(slot: SlotVerification, record: CalibrationRecord, lsb: OutputLs
     base = Verification(output=slot.output, writer=slot.writer, reason=slot.reason)
     if slot.skipped:  # no parameters were given: the unit failed its fit already
         return base, []
-    checks: list[LimitCheck] = []
-    if slot.reason:
-        checks.append(_failed("verification", f"not completely verified: {slot.reason}"))
     if not slot.poses:
-        if not slot.reason:
-            checks.append(_failed("verification", "the station measured no verification pose for the unit"))
-        return base, checks
+        return base, [_failed("verification", slot.reason or "the station measured no verification pose for the "
+                              "unit; it was not verified: test it again")]
+    checks: list[LimitCheck] = []
+    if slot.reason:  # cut short: what was measured is checked, but it is not a whole verification
+        checks.append(_failed("verification", f"not completely verified: {slot.reason}"))
     try:
         calibrated = _Apply(slot.output, record, lsb)
     except DataError as exc:

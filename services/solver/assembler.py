@@ -21,7 +21,7 @@ import numpy as np
 from services.calibration.crosscheck import sample_period
 from shared.sensor_model import SensorKind
 from shared.unit_dataset import GyroDataset, SegmentTime, Stillness, Timing, UnitDataset
-from shared.wire.messages import RunAborted, RunCompleted, RunStarted, Segment, SegmentKind
+from shared.wire.messages import RunAborted, RunCompleted, RunStarted, RunVerified, Segment, SegmentKind
 from shared.wire.samples import SampleBlockHeader
 
 _AXIS = {"x": 0, "y": 1, "z": 2}
@@ -115,7 +115,10 @@ class RunAssembler:
         per_slot[header.block] = (seq, data)
         return self._try_finish((station, header.run_id))
 
-    def on_event(self, station: str, event: RunStarted | Segment | RunCompleted | RunAborted) -> list[Outcome]:
+    def on_event(self, station: str, event: RunStarted | Segment | RunCompleted | RunAborted | RunVerified
+                 ) -> list[Outcome]:
+        if isinstance(event, RunVerified):  # after the fit, not part of the run's data: the solver takes it
+            return []
         run = self._run(station, event.run_id)
         if run is None:
             return []

@@ -5,6 +5,8 @@ locks. A message that fails validation is logged with its key and reason, counte
 stops the service. A run's messages fetched again from its station (``replay``) take the same path.
 Messages of a run this solver does not own (``accept``) are not assembled, unless it assembles the run
 already (ownership moved while it ran: the new owner fetches the run, see ``services.solver.ownership``).
+A ``RunVerified`` (the verification phase, after the fit) is no part of the run's data: it goes to
+``on_verified`` (with whether it was fetched again), never to the assembler.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from pydantic import ValidationError
 from services.solver.assembler import Outcome, RunAssembler
 from shared.errors import DataError
 from shared.wire.keys import LineKeys, station_of
-from shared.wire.messages import EVENT, RunStarted
+from shared.wire.messages import EVENT, RunStarted, RunVerified
 from shared.wire.samples import decode_block
 
 log = logging.getLogger("linecal.solver")
@@ -38,7 +40,8 @@ class StationIntake:
                  grace_s: float = 5.0, accept: Callable[[str, str], bool] | None = None,
                  on_fatal: Callable[[str], None] | None = None,
                  on_station: Callable[[str, bool], None] | None = None,
-                 on_partial: Callable[[str, str], None] | None = None) -> None:
+                 on_partial: Callable[[str, str], None] | None = None,
+                 on_verified: Callable[[str, RunVerified, bool], None] | None = None) -> None:
         self.keys = LineKeys(line)
         self.assembler = RunAssembler(grace_s)
         self.rejected: Counter[str] = Counter()
@@ -50,6 +53,7 @@ class StationIntake:
         self._on_fatal = on_fatal
         self._on_station = on_station
         self._on_partial = on_partial
+        self._on_verified = on_verified
         #: Runs taken up here after their start (their owner went): the rest is fetched from the station.
         self.partial: OrderedDict[tuple[str, str], None] = OrderedDict()
         self._queue: queue.Queue[object] = queue.Queue(maxsize=QUEUE_MAX)
@@ -200,6 +204,13 @@ class StationIntake:
         except ValidationError as exc:
             first = exc.errors()[0]
             self._reject(kind, key, f"invalid event: {first['msg']} at {'.'.join(map(str, first['loc']))}")
+            return []
+        if isinstance(event, RunVerified):  # comes after the fit: the service's (it holds the run's records)
+            if self._on_verified is not None:
+                try:
+                    self._on_verified(station, event, replayed)
+                except Exception:  # a bug downstream must not stop the intake
+                    log.exception("handling the verification of run %s of station %s failed", event.run_id, station)
             return []
         if not self._wanted(station, event.run_id, replayed, isinstance(event, RunStarted)):
             return []

@@ -13,6 +13,13 @@ once: the delivery sends a waiting record once, and the results store acknowledg
 the same unit and run as ``duplicate``. An error the solver cannot recover from (its intake or batch
 thread died, its bus session closed) sets ``fatal``: ``linecal solver`` then exits non-zero, so that the
 service manager restarts it, instead of hanging with its token alive.
+
+A run whose routine ends with a verification phase (``verify``) is held after its fit: the ``fitted``
+report carries each passing (or unrated) unit's parameters, the station writes them into the units and
+reads them back at the verification poses, and only its ``RunVerified`` (or ``verify_timeout_s`` without
+it) adds the ``verify_*`` checks to the records (``services/calibration/verification.py``) and hands them
+to the results service. A ``RunVerified`` that comes before the fit is done (a run fetched again, whose
+replay holds it) is kept until the fit hands over.
 """
 
 from __future__ import annotations
@@ -32,20 +39,30 @@ import zenoh
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from linecal import __version__
+from services.calibration.verification import VERIFICATION_FILE, verification_csv, verify_unit
 from services.solver.assembler import Outcome, RunFailed, RunReady
 from services.solver.delivery import Delivery
 from services.solver.fitting import BatchFitter, FitSettings, UnitFit
 from services.solver.intake import StationIntake
 from services.solver.ownership import LiveSolvers
 from shared.bus import BusConfig
+from shared.calibration import gain_and_bias
 from shared.errors import DataError
 from shared.fileconfig import describe_validation_error
-from shared.limits import Limits
+from shared.limits import Limits, Window
 from shared.product import Product, load_product
 from shared.records import CalibrationRecord, FitFailure, SensorCalibration, Verdict
 from shared.wire.keys import LineKeys, solver_of
-from shared.wire.messages import ENCODING_JSON
-from shared.wire.results import RetainedRuns, RunReport, StoreAck, StoreRequest, UnitReport
+from shared.wire.messages import ENCODING_JSON, RunVerified, SlotVerification
+from shared.wire.results import (
+    RetainedRuns,
+    RunReport,
+    SensorParameters,
+    StoreAck,
+    StoreRequest,
+    UnitParameters,
+    UnitReport,
+)
 
 log = logging.getLogger("linecal.solver")
 
@@ -73,10 +90,15 @@ class SolverConfig(BaseModel):
     adopt_interval_s: float = Field(default=30.0, gt=0)
     #: How long a station may take to list its runs or replay one.
     fetch_timeout_s: float = Field(default=30.0, gt=0)
+    #: A run with a verification phase: how long (real time after its ``fitted`` report) the station may
+    #: take to send its ``RunVerified``; then its units are filed with a failed ``verification`` check.
+    verify_timeout_s: float = Field(default=600.0, gt=0)
 
 
 #: Final reports remembered, to send again to a station that still retains the run (it missed the report).
 _FINALS_KEPT = 4096
+#: Verifications kept that came before their run's fit was done (bounded: the oldest are forgotten).
+_EARLY_KEPT = 256
 
 
 @dataclass
@@ -87,6 +109,37 @@ class _Filing:
     run_id: str
     units: dict[str, UnitReport]
     pending: set[str] = field(default_factory=set)
+
+
+@dataclass
+class _Held:
+    """A fitted run with a verification phase, waiting for the station's ``RunVerified``."""
+
+    run: RunReady
+    product: Product | None
+    units: dict[str, UnitReport]
+    requests: list[StoreRequest]
+    #: Units given parameters to write: only they are verified.
+    verify: set[str]
+    fitted_at: float
+
+
+def _parameters(record: CalibrationRecord) -> UnitParameters | None:
+    """What the station writes into the unit: only for a unit that passed (or is unrated) with all three
+    sensors calibrated on every axis."""
+    if record.verdict not in (Verdict.PASS, Verdict.UNRATED):
+        return None
+    sensors: dict[str, SensorParameters] = {}
+    for name in ("accel", "mag", "gyro"):
+        cal = getattr(record, name)
+        if not isinstance(cal, SensorCalibration):
+            return None
+        try:
+            K, b = gain_and_bias(cal)
+        except DataError:
+            return None
+        sensors[name] = SensorParameters(gain=K.tolist(), bias=b.tolist(), output_unit=cal.output_unit)
+    return UnitParameters(**sensors)
 
 
 def _diag(cal: SensorCalibration | FitFailure) -> list[float | None] | None:
@@ -117,11 +170,14 @@ class SolverService:
         self.counters: dict[str, int] = {
             "runs_fitted": 0, "runs_filed": 0, "runs_failed": 0, "units_fitted": 0, "units_filed": 0,
             "units_rejected": 0, "units_failed": 0, "batches": 0, "batches_split": 0, "runs_fetched": 0,
-            "fetches_failed": 0, "reports_repeated": 0, "runs_not_owned": 0}
+            "fetches_failed": 0, "reports_repeated": 0, "runs_not_owned": 0,
+            "runs_verified": 0, "verifications_timed_out": 0, "verifications_early": 0, "verifications_ignored": 0}
         self.batch_sizes: deque[int] = deque(maxlen=50)  # the latest batches, for the status
         self._lock = threading.RLock()  # filings, final reports, counters: several threads touch them
         self._filing: dict[tuple[str, str], _Filing] = {}
         self._finals: OrderedDict[tuple[str, str], RunReport] = OrderedDict()
+        self._held: dict[tuple[str, str], _Held] = {}
+        self._early: OrderedDict[tuple[str, str], RunVerified] = OrderedDict()
         #: Runs fetched and handed to the intake (which may not have taken them in yet): not fetched twice.
         self._fetched: OrderedDict[tuple[str, str], None] = OrderedDict()
         self._ready: queue.Queue[RunReady | None] = queue.Queue()
@@ -144,7 +200,10 @@ class SolverService:
                                                                     history=True)
         self.intake = StationIntake(session, config.line, self._on_outcome, config.grace_s, accept=self.owns,
                                     on_fatal=self._die, on_station=self._on_station,
-                                    on_partial=lambda _st, _rid: self._sweep.set())
+                                    on_partial=lambda _st, _rid: self._sweep.set(), on_verified=self._on_verified)
+        self._verify_timer = threading.Thread(target=self._verify_timeouts, name="solver verify timeouts",
+                                              daemon=True)
+        self._verify_timer.start()
         # announced last: a station that sees the token can rely on the subscriptions being there
         self._token = session.liveliness().declare_token(self.keys.solver_alive(config.worker))
         # then the runs the stations kept for a solver (after a restart: the ones this solver did not file)
@@ -243,7 +302,7 @@ class SolverService:
                 key = (listing.station, run.run_id)
                 with self._lock:
                     final = self._finals.get(key)
-                    filing = key in self._filing
+                    filing = key in self._filing or key in self._held
                 if final is not None:
                     self._count("reports_repeated")
                     self._publish(final)
@@ -300,6 +359,7 @@ class SolverService:
         lat = sorted(self.delivery.latency_s)
         with self._lock:
             waiting = sorted(rid for _, rid in self._filing)
+            verifying = sorted(rid for _, rid in self._held)
         return {
             "worker": self.worker,
             "solvers_alive": sorted(self.solvers.snapshot()),
@@ -312,6 +372,7 @@ class SolverService:
             "rejected_messages": dict(self.intake.rejected),
             "intake": dict(self.intake.counters),
             "runs_waiting_for_acks": waiting,
+            "runs_verifying": verifying,
             "assembler": dict(self.intake.assembler.counters),
             "runs_in_progress": self.intake.assembler.in_progress(),
             "stations_alive": sorted(self.intake.stations_alive),
@@ -454,13 +515,129 @@ class SolverService:
                 units[serial] = UnitReport(unit_serial=serial, slot=fit.dataset.slot, verdict=Verdict.ERROR,
                                            status="failed", reasons=[f"the solver could not make its record "
                                                                      f"({type(exc).__name__}: {exc}); see its log"])
+        self._count("runs_fitted")
+        if run.started.routine.get("verify") is not None:
+            self._hold(run, product, units, requests)
+            return
+        self._file(key, run, units, requests)
+
+    def _file(self, key: tuple[str, str], run: RunReady, units: dict[str, UnitReport],
+              requests: list[StoreRequest], fitted: bool = True) -> None:
         with self._lock:
             self._filing[key] = _Filing(key[0], key[1], units, {r.record.unit_serial for r in requests})
-        self._count("runs_fitted")
-        self._report(RunReport(station=key[0], run_id=key[1], status="fitted", units=list(units.values())))
+        if fitted:
+            self._report(RunReport(station=key[0], run_id=key[1], status="fitted", units=list(units.values())))
         for req in requests:
             self.delivery.submit(req, run.ready_at, on_ack=self._on_ack)
         self._maybe_final(key)
+
+    # -- the verification phase -----------------------------------------------------------------------
+    def _hold(self, run: RunReady, product: Product | None, units: dict[str, UnitReport],
+              requests: list[StoreRequest]) -> None:
+        """Report the fit with each verifiable unit's parameters, and keep the records until the station's
+        ``RunVerified`` (or the timeout)."""
+        key = (run.started.station, run.started.run_id)
+        verify: set[str] = set()
+        for req in requests:
+            params = _parameters(req.record)
+            if params is not None:
+                serial = req.record.unit_serial
+                units[serial] = units[serial].model_copy(update={"parameters": params})
+                verify.add(serial)
+        held = _Held(run, product, units, requests, verify, time.monotonic())
+        with self._lock:
+            self._held[key] = held
+            early = self._early.pop(key, None)
+        self._report(RunReport(station=key[0], run_id=key[1], status="fitted", units=list(units.values())))
+        log.info("run %s of station %s fitted; %d of %d unit(s) given parameters, waiting for the station's "
+                 "verification", key[1], key[0], len(verify), len(units))
+        if early is not None:
+            self._on_verified(key[0], early, True)
+
+    def _on_verified(self, station: str, event: RunVerified, replayed: bool) -> None:
+        """From the intake's thread: a station's verification of a run."""
+        key = (station, event.run_id)
+        with self._lock:
+            held = self._held.pop(key, None)
+            if held is None:
+                if key in self._finals or key in self._filing or not (replayed or self.owns(*key)):
+                    self.counters["verifications_ignored"] += 1  # another solver's, or this one filed it
+                    return
+                self._early[key] = event  # its fit is not done yet (a run fetched again): used at hand-over
+                while len(self._early) > _EARLY_KEPT:
+                    self._early.popitem(last=False)
+                self.counters["verifications_early"] += 1
+                return
+        self._count("runs_verified")
+        self._release(key, held, event)
+
+    def _verify_timeouts(self) -> None:
+        period_s = min(1.0, self.config.verify_timeout_s / 4)
+        while not self._closing.wait(period_s):
+            now = time.monotonic()
+            with self._lock:
+                late = [k for k, h in self._held.items() if now - h.fitted_at > self.config.verify_timeout_s]
+                expired = [(k, self._held.pop(k)) for k in late]
+            for key, held in expired:
+                self._count("verifications_timed_out")
+                log.warning("run %s of station %s: no verification within %g s; its units are filed as not "
+                            "verified", key[1], key[0], self.config.verify_timeout_s)
+                try:
+                    self._release(key, held, None)
+                except Exception:  # that run only: the timer goes on for the others
+                    log.exception("filing run %s of station %s after its verification timed out failed", key[1],
+                                  key[0])
+
+    def _release(self, key: tuple[str, str], held: _Held, event: RunVerified | None) -> None:
+        """Add the verification to every verified unit's record, then hand the records over."""
+        slots = {s.slot: s for s in event.slots} if event is not None else {}
+        limits = held.product.limits().checks if held.product is not None else Limits().checks
+        lsb = held.product.writer.output_lsb if held.product is not None and held.product.writer else None
+        rates = {s.slot: s.rate_hz for s in held.run.started.slots}
+        requests: list[StoreRequest] = []
+        for req in held.requests:
+            rec = req.record
+            if rec.unit_serial not in held.verify:
+                requests.append(req)
+                continue
+            slot = slots.get(rec.slot)
+            if event is None:
+                slot = SlotVerification(slot=rec.slot, unit_serial=rec.unit_serial, output="raw", reason=(
+                    f"no verification from station {key[0]} within {self.config.verify_timeout_s:g} s; the unit "
+                    "was not verified: test it again"))
+            elif slot is None or slot.unit_serial != rec.unit_serial:
+                found = "no slot" if slot is None else f"unit {slot.unit_serial!r} in slot"
+                why = f"; {event.reason}" if event.reason else ""
+                slot = SlotVerification(slot=rec.slot, unit_serial=rec.unit_serial, output="raw", reason=(
+                    f"station {key[0]}'s verification names {found} {rec.slot}, not unit {rec.unit_serial}{why}: "
+                    "the unit was not verified: test it again"))
+            elif slot.skipped:  # the station was told to verify it: not doing so is no verification
+                slot = slot.model_copy(update={"skipped": False, "reason": slot.reason or "the station skipped it"})
+            try:
+                verification, checks = verify_unit(slot, rec, lsb, rates[rec.slot],
+                                                   held.run.started.mounting_deg, self.config.fit.accel_field,
+                                                   self.config.fit.mag_field, limits)
+            except Exception as exc:  # a verification that cannot be computed is none: that unit fails
+                log.exception("run %s unit %s: computing its verification failed", key[1], rec.unit_serial)
+                verification = None
+                checks = [Window().check("verification", None, detail=(
+                    f"the solver could not compute the verification ({type(exc).__name__}: {exc}); see its log"))]
+            all_checks = [*rec.checks, *checks]
+            record = rec.model_copy(update={
+                "verification": verification, "checks": all_checks,
+                "verdict": CalibrationRecord.overall([rec.accel, rec.mag, rec.gyro], all_checks,
+                                                     rated=held.product is not None)})
+            files = dict(req.files)
+            if verification is not None and verification.poses:
+                files[VERIFICATION_FILE] = verification_csv(verification)
+            requests.append(StoreRequest(record=record, files=files))
+            unit = held.units[rec.unit_serial]
+            failed = [c for c in checks if c.failed]
+            held.units[rec.unit_serial] = unit.model_copy(update={
+                "verdict": record.verdict, "failed_checks": record.failed_checks(),
+                "reasons": unit.reasons + [f"verification: {c.name}: {c.detail}" for c in failed
+                                           if c.name == "verification"]})
+        self._file(key, held.run, held.units, requests, fitted=False)
 
     def _unit_report(self, record: CalibrationRecord, fit: UnitFit) -> UnitReport:
         return UnitReport(
@@ -529,6 +706,7 @@ class SolverService:
         self._closing.set()
         self._sweep.set()
         self._adopter.join(timeout=self.config.fetch_timeout_s + 5)
+        self._verify_timer.join(timeout=5)
         self.intake.close()
         self._ready.put(None)
         self._worker.join(timeout=30)
