@@ -384,7 +384,28 @@ def _results_show(args: argparse.Namespace) -> int:
                     print(f"  {'':<11}{line}")
         else:
             print(f"  {cal.sensor.value:<6}ERROR {cal.reason}")
+    if record.verification is not None:
+        for text in _verification_lines(record.verification):
+            print(text)
     return 0
+
+
+def _verification_lines(v: Any) -> list[str]:
+    """The verification phase: how it was read, and per pose the calibrated figures its checks judge."""
+    how = (f"read from the unit after the write ({v.writer})" if v.output == "unit" and v.writer else
+           "read from the unit after the write" if v.output == "unit" else "applied on the line to raw counts")
+    lines = [f"  verification: {how}, {len(v.poses)} pose(s)" + (f"; {v.reason}" if v.reason else "")]
+    if v.poses:
+        lines.append(f"  {'':<4}{'pose (pan, roll, tilt) deg':<28}{'|a| err %':>10}{'|m| err %':>10}"
+                     f"{'gravity deg':>12}{'dip deg':>9}{'move deg':>10}{'gyro deg':>10}")
+    for p in v.poses:
+        pose = ", ".join(f"{x:g}" for x in p.pose_deg)
+        move = "" if p.move_angle_deg is None else f"{p.move_angle_deg:.2f}"
+        gyro = "" if p.move_gyro_deg is None else f"{p.move_gyro_deg:.2f}"
+        lines.append(f"  {'':<4}{pose:<28}{100 * p.accel_magnitude_error_rel:>10.3f}"
+                     f"{100 * p.mag_magnitude_error_rel:>10.3f}{p.gravity_angle_deg:>12.2f}{p.dip_deg:>9.2f}"
+                     f"{move:>10}{gyro:>10}")
+    return lines
 
 
 def _check_line(c: Any, prefix: str = "") -> str:
@@ -392,7 +413,8 @@ def _check_line(c: Any, prefix: str = "") -> str:
     value = "n/a" if c.value is None else f"{c.value:.6g}"
     window = f"{'' if c.low is None else f'{c.low:g}'}..{'' if c.high is None else f'{c.high:g}'}"
     if c.passed is False:
-        return f"failed {prefix}{c.name}: {value} outside {window} {c.unit}".rstrip()
+        why = f" ({c.detail})" if c.value is None and c.detail else ""  # not measured: say why
+        return f"failed {prefix}{c.name}: {value} outside {window} {c.unit}".rstrip() + why
     if c.passed is None:
         return f"not checked {prefix}{c.name}: {c.detail or 'no data'}"
     return ""
