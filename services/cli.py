@@ -404,7 +404,7 @@ def _verification_lines(v: Any) -> list[str]:
         gyro = "" if p.move_gyro_deg is None else f"{p.move_gyro_deg:.2f}"
         lines.append(f"  {'':<4}{pose:<28}{100 * p.accel_magnitude_error_rel:>10.3f}"
                      f"{100 * p.mag_magnitude_error_rel:>10.3f}{p.gravity_angle_deg:>12.2f}{p.dip_deg:>9.2f}"
-                     f"{move:>10}{gyro:>10}")
+                     f"{move:>10}{gyro:>10}".rstrip())
     return lines
 
 
