@@ -34,6 +34,7 @@ from collections.abc import Callable
 from contextlib import suppress
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -594,6 +595,8 @@ class SolverService:
         limits = held.product.limits().checks if held.product is not None else Limits().checks
         lsb = held.product.writer.output_lsb if held.product is not None and held.product.writer else None
         rates = {s.slot: s.rate_hz for s in held.run.started.slots}
+        # what the station would have read: the unit's own output with a writer, else raw counts
+        output: Literal["unit", "raw"] = "unit" if lsb is not None else "raw"
         requests: list[StoreRequest] = []
         for req in held.requests:
             rec = req.record
@@ -602,13 +605,13 @@ class SolverService:
                 continue
             slot = slots.get(rec.slot)
             if event is None:
-                slot = SlotVerification(slot=rec.slot, unit_serial=rec.unit_serial, output="raw", reason=(
+                slot = SlotVerification(slot=rec.slot, unit_serial=rec.unit_serial, output=output, reason=(
                     f"no verification from station {key[0]} within {self.config.verify_timeout_s:g} s; the unit "
                     "was not verified: test it again"))
             elif slot is None or slot.unit_serial != rec.unit_serial:
                 found = "no slot" if slot is None else f"unit {slot.unit_serial!r} in slot"
                 why = f"; {event.reason}" if event.reason else ""
-                slot = SlotVerification(slot=rec.slot, unit_serial=rec.unit_serial, output="raw", reason=(
+                slot = SlotVerification(slot=rec.slot, unit_serial=rec.unit_serial, output=output, reason=(
                     f"station {key[0]}'s verification names {found} {rec.slot}, not unit {rec.unit_serial}{why}: "
                     "the unit was not verified: test it again"))
             elif slot.skipped:  # the station was told to verify it: not doing so is no verification

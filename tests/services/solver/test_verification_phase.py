@@ -28,7 +28,7 @@ from shared.wire.messages import RunCompleted, RunStarted, RunVerified, SlotInfo
 from shared.wire.results import RunReport
 from stations.routine import DEFAULT_VERIFY_POSES_DEG
 from tests.line.helpers import matched_publisher
-from tests.services.calibration.test_verification import FIELD, RATE_HZ, TRUE_B, TRUE_K, _slot
+from tests.services.calibration.test_verification import FIELD, LSB, RATE_HZ, TRUE_B, TRUE_K, _slot
 
 LINE = "v"
 KEYS = LineKeys(LINE)
@@ -59,13 +59,13 @@ def _dataset(rng: np.random.Generator, serial: str, slot: int) -> UnitDataset:
                        rate_hz=RATE_HZ, ranges={k: None for k in SensorKind})
 
 
-def _run(run_id: str, verify: bool = True, units: int = 2) -> RunReady:
+def _run(run_id: str, verify: bool = True, units: int = 2, product: dict[str, object] | None = None) -> RunReady:
     routine: dict[str, object] = {"steps": [], "verify": {"poses_deg": DEFAULT_VERIFY_POSES_DEG} if verify else None}
     serials = [f"V{i}" for i in range(units)]
     started = RunStarted(station=STATION, line=LINE, run_id=run_id, started_at="t0", routine_name="r",
                          routine_hash="sha256:0", routine=routine, software_version="0",
                          slots=[SlotInfo(slot=i, unit_serial=s, rate_hz=RATE_HZ) for i, s in enumerate(serials)],
-                         segments_expected=0)
+                         segments_expected=0, product=product)
     rng = np.random.default_rng(7)
     return RunReady(started, RunCompleted(run_id=run_id, ended_at="t1", segments=0, blocks={}),
                     [_dataset(rng, s, i) for i, s in enumerate(serials)], 0.0)
@@ -75,8 +75,8 @@ def _verified(run_id: str, slots: list[SlotVerification]) -> RunVerified:
     return RunVerified(run_id=run_id, ended_at="t2", slots=slots)
 
 
-def _slots(units: int = 2) -> list[SlotVerification]:
-    return [_slot().model_copy(update={"slot": i, "unit_serial": f"V{i}"}) for i in range(units)]
+def _slots(units: int = 2, output: str = "raw") -> list[SlotVerification]:
+    return [_slot(output).model_copy(update={"slot": i, "unit_serial": f"V{i}"}) for i in range(units)]
 
 
 @dataclass
@@ -160,6 +160,25 @@ def test_a_corrupted_verification_fails_the_unit_in_the_final_report(line: Line)
     assert by["V0"].verdict is Verdict.UNRATED
     assert by["V1"].verdict is Verdict.FAIL and "unit.verify_accel_magnitude" in by["V1"].failed_checks
     assert line.record("V1").verdict is Verdict.FAIL
+
+
+def test_a_unit_read_after_its_write_is_scaled_by_the_products_lsb(line: Line) -> None:
+    product = {"name": "imu-a", "writer": {"entry_point": "tests.writer:write", "output_lsb": LSB.model_dump()}}
+    line.solver._on_outcome(_run("r5", product=product, units=1))
+    assert line.report("r5", "fitted").units[0].verdict is Verdict.PASS
+    line.publish(_verified("r5", _slots(1, "unit")))
+    assert [u.verdict for u in line.report("r5", "filed").units] == [Verdict.PASS]
+    record = line.record("V0")
+    assert record.verification is not None and record.verification.output == "unit"
+    assert record.verification.writer == "tests:write"
+    assert all(c.passed for c in record.checks if c.name.startswith("verify_"))
+    # the same counts read as raw ones fail (the station said what they are)
+    line.solver._on_outcome(_run("r6", product=product, units=1))
+    line.report("r6", "fitted")
+    mixed = [s.model_copy(update={"output": "raw"}) for s in _slots(1, "unit")]
+    line.publish(_verified("r6", mixed))
+    [unit] = line.report("r6", "filed").units
+    assert unit.verdict is Verdict.FAIL and "unit.verify_accel_magnitude" in unit.failed_checks
 
 
 @pytest.mark.parametrize("line", [0.5], indirect=True)
