@@ -609,11 +609,11 @@ class SolverService:
                     f"no verification from station {key[0]} within {self.config.verify_timeout_s:g} s; the unit "
                     "was not verified: test it again"))
             elif slot is None or slot.unit_serial != rec.unit_serial:
-                found = "no slot" if slot is None else f"unit {slot.unit_serial!r} in slot"
-                why = f"; {event.reason}" if event.reason else ""
+                found = (f"no slot {rec.slot}" if slot is None else
+                         f"unit {slot.unit_serial!r} in slot {rec.slot}, not {rec.unit_serial!r}")
+                why = f" ({event.reason})" if event.reason else ""
                 slot = SlotVerification(slot=rec.slot, unit_serial=rec.unit_serial, output=output, reason=(
-                    f"station {key[0]}'s verification names {found} {rec.slot}, not unit {rec.unit_serial}{why}: "
-                    "the unit was not verified: test it again"))
+                    f"station {key[0]}'s verification has {found}{why}; the unit was not verified: test it again"))
             elif slot.skipped:  # the station was told to verify it: not doing so is no verification
                 slot = slot.model_copy(update={"skipped": False, "reason": slot.reason or "the station skipped it"})
             try:

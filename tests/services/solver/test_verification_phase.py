@@ -227,3 +227,13 @@ def test_the_assembler_ignores_a_verification() -> None:
     asm = RunAssembler()
     assert asm.on_event(STATION, _verified("r9", _slots())) == []
     assert not asm.knows(STATION, "r9") and asm.counters["late_blocks"] == 0
+
+
+def test_a_unit_the_verification_does_not_name_fails_as_not_verified(line: Line) -> None:
+    line.solver._on_outcome(_run("r7"))
+    line.report("r7", "fitted")
+    line.publish(RunVerified(run_id="r7", ended_at="t2", slots=_slots()[:1], reason="the gimbal stalled"))
+    by = {u.unit_serial: u for u in line.report("r7", "filed").units}
+    assert by["V0"].verdict is Verdict.UNRATED
+    assert by["V1"].verdict is Verdict.FAIL and by["V1"].failed_checks == ["unit.verification"]
+    assert any("has no slot 1 (the gimbal stalled); the unit was not verified" in r for r in by["V1"].reasons)
