@@ -19,7 +19,7 @@ import numpy as np
 
 #: The simulator's named faults, as ``stations.sim.faults.FAULT_NAMES`` (a test keeps them equal). Not
 #: imported: every ``linecal`` command registers this parser, and the services import little at start.
-FAULTS = ("servo-short", "moved-pose", "rate-error", "mounted-rotated", "lag")
+FAULTS = ("servo-short", "moved-pose", "rate-error", "mounted-rotated", "lag", "cal-write-corrupt")
 #: The station the demo's fault goes into, and the slot of a fault of one unit.
 FAULTY_STATION = "gimbal-01"
 FAULTY_SLOT = 0

@@ -1,9 +1,12 @@
-"""The IMU source protocol, the block of raw samples it yields, and the device counter's unwrapping."""
+"""The IMU source protocol, the block of raw samples it yields, the device counter's unwrapping, and the
+command side of a device: what the station sends it and the reply lines it interleaves in its stream."""
 
 from __future__ import annotations
 
+import threading
+from collections import deque
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -108,3 +111,52 @@ class ImuSource(Protocol):
         ...
 
     def close(self) -> None: ...
+
+
+#: A reply line from the device starts with this byte (NMEA style) and ends with ``\n``.
+REPLY_START = ord("$")
+#: Reply lines kept until someone takes them; older ones are dropped (nobody asked for them).
+REPLIES_KEPT = 64
+#: A reply longer than this is not one (the bytes are garbage, or a frame that happens to hold a ``$``).
+MAX_REPLY_BYTES = 256
+
+
+@runtime_checkable
+class CommandPort(Protocol):
+    """A device the station can send commands to and read the answers of (see ``stations/writer.py``)."""
+
+    def send(self, data: bytes) -> None:
+        """Write ``data`` to the device's port."""
+        ...
+
+    def take_replies(self) -> list[bytes]:
+        """The reply lines received since the last call, oldest first, each without its line ending."""
+        ...
+
+
+class ReplyStore:
+    """The reply lines a decoder found, bounded and thread-safe: the reader thread adds, the agent's takes."""
+
+    def __init__(self, keep: int = REPLIES_KEPT) -> None:
+        self._lines: deque[bytes] = deque(maxlen=keep)
+        self._lock = threading.Lock()
+        #: Replies dropped because ``keep`` newer ones came before anyone took them.
+        self.dropped = 0
+
+    def add(self, line: bytes) -> None:
+        with self._lock:
+            if len(self._lines) == self._lines.maxlen:
+                self.dropped += 1
+            self._lines.append(line.rstrip(b"\r\n"))
+
+    def take(self) -> list[bytes]:
+        with self._lock:
+            lines = list(self._lines)
+            self._lines.clear()
+            return lines
+
+
+def is_reply_text(data: bytes | bytearray) -> bool:
+    """Every byte printable ASCII (a ``\r`` allowed at the end): what a reply line is made of."""
+    body = data[:-1] if data[-1:] == b"\r" else data
+    return all(0x20 <= c <= 0x7E for c in body)

@@ -3,17 +3,19 @@
 The ``seq`` column is the device's sample counter, ``seq_bits`` wide (16 by default: it wraps every
 256 s at 256 Hz); it is unwrapped, and a gap in it is a lost sample, counted and left in ``seq``. A
 device without a counter cannot show lost lines; the decoder then takes a garbled sample line (its tag
-matches, or there is no tag, but it does not parse) as one lost sample, the likeliest reading.
+matches, or there is no tag, but it does not parse) as one lost sample, the likeliest reading. A line
+starting with ``$`` is the device's reply to a command: it goes to the adapter's replies, not the samples.
 """
 
 from __future__ import annotations
 
+import threading
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from stations.imu.base import N_VALUES, AdapterStats, RawBlock, SeqUnwrapper
-from stations.serialport import close_port, open_port, read_waiting
+from stations.imu.base import N_VALUES, REPLY_START, AdapterStats, RawBlock, ReplyStore, SeqUnwrapper
+from stations.serialport import close_port, open_port, port_errors, read_waiting
 
 VALUE_COLUMNS = ("ax", "ay", "az", "gx", "gy", "gz", "mx", "my", "mz")
 
@@ -92,9 +94,10 @@ class LineDecoder:
     #: A line longer than this never ends: garbage.
     MAX_LINE_BYTES = 4096
 
-    def __init__(self, fmt: LineFormat, stats: AdapterStats | None = None) -> None:
+    def __init__(self, fmt: LineFormat, stats: AdapterStats | None = None, replies: ReplyStore | None = None) -> None:
         self.fmt = fmt
         self.stats = stats or AdapterStats()
+        self.replies = replies if replies is not None else ReplyStore()
         self._counter = SeqUnwrapper(fmt.seq_bits, self.stats)
         self._buffer = b""
 
@@ -107,6 +110,9 @@ class LineDecoder:
         seqs: list[int] = []
         rows: list[list[int]] = []
         for line in lines:
+            if line[:1] == bytes([REPLY_START]):
+                self.replies.add(line)
+                continue
             parsed = parse_line(line, self.fmt)
             if parsed is False:
                 self._garbage(line)
@@ -127,7 +133,7 @@ class LineDecoder:
 
 
 class LineImu:
-    """An IMU that prints one line per sample over a serial port."""
+    """An IMU that prints one line per sample over a serial port, and answers commands with ``$`` lines."""
 
     def __init__(self, port: str, fmt: LineFormat, timeout_s: float = 0.02) -> None:
         self.port = port
@@ -135,10 +141,21 @@ class LineImu:
         self.rate_hz = fmt.rate_hz
         self._decoder = LineDecoder(fmt)
         self.stats = self._decoder.stats
+        self._replies = self._decoder.replies
+        # the reader thread reads while the agent's thread sends: one port call at a time
+        self._io = threading.Lock()
         self._serial = open_port(port, baudrate=fmt.baudrate, timeout_s=timeout_s, what="IMU")
 
     def read_available(self) -> RawBlock:
-        return self._decoder.feed(read_waiting(self._serial, self.port))
+        with self._io:
+            return self._decoder.feed(read_waiting(self._serial, self.port))
+
+    def send(self, data: bytes) -> None:
+        with self._io, port_errors("IMU", self.port, "writing"):
+            self._serial.write(data)
+
+    def take_replies(self) -> list[bytes]:
+        return self._replies.take()
 
     def close(self) -> None:
         close_port(self._serial)

@@ -14,7 +14,11 @@
 - ``lag``: the agent stalls: simulated time jumps by ``lag_s`` inside the agent's next sleep after a
   move of ``gimbal_axis`` spanning at least ``min_span_deg`` starts (by default during the z rotation's
   move), as when a real agent's thread is starved while the hardware goes on. Needs the in-process
-  virtual clock.
+  virtual clock;
+- ``cal-write-corrupt``: the unit in ``slot`` acknowledges a calibration write (``$CAL,W``) but its register
+  stores one value wrong: the float32 image of value ``index`` (0-35 in the write's order; 0: the
+  accelerometer's K[0][0]) with bit ``bit`` flipped (22, the mantissa's top bit: that gain off by a third
+  or so), a flash write error the unit does not notice. Only the verification poses can find it.
 """
 
 from __future__ import annotations
@@ -69,26 +73,37 @@ class Lag(_Fault):
     min_span_deg: float = Field(default=120.0, gt=0)
 
 
-Fault = Annotated[ServoShort | MovedPose | RateError | MountedRotated | Lag, Field(discriminator="name")]
+class CalWriteCorrupt(_Fault):
+    name: Literal["cal-write-corrupt"] = "cal-write-corrupt"
+    slot: int = Field(default=0, ge=0)
+    #: Which of the write's 36 values (per sensor accel, mag, gyro: K row-major 9, then b 3).
+    index: int = Field(default=0, ge=0, le=35)
+    #: Which bit of its float32 image (0: the mantissa's lowest, 22: its highest, 23-30: exponent, 31: sign).
+    bit: int = Field(default=22, ge=0, le=31)
 
-_BY_NAME: dict[str, type[ServoShort | MovedPose | RateError | MountedRotated | Lag]] = {
+
+AnyFault = ServoShort | MovedPose | RateError | MountedRotated | Lag | CalWriteCorrupt
+Fault = Annotated[AnyFault, Field(discriminator="name")]
+
+_BY_NAME: dict[str, type[AnyFault]] = {
     "servo-short": ServoShort, "moved-pose": MovedPose, "rate-error": RateError,
-    "mounted-rotated": MountedRotated, "lag": Lag,
+    "mounted-rotated": MountedRotated, "lag": Lag, "cal-write-corrupt": CalWriteCorrupt,
 }
 FAULT_NAMES: tuple[str, ...] = tuple(_BY_NAME)
+_OF_ONE_UNIT = (RateError, MountedRotated, CalWriteCorrupt)
 
 
-def fault_named(name: str, slot: int = 0) -> ServoShort | MovedPose | RateError | MountedRotated | Lag:
+def fault_named(name: str, slot: int = 0) -> AnyFault:
     """The named fault with its defaults; ``slot`` for the faults of one unit."""
     try:
         cls = _BY_NAME[name]
     except KeyError:
         raise ValueError(f"unknown fault {name!r}; the simulator knows {', '.join(FAULT_NAMES)}") from None
-    if cls in (RateError, MountedRotated):
+    if cls in _OF_ONE_UNIT:
         return cls(slot=slot)
     return cls()
 
 
-def fault_slot(fault: ServoShort | MovedPose | RateError | MountedRotated | Lag) -> int | None:
+def fault_slot(fault: AnyFault) -> int | None:
     """The slot a fault of one unit affects; None for a fault of the gimbal (every unit on it)."""
-    return fault.slot if isinstance(fault, RateError | MountedRotated) else None
+    return fault.slot if isinstance(fault, _OF_ONE_UNIT) else None

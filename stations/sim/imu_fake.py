@@ -12,6 +12,11 @@ Samples exist for every sample time the simulation has reached, whoever reads th
 stream (accelerometer, gyroscope, magnetometer, random walk) has its own generator drawn in sample
 order and every other figure is computed per sample, so reading in chunks of any size gives the same
 samples. No thread is needed.
+
+The unit has a calibration register (``stations.sim.calregister``): a ``$CAL,W`` command written to it
+makes every sample from the next one on (after the simulation's present) come out calibrated, ``c = K u -
+b`` of its raw counts ``u`` in counts of the fixed output scale; ``$CAL,RAW`` makes it raw again. Its reply
+line comes before the next samples it sends.
 """
 
 from __future__ import annotations
@@ -25,10 +30,24 @@ from shared.kinematics import mounting_matrix
 from shared.sensor_model import FloatArray
 from stations.imu.framed import encode_frame
 from stations.imu.line import VALUE_COLUMNS, LineFormat
+from stations.sim.calregister import (
+    FRAME_RANGE,
+    LINE_RANGE,
+    OUTPUT_LSB,
+    CalProtocolError,
+    Register,
+    WriteCommand,
+    encode_err,
+    encode_ok,
+    parse_command,
+)
 from stations.sim.physics import GimbalPhysics
 from stations.sim.truth import Environment, UnitTruth
 
 Vec = tuple[FloatArray, FloatArray, FloatArray]
+
+#: A command line longer than this never ends: the unit drops it.
+_MAX_COMMAND_BYTES = 4096
 
 
 def _unrot_z(deg: FloatArray, v: Vec) -> Vec:
@@ -60,7 +79,8 @@ def _times(M: FloatArray, v: Vec) -> Vec:
 class FakeImu:
     def __init__(self, physics: GimbalPhysics, truth: UnitTruth, env: Environment, *, seed: int, rate_hz: float,
                  start_s: float, first_seq: int = 0, mounting_deg: tuple[float, float, float] = (0.0, 0.0, 0.0),
-                 output: str = "line", line_format: LineFormat | None = None, garbage_every: int = 0) -> None:
+                 output: str = "line", line_format: LineFormat | None = None, garbage_every: int = 0,
+                 corrupt_write: tuple[int, int] | None = None) -> None:
         self.physics = physics
         self.truth = truth
         self.env = env
@@ -84,6 +104,15 @@ class FakeImu:
         I = math.radians(env.inclination_deg)
         self._g_world = (0.0, 0.0, env.gravity_mps2)  # specific force of a still sensor: up
         self._B_world = (env.field_magnitude * math.cos(I), 0.0, -env.field_magnitude * math.sin(I))
+        #: ``cal-write-corrupt``: (value index, bit) of the float32 image every write stores flipped.
+        self.corrupt_write = corrupt_write
+        self._cal_range = FRAME_RANGE if output == "framed" else LINE_RANGE
+        self._command = b""  # a partial command line
+        self._replies = bytearray()  # reply lines not yet sent
+        #: Output modes by the index of their first sample, in order: a register (calibrated) or None (raw).
+        self._modes: list[tuple[int, Register | None]] = []
+        #: The register as stored (after any corruption); None: empty.
+        self.register: Register | None = None
 
     def _count_until(self, t_s: float) -> int:
         """Samples made from the start up to simulated time ``t_s``."""
@@ -140,7 +169,29 @@ class FakeImu:
             raw = _times(self._Kinv[kind], noisy)  # u = K^-1 (c + b)
             for i in range(3):
                 out[:, col + i] = np.clip(np.rint(raw[i]), *sensor.range)
+        if self._modes:
+            self._calibrate(k, out)
         return self._seq0 + k, out
+
+    def _calibrate(self, k: np.ndarray, out: np.ndarray) -> None:
+        """Samples in a calibrated mode through ``c = K u - b``, then to counts of the output scale (in place)."""
+        mode = np.searchsorted([start for start, _ in self._modes], k, side="right") - 1  # -1: raw, before any
+        for m, (_, reg) in enumerate(self._modes):
+            rows = np.flatnonzero(mode == m)
+            if reg is None or not len(rows):
+                continue
+            u = out[rows].astype(float)
+            for col, kind in ((0, "accel"), (3, "gyro"), (6, "mag")):
+                K, b, lsb = reg.gain(kind), reg.bias(kind), OUTPUT_LSB[kind]
+                x, y, z = u[:, col], u[:, col + 1], u[:, col + 2]
+                for i in range(3):  # element by element: the same digits for any chunk size
+                    c = K[i][0] * x + K[i][1] * y + K[i][2] * z - b[i]
+                    out[rows, col + i] = np.clip(np.rint(c / lsb), *self._cal_range)
+        # a mode whose successor has begun is over
+        while len(self._modes) > 1 and self._modes[1][0] <= self._k:
+            self._modes.pop(0)
+        if len(self._modes) == 1 and self._modes[0][1] is None and self._modes[0][0] <= self._k:
+            self._modes.clear()
 
     def _encode(self, seq: np.ndarray, data: np.ndarray) -> bytes:
         parts: list[bytes] = []
@@ -171,8 +222,37 @@ class FakeImu:
 
     def read_available(self) -> bytes:
         with self._lock:
+            replies = bytes(self._replies)
+            self._replies.clear()
             seq, data = self._samples()
-            return self._encode(seq, data) if len(seq) else b""
+            return replies + (self._encode(seq, data) if len(seq) else b"")
 
     def write(self, data: bytes) -> None:
-        """Commands to the IMU are accepted and ignored (a streaming device)."""
+        """Commands to the unit's calibration register (``$CAL,...`` lines); other bytes are ignored."""
+        with self._lock:
+            self._command += data
+            *lines, self._command = self._command.split(b"\n")
+            if len(self._command) > _MAX_COMMAND_BYTES:
+                self._command = b""
+                self._replies += encode_err("framing")
+            for line in lines:
+                start = line.find(b"$")
+                if start >= 0:
+                    self._replies += self._apply(line[start:])
+
+    def _apply(self, line: bytes) -> bytes:
+        try:
+            command = parse_command(line)
+        except CalProtocolError as exc:
+            return encode_err(exc.reason)
+        # the new mode starts with the first sample made after the present
+        first = self._count_until(self.physics.present_s())
+        if isinstance(command, WriteCommand):
+            reg = command.register
+            if self.corrupt_write is not None:
+                reg = reg.with_bit_flipped(*self.corrupt_write)
+            self.register = reg
+            self._modes.append((first, reg))
+        else:
+            self._modes.append((first, None))
+        return encode_ok(self._seq0 + first)

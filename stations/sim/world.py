@@ -20,7 +20,16 @@ from stations.clock import Clock, ScaledClock, VirtualClock
 from stations.gimbal import AXIS_NAMES, AngleOutOfRangeError, GimbalConfig
 from stations.imu.framed import FrameFormat
 from stations.imu.line import LineFormat
-from stations.sim.faults import Fault, Lag, MountedRotated, MovedPose, RateError, ServoShort, fault_slot
+from stations.sim.faults import (
+    CalWriteCorrupt,
+    Fault,
+    Lag,
+    MountedRotated,
+    MovedPose,
+    RateError,
+    ServoShort,
+    fault_slot,
+)
 from stations.sim.imu_fake import FakeImu
 from stations.sim.maestro_fake import FakeMaestro
 from stations.sim.physics import GimbalPhysics, PotCurve, ServoModel, Stall, Wobble
@@ -155,13 +164,15 @@ class SimWorld:
             truth = self._with_faults(slot, truth)
             self.truth[slot] = truth
             old = self.imus.get(slot)
+            corrupt = next(((f.index, f.bit) for f in self.config.faults
+                            if isinstance(f, CalWriteCorrupt) and f.slot == slot), None)
             self.imus[slot] = FakeImu(
                 self.physics, truth, self.config.environment, seed=int(rng.integers(2**31)),
                 rate_hz=self.config.rate_hz, start_s=present, first_seq=old.next_seq_at(present) if old else 0,
                 mounting_deg=self._gimbal.mounting_deg,
                 output="framed" if isinstance(fmt, FrameFormat) else "line",
                 line_format=fmt if isinstance(fmt, LineFormat) else None,
-                garbage_every=self.config.garbage_every,
+                garbage_every=self.config.garbage_every, corrupt_write=corrupt,
             )
         if self.config.truth_out is not None:
             self.write_truth(self.config.truth_out)

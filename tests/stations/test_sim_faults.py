@@ -123,4 +123,4 @@ def test_faults_are_checked_against_the_station() -> None:
         SimConfig(faults=[{"name": "servo-long"}])  # type: ignore[list-item]
     with pytest.raises(ValueError, match="unknown fault"):
         fault_named("servo-long")
-    assert [fault_slot(fault_named(n, 1)) for n in FAULT_NAMES] == [None, None, 1, 1, None]
+    assert [fault_slot(fault_named(n, 1)) for n in FAULT_NAMES] == [None, None, 1, 1, None, 1]
