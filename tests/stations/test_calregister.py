@@ -18,14 +18,14 @@ from stations.imu.line import LineDecoder, LineFormat
 from stations.sim import calregister as cr
 from stations.sim.faults import CalWriteCorrupt, fault_named, fault_slot
 from stations.sim.imu_fake import FakeImu
-from stations.sim.truth import Environment, UnitTruth
+from stations.sim.truth import Environment, SensorTruth, UnitTruth
 from stations.sim.world import SimWorld
 from tests.stations.test_sim_physics import world
 
 
 def parameters_of(truth: UnitTruth) -> UnitParameters:
     """The unit's true eq. 1 parameters, as the solver would send them."""
-    def sensor(s: object, unit: str) -> SensorParameters:
+    def sensor(s: SensorTruth, unit: str) -> SensorParameters:
         return SensorParameters(gain=s.gain, bias=s.bias, output_unit=unit)
     return UnitParameters(accel=sensor(truth.accel, "m/s^2"), mag=sensor(truth.mag, "field"),
                           gyro=sensor(truth.gyro, "deg/s"))
