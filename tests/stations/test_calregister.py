@@ -256,3 +256,17 @@ def test_cal_write_corrupt_stores_a_gain_a_third_off_and_still_acknowledges() ->
     # a new batch of units starts raw with an empty register, its fault armed again
     w.new_units(run=1)
     assert w.imus[0].register is None and w.imus[0].corrupt_write == (0, 22)
+
+
+def test_a_command_line_may_be_long_but_one_that_never_ends_is_dropped() -> None:
+    _, _, _, unit = _twins()
+    padded = cr.sentence("CAL,W," + ",".join(["1." + "0" * 85] * 36))  # 3.2 kB: every number 1
+    assert 3000 < len(padded) < 4096
+    unit.write(padded[:3000])  # in two parts: the unit holds 3 kB of a line waiting for its end
+    unit.write(padded[3000:])
+    assert unit.read_available().startswith(b"$CAL,OK,") and unit.register == cr.Register((1.0,) * 36)
+    unit.write(b"$CAL,W," + b"1.0," * 1100)  # 4.4 kB and no end: the unit gives up on it
+    assert unit.read_available().startswith(cr.encode_err("framing"))
+    unit.write(b"*00\r\n" + cr.encode_raw())  # the tail of the dropped line is no command; the next one is
+    first = unit.next_seq_at(unit.physics.present_s())
+    assert cr.parse_reply(unit.read_available().partition(b"\n")[0]) == cr.Ok(first)

@@ -7,7 +7,7 @@ import threading
 
 import pytest
 
-from stations.imu.base import MAX_REPLY_BYTES, REPLIES_KEPT, CommandPort, ReplyStore
+from stations.imu.base import REPLIES_KEPT, CommandPort, ReplyStore
 from stations.imu.framed import FramedImu, FrameStream, encode_frame
 from stations.imu.line import LineDecoder, LineFormat, LineImu
 
@@ -76,10 +76,12 @@ def test_replies_inside_garbage_are_found_and_garbage_is_one_resync() -> None:
     assert block.seq.tolist() == [0, 1]
     assert fs.replies.take() == [OK]
     assert fs.stats.garbage == 2  # the junk before the reply, and the run holding a false '$'
-    # a '$' run longer than any reply is garbage, not a reply that never ends
+    # a '$' run longer than any reply (256 bytes) is garbage, not a reply that never ends
     fs = FrameStream()
-    fs.feed(b"$" + b"x" * MAX_REPLY_BYTES + frames(0, 1))
+    fs.feed(b"$" + b"x" * 300 + b"\n" + frames(0, 1))
     assert fs.replies.take() == [] and fs.stats.garbage == 1 and fs.stats.samples == 2
+    fs.feed(b"$" + b"y" * 200 + b"\n" + frames(2))  # a long reply is still one
+    assert fs.replies.take() == [b"$" + b"y" * 200] and fs.stats.garbage == 1
 
 
 def test_a_bad_frame_then_a_reply() -> None:
@@ -94,10 +96,10 @@ def test_a_bad_frame_then_a_reply() -> None:
 
 def test_the_reply_store_is_bounded_and_thread_safe() -> None:
     store = ReplyStore()
-    for i in range(REPLIES_KEPT + 3):
+    for i in range(67):
         store.add(b"$%d\r\n" % i)
     lines = store.take()
-    assert len(lines) == REPLIES_KEPT and lines[0] == b"$3" and store.dropped == 3  # the oldest go
+    assert len(lines) == REPLIES_KEPT == 64 and lines[0] == b"$3" and store.dropped == 3  # the oldest go
     # one thread adds (the reader), another takes (the agent): every line once, in order
     store = ReplyStore(keep=5000)
 

@@ -159,6 +159,25 @@ def test_source_port_waits_for_its_reply_and_drops_others(
         assert reply is not None and cr.parse_reply(reply) == cr.Err("bad-checksum")
     finally:
         reader.stop()
+
+    class Scripted:
+        """A command port holding a reply to an earlier command, answering each send with the next line."""
+
+        def __init__(self) -> None:
+            self.waiting = [b"$CAL,OK,1*00"]
+            self.answers = [b"$CAL,ERR,field-count*00"]
+
+        def send(self, data: bytes) -> None:
+            self.waiting.append(self.answers.pop(0))
+
+        def take_replies(self) -> list[bytes]:
+            out, self.waiting = self.waiting, []
+            return out
+
+    scripted = Scripted()
+    sp = SourcePort(lambda: scripted, "fake://", 2)
+    sp.send(b"$CAL,W*00\r\n")
+    assert sp.reply(b"$CAL,", 1.0) == b"$CAL,ERR,field-count*00"  # not the stale OK of an earlier command
     with pytest.raises(LinecalError, match=r"the IMU adapter of slot 3 .*cannot send commands"):
         SourcePort(lambda: object(), "/dev/ttyX", 3).send(b"$CAL,RAW*26\r\n")
 
@@ -233,10 +252,10 @@ def test_a_writer_command_opens_the_port_the_station_released(
 def test_a_failing_or_hanging_writer_command_is_an_error_quoting_it(tmp_path: Path) -> None:
     p = UnitParameters.model_validate(skewed_parameters().model_dump())
     port = SourcePort(lambda: object(), "/dev/ttyNONE", 0)
-    failing = _command_writer(tmp_path, 'import sys\nprint("unit not found on", sys.argv[1], file=sys.stderr)\n'
-                                        "sys.exit(3)\n")
+    failing = _command_writer(tmp_path, "import sys\nfor i in range(8):\n    print('step', i, file=sys.stderr)\n"
+                                        "print('unit not found on', sys.argv[1], file=sys.stderr)\nsys.exit(3)\n")
     with pytest.raises(LinecalError, match=r"writing unit SN-4's calibration failed: .* exited 3; its stderr: "
-                                           r"unit not found on /dev/ttyNONE"):
+                                           r"step 4 \| step 5 \| step 6 \| step 7 \| unit not found on /dev/ttyNONE$"):
         write_unit(failing, port, "SN-4", p, contextlib.nullcontext)
     hanging = _command_writer(tmp_path, "import threading\nthreading.Event().wait()\n", timeout_s=0.5)
     with pytest.raises(LinecalError, match=r"did not finish within 0\.5 s"):
