@@ -36,6 +36,15 @@ def sensor_to_world(pan_deg: float, roll_deg: float, tilt_deg: float, mounting: 
     return rot_z(pan_deg) @ rot_x(roll_deg) @ rot_y(tilt_deg) @ mounting
 
 
+def pose_angle_deg(a: tuple[float, float, float], b: tuple[float, float, float]) -> float:
+    """The angle between two gimbal poses (pan, roll, tilt in degrees): the rotation from one to the other,
+    the same for any mounting (it multiplies both from the right)."""
+    Ra = sensor_to_world(*a, np.eye(3))
+    Rb = sensor_to_world(*b, np.eye(3))
+    c = (float(np.trace(Ra.T @ Rb)) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(max(-1.0, min(1.0, c)))))
+
+
 def body_rate_dps(pan_deg: float, roll_deg: float, pan_dps: float, roll_dps: float, tilt_dps: float,
                   R_world_sensor: FloatArray) -> FloatArray:
     """Angular velocity of the sensor in its own frame (deg/s) from the joint angles and rates."""

@@ -38,6 +38,7 @@ from collections.abc import Callable
 from contextlib import suppress
 from dataclasses import dataclass
 from datetime import UTC, datetime
+from typing import Literal
 
 import numpy as np
 
@@ -796,7 +797,7 @@ class StationAgent:
         device) is said in the event: the fit's data are good, so the run is not aborted, but its units
         are not verified and the solver fails them."""
         writer = self.product.writer if self.product is not None else None
-        output = "unit" if writer is not None else "raw"
+        output: Literal["unit", "raw"] = "unit" if writer is not None else "raw"
         slots = {slot: SlotVerification(slot=slot, unit_serial=serials[slot], output=output,
                                         writer=writer.describe() if writer else "") for slot in self._active}
         poses: dict[int, list[VerifyPose]] = {slot: [] for slot in slots}
@@ -819,7 +820,7 @@ class StationAgent:
                     continue
                 if writer is not None:
                     try:
-                        said = write_unit(writer, SourcePort(self._source_of(slot), self._port_of(slot)),
+                        said = write_unit(writer, SourcePort(self._source_of(slot), self._port_of(slot), slot),
                                           sv.unit_serial, p, lambda slot=slot: self._released(slot))  # type: ignore[misc]
                     except LinecalError as exc:
                         log.error("run %s slot %d: %s", run_id, slot, exc)

@@ -35,7 +35,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from shared.errors import ConfigError, LinecalError
 from shared.fileconfig import describe_validation_error
-from shared.kinematics import mounting_matrix, rot_x, rot_z, sensor_to_world
+from shared.kinematics import mounting_matrix, pose_angle_deg, rot_x, rot_z, sensor_to_world
 from shared.sensor_model import FloatArray
 from shared.wire.messages import Pose
 from stations.gimbal import AXIS_NAMES, AngleOutOfRangeError, GimbalConfig
@@ -166,11 +166,8 @@ class VerifyPhase(_Model):
 
 
 def pose_rotation_deg(a: Pose, b: Pose) -> float:
-    """The angle between two gimbal poses (the same for any mounting: it multiplies both from the right)."""
-    Ra = sensor_to_world(a.pan_deg, a.roll_deg, a.tilt_deg, np.eye(3))
-    Rb = sensor_to_world(b.pan_deg, b.roll_deg, b.tilt_deg, np.eye(3))
-    c = (float(np.trace(Ra.T @ Rb)) - 1.0) / 2.0
-    return math.degrees(math.acos(max(-1.0, min(1.0, c))))
+    """The angle between two gimbal poses (the same for any mounting)."""
+    return pose_angle_deg((a.pan_deg, a.roll_deg, a.tilt_deg), (b.pan_deg, b.roll_deg, b.tilt_deg))
 
 
 #: A verification pose nearer than this to a pose the fit uses is that pose again: not independent evidence.

@@ -21,7 +21,7 @@ import numpy as np
 from services.calibration.crosscheck import predicted_gravity
 from shared.calibration import gain_and_bias
 from shared.errors import DataError
-from shared.kinematics import mounting_matrix, sensor_to_world
+from shared.kinematics import mounting_matrix, pose_angle_deg
 from shared.limits import CheckLimits, Window
 from shared.product import OutputLsb
 from shared.records import CalibrationRecord, LimitCheck, SensorCalibration, Verification, VerificationPose
@@ -34,12 +34,8 @@ CHECK_NAMES = ("verify_accel_magnitude", "verify_mag_magnitude", "verify_gravity
                "verify_gyro_rest", "verify_rotation_angle")
 
 
-def move_angle_deg(a: Pose, b: Pose) -> float:
-    """The angle between two gimbal poses (the same for any mounting: it multiplies both from the right)."""
-    Ra = sensor_to_world(a.pan_deg, a.roll_deg, a.tilt_deg, np.eye(3))
-    Rb = sensor_to_world(b.pan_deg, b.roll_deg, b.tilt_deg, np.eye(3))
-    c = (float(np.trace(Ra.T @ Rb)) - 1.0) / 2.0
-    return math.degrees(math.acos(max(-1.0, min(1.0, c))))
+def _angles(pose: Pose) -> tuple[float, float, float]:
+    return pose.pan_deg, pose.roll_deg, pose.tilt_deg
 
 
 def _angle_deg(a: FloatArray, b: FloatArray) -> float:
@@ -119,7 +115,7 @@ def verify_unit(slot: SlotVerification, record: CalibrationRecord, lsb: OutputLs
         where = _where(i, vp.pose)
         move_angle = move_gyro = None
         if i > 0:
-            move_angle = move_angle_deg(slot.poses[i - 1].pose, vp.pose)
+            move_angle = pose_angle_deg(_angles(slot.poses[i - 1].pose), _angles(vp.pose))
             if vp.move is None or vp.move.count == 0:
                 missing_moves.append(f"the move to {where} has no samples")
             else:

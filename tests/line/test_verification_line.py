@@ -58,7 +58,7 @@ def test_written_units_are_verified_at_poses_the_fit_did_not_use(make_line: Call
         assert v is not None and v.output == "unit" and "unit_writer" in v.writer and not v.reason
         assert len(v.poses) == 4
         checks = _checks(rec)
-        assert VERIFY_CHECKS <= set(checks), sorted(checks)
+        assert set(checks) >= VERIFY_CHECKS, sorted(checks)
         assert all(checks[name].passed for name in VERIFY_CHECKS)
         for p in v.poses:  # none of them is a pose the fit used
             pose = Pose(pan_deg=p.pose_deg[0], roll_deg=p.pose_deg[1], tilt_deg=p.pose_deg[2])

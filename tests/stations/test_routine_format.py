@@ -96,7 +96,7 @@ def test_a_rotation_speed_of_zero_is_refused(tmp_path: Path) -> None:
 
 
 def test_routines_without_the_new_fields_keep_their_digest() -> None:
-    assert default_routine().digest() == REPORT_DIGEST
+    assert default_routine(verify=False).digest() == REPORT_DIGEST
     changed = default_routine().model_copy(update={"steps": [
         *default_routine().steps[:3],
         RotationStep(axis="z", gimbal_axis="pan", start_deg=-90, end_deg=90, still_as_static=True)]})
@@ -139,3 +139,21 @@ def test_a_station_file_selects_the_fast_routine(tmp_path: Path) -> None:
                        '[[slots]]\nslot = 0\nport = "/dev/ttyUSB0"\n')
     assert load_station(station).routine() == load_routine(FAST)
     assert load_station(station).routine().digest() != default_routine().digest()
+
+
+def test_verification_poses_must_be_poses_the_fit_does_not_use(tmp_path: Path) -> None:
+    grid = '[[steps]]\nkind = "grid"\nroll_deg = [0, 90]\ntilt_deg = [0, 45]\n'
+    ok = _load(tmp_path, grid + '[verify]\nposes_deg = [[0, 20, 20], [0, 60, 20]]\n')
+    assert ok.verify is not None and len(ok.verify.poses()) == 2
+    assert ok.digest() != _load(tmp_path, grid).digest()  # verifying is another routine
+    # about 3 deg from the grid's (0, 0, 45): the fit saw that pose, it proves nothing new
+    with pytest.raises(ConfigError, match=r"verification pose 1 \[0.0, 3.0, 44.0\] is 3.\d deg from step 0 pose 1"):
+        _load(tmp_path, grid + '[verify]\nposes_deg = [[0, 3, 20], [0, 3, 44]]\n')
+
+
+def test_each_verification_move_turns_one_axis(tmp_path: Path) -> None:
+    grid = '[[steps]]\nkind = "grid"\nroll_deg = [0, 90]\ntilt_deg = [0, 45]\n'
+    with pytest.raises(ConfigError, match=r"differ in 2 gimbal axes \(roll, tilt\)"):
+        _load(tmp_path, grid + '[verify]\nposes_deg = [[0, 20, 20], [0, 60, 30]]\n')
+    with pytest.raises(ConfigError, match=r"differ in 0 gimbal axes"):
+        _load(tmp_path, grid + '[verify]\nposes_deg = [[0, 20, 20], [0, 20, 20]]\n')

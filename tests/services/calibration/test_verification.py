@@ -12,11 +12,10 @@ import pytest
 from services.calibration.verification import (
     CHECK_NAMES,
     VERIFICATION_FILE,
-    move_angle_deg,
-    verification_csv,
+        verification_csv,
     verify_unit,
 )
-from shared.kinematics import mounting_matrix, rot_x, rot_y, sensor_to_world
+from shared.kinematics import mounting_matrix, pose_angle_deg, rot_x, rot_y, sensor_to_world
 from shared.limits import CheckLimits
 from shared.product import OutputLsb
 from shared.records import CalibrationRecord, FitQuality, LimitCheck, SensorCalibration, Verdict
@@ -139,11 +138,12 @@ def test_the_true_calibration_passes_every_check(output: str) -> None:
     assert csv[1].endswith(",,")  # the first pose has no move
 
 
-def test_the_move_angle_is_the_routines() -> None:
+def test_the_move_angles_of_the_shipped_verification_are_its_one_axis_turns() -> None:
     poses = [Pose(pan_deg=p, roll_deg=r, tilt_deg=t) for p, r, t in DEFAULT_VERIFY_POSES_DEG]
-    for a, b in itertools.pairwise(poses):
-        assert move_angle_deg(a, b) == pytest.approx(pose_rotation_deg(a, b))
-    assert [round(move_angle_deg(a, b), 6) for a, b in itertools.pairwise(poses)] == [90.0, 80.0, 90.0]
+    assert [round(pose_rotation_deg(a, b), 6) for a, b in itertools.pairwise(poses)] == [90.0, 80.0, 90.0]
+    # a mounting multiplies both poses from the right: the angle between them does not change
+    assert pose_angle_deg((0, 20, 30), (0, 110, 30)) == pytest.approx(90.0)
+    assert pose_angle_deg((10, 0, 0), (10, 0, 0)) == pytest.approx(0.0, abs=1e-6)
 
 
 def _worst_magnitude_error(sensor: str, s: FloatArray) -> float:
