@@ -98,7 +98,7 @@ class AssemblingPublisher:
         with self._lock:
             self._take(list(self.assembler.on_block(self.station, header, seq.copy(), data.copy())))
 
-    def event(self, event: RunStarted | Segment | RunCompleted | RunAborted) -> None:
+    def event(self, event: RunStarted | Segment | RunCompleted | RunAborted, ends_run: bool = True) -> None:
         with self._lock:
             self._take(list(self.assembler.on_event(self.station, event)))
 
@@ -123,7 +123,9 @@ class Batch:
 
 def run_batch(routine: Routine, slots: int, seed: int, time_scale: float = 1000.0,
               white_noise: bool = False) -> Batch:
-    """One run of ``routine`` on a fresh simulated gimbal with ``slots`` units, assembled and fitted."""
+    """One run of ``routine`` on a fresh simulated gimbal with ``slots`` units, assembled and fitted; the
+    fit's part of it (a verification phase needs the line's solver: the bench compares the fits)."""
+    routine = routine.model_copy(update={"verify": None})
     name = f"bench{seed}"
     config = StationConfig(
         station=name, bus=BusConfig(connect=[]), maestro=MaestroConfig(port=f"linecalsim://{name}/maestro"),

@@ -141,11 +141,13 @@ class CheckLimits(_Model):
     #: The verification phase (the routine's ``[verify]``): at each pose the fit did not use, the calibrated
     #: accelerometer's and magnetometer's magnitude against the field's (relative), the calibrated gravity
     #: direction against the one the pose predicts, and the spread of the angle between gravity and the
-    #: Earth field over the poses (constant wherever the unit points). The gyro at rest is held to
-    #: ``still_gyro_rate_max_dps``, its integral over each move to ``rotation_angle_max_error_deg``.
+    #: Earth field over the poses (constant wherever the unit points), and the calibrated gyro at rest (its
+    #: bias may drift since the fit's still windows: a looser limit than the still checks'). The gyro's
+    #: integral over each move is held to ``rotation_angle_max_error_deg``.
     verify_field_magnitude_max_rel: float = Field(default=0.01, gt=0)
     verify_gravity_angle_max_deg: float = Field(default=2.5, gt=0)
     verify_dip_spread_max_deg: float = Field(default=2.0, gt=0)
+    verify_gyro_rest_max_dps: float = Field(default=1.0, gt=0)
 
 
 class Limits(_Model):

@@ -62,7 +62,8 @@ class Writer(BaseModel):
 
 #: Check limits added after products were first hashed: left out of the digest at their default, so a
 #: product that does not set them keeps its digest.
-_NEW_CHECK_DEFAULTS = ("verify_field_magnitude_max_rel", "verify_gravity_angle_max_deg", "verify_dip_spread_max_deg")
+_NEW_CHECK_DEFAULTS = ("verify_field_magnitude_max_rel", "verify_gravity_angle_max_deg", "verify_dip_spread_max_deg",
+                       "verify_gyro_rest_max_dps")
 
 
 class Product(BaseModel):

@@ -13,8 +13,8 @@ from shared.records import Verdict
 
 def test_the_accel_rms_column_says_its_unit(capsys: pytest.CaptureFixture[str]) -> None:
     k = SimpleNamespace(K=np.diag([6e-4, 6e-4, 6e-4]))
-    line = SimpleNamespace(stations={"g1": SimpleNamespace(world=SimpleNamespace(truth={0: SimpleNamespace(
-        accel=k, gyro=k, mag=k)}))})
+    truth = SimpleNamespace(accel=k, gyro=k, mag=k)
+    line = SimpleNamespace(results=None, stations={"g1": SimpleNamespace(world=SimpleNamespace(truth={0: truth}))})
     unit = SimpleNamespace(unit_serial="U1", slot=0, accel_gain=[6e-4] * 3, gyro_gain=[6e-4] * 3,
                            mag_gain=[6e-4] * 3, accel_rms=0.0123, verdict=Verdict.PASS)
     report = SimpleNamespace(status="filed", units=[unit])

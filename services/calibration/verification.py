@@ -167,7 +167,7 @@ def verify_unit(slot: SlotVerification, record: CalibrationRecord, lsb: OutputLs
         checks.append(Window(high=limits.verify_dip_spread_max_deg).check(
             "verify_dip_spread", hi[0] - lo[0], "deg",
             f"dip {lo[0]:.2f} deg at {lo[1]} to {hi[0]:.2f} deg at {hi[1]}"))
-    checks.append(worst("verify_gyro_rest", gyro_rest, limits.still_gyro_rate_max_dps, "deg/s", unmeasured))
+    checks.append(worst("verify_gyro_rest", gyro_rest, limits.verify_gyro_rest_max_dps, "deg/s", unmeasured))
     checks.append(worst("verify_rotation_angle", moves, limits.rotation_angle_max_error_deg, "deg",
                         missing_moves if len(slot.poses) > 1 else ["a single pose has no move"]))
     return base.model_copy(update={"poses": poses}), checks

@@ -6,6 +6,7 @@ The whole line in one process over a real router; a solver "crashes" by its bus 
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -60,6 +61,18 @@ def final(station: Station, run_id: str, timeout_s: float = 90.0) -> RunReport:
     report = station.agent.publisher.wait_report(run_id, timeout_s)
     assert report is not None and report.final, report
     return report
+
+
+def _waits_for_the_fit(line: InProcessLine, station: str, timeout_s: float = 120.0) -> bool:
+    """The station finished its routine's steps and waits for the solver's fit (its published phase)."""
+    pause = threading.Event()
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        st = line.monitor.states.get(station)
+        if st is not None and st.phase == "waiting for the fit":
+            return True
+        pause.wait(0.05)
+    return False
 
 
 def test_a_run_is_filed_only_once_the_results_service_acknowledged_it(make_line: Callable[..., Any]) -> None:
@@ -130,12 +143,19 @@ def test_a_solver_restarted_after_a_crash_files_the_runs_without_the_routine_run
     b = line.add_station("b", slots=2, time_scale=TIME_SCALE, seed=12)
     old = line.solver
     crash_after(a, 10, old._session.close)  # the solver dies in the middle of the grid
-    outcomes = line.run_all()
-    assert all(o.completed for o in outcomes.values())  # the stations carried on: their runs are retained
-    assert old.fatal.wait(10) and "session closed" in old.fatal_reason
-    assert {r.run_id for r in a.agent.publisher.retention.listing()} == {outcomes["a"].run_id}
+    ran: dict[str, Any] = {}
+    runner = threading.Thread(target=lambda: ran.update(line.run_all()))
+    runner.start()
+    assert old.fatal.wait(30) and "session closed" in old.fatal_reason
+    # the stations carry on to the end of their routines, then wait for a fit to verify: their runs are retained
+    for st in (a, b):
+        assert _waits_for_the_fit(line, st.config.station), line.monitor.states.get(st.config.station)
+    assert [r.complete for r in a.agent.publisher.retention.listing()] == [False]  # its verification is to come
     assert records(line.out) == []
-    new = solvers(line, "solver-1")  # the restart
+    new = solvers(line, "solver-1")  # the restart: it fetches the runs, fits them, the stations verify them
+    runner.join(timeout=120)
+    outcomes = ran
+    assert all(o.completed for o in outcomes.values())
     for name, st in (("a", a), ("b", b)):
         report = final(st, outcomes[name].run_id)
         assert report.status == "filed", report.reason

@@ -28,12 +28,12 @@ def test_several_stations_through_one_router(make_line: Callable[..., Any]) -> N
     assert len(recs) == 6 and {r.verdict for r in recs} == {Verdict.PASS}
     for rec in recs:
         assert_matches_truth(line, rec)
-        assert rec.routine_hash.startswith("sha256:") and rec.format_version == 2
+        assert rec.routine_hash.startswith("sha256:") and rec.format_version == 3
     assert line.results.wait_plots(60)  # plots follow the acknowledgement, drawn in worker processes
     d = unit_dirs(line.out)[0]
     names = {p.name for p in d.iterdir()}
     assert {"calibration.json", "accelMagData.csv", "gyroXData.csv", "gyroYData.csv", "gyroZData.csv",
-            "accel.png", "mag.png", "gyroX.png", "gyroY.png", "gyroZ.png"} <= names
+            "verification.csv", "accel.png", "mag.png", "gyroX.png", "gyroY.png", "gyroZ.png"} <= names
     assert not any(p.name.startswith(".") for p in d.parent.iterdir())  # no temporary left behind
     assert line.results.store.latest(recs[0].unit_serial).run_id == recs[0].run_id
 

@@ -4,11 +4,13 @@ import queue
 import threading
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from shared.wire.messages import GimbalState, RunAborted, RunCompleted, RunStarted, Segment
+from shared.wire.messages import GimbalState, RunAborted, RunCompleted, RunStarted, RunVerified, Segment
+from shared.wire.results import RunReport
 from shared.wire.samples import SampleBlockHeader
 from stations.agent import StationAgent
 from stations.clock import VirtualClock
@@ -17,7 +19,7 @@ from stations.imu.config import open_imu
 from stations.imu.framed import FrameFormat
 from stations.imu.line import LineFormat
 from stations.maestro.driver import MaestroDriver
-from stations.routine import Routine
+from stations.routine import Routine, default_routine, load_routine
 from stations.sim.pty_server import PtyServer
 from stations.sim.world import SimConfig, SimDevice, SimWorld
 
@@ -66,10 +68,12 @@ class RecordingPublisher:
     """Stands in for the bus: keeps every block and event the agent publishes."""
 
     blocks: dict[int, list[tuple[np.ndarray, np.ndarray]]] = field(default_factory=dict)
-    events: list[RunStarted | Segment | RunCompleted | RunAborted] = field(default_factory=list)
+    events: list[RunStarted | Segment | RunCompleted | RunAborted | RunVerified] = field(default_factory=list)
     #: Every gimbal state published, in order (the run's and the supervision's).
     states: queue.Queue[GimbalState] = field(default_factory=queue.Queue)
     _lock: threading.Lock = field(default_factory=threading.Lock)
+    answer: Callable[[str], RunReport | None] = field(default=lambda run_id: RunReport(
+        station="?", run_id=run_id, status="failed", reason="no solver in this test"))
 
     def solver_present(self, timeout_s: float = 2.0) -> bool:
         return True
@@ -78,8 +82,17 @@ class RecordingPublisher:
         with self._lock:
             self.blocks.setdefault(header.slot, []).append((seq.copy(), data.copy()))
 
-    def event(self, event: RunStarted | Segment | RunCompleted | RunAborted) -> None:
+    def event(self, event: RunStarted | Segment | RunCompleted | RunAborted | RunVerified,
+              ends_run: bool = True) -> None:
         self.events.append(event)
+
+    def wait_report(self, run_id: str, timeout_s: float, final: bool = True) -> RunReport | None:
+        """The solver's word on a run: ``answer``'s (a test's fitted report, to verify), by default that the
+        run failed: no solver fits here, so no verification follows a run."""
+        return self.answer(run_id)
+
+    def verified(self) -> list[RunVerified]:
+        return [e for e in self.events if isinstance(e, RunVerified)]
 
     def state(self, state: GimbalState) -> None:
         self.states.put(state)
@@ -95,6 +108,17 @@ class RecordingPublisher:
         with self._lock:
             parts = self.blocks.get(slot, [])
             return (np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]))
+
+
+def report_routine_file(directory: Path) -> Path:
+    """The report's routine without the verification phase (``deploy/routine.toml`` up to its ``[verify]``), as
+    a file in ``directory``: for stations whose runs no solver fits."""
+    text = (Path(__file__).parents[2] / "deploy" / "routine.toml").read_text(encoding="utf-8")
+    path = directory / "report-routine.toml"
+    path.write_text(text.split("\n[verify]")[0], encoding="utf-8")
+    assert load_routine(path) == default_routine(verify=False).model_copy(update={"description": load_routine(
+        path).description})
+    return path
 
 
 @dataclass
@@ -123,7 +147,7 @@ def sim_agent() -> Iterator[Callable[..., SimAgent]]:
     count = 0
 
     def make(routine: Routine | None = None, *, time_scale: float = 2000.0, block_samples: int = 128,
-             stillness: StillnessConfig | None = None, **sim: object) -> SimAgent:
+             stillness: StillnessConfig | None = None, product_file: Path | None = None, **sim: object) -> SimAgent:
         nonlocal count
         count += 1
         name = f"agent{count}"
@@ -132,7 +156,7 @@ def sim_agent() -> Iterator[Callable[..., SimAgent]]:
             slots=[SlotConfig(slot=0, port=f"linecalsim://{name}/imu0", block_samples=block_samples),
                    SlotConfig(slot=1, port=f"linecalsim://{name}/imu1", adapter=FrameFormat(),
                               block_samples=block_samples)],
-            stillness=stillness or StillnessConfig(),
+            stillness=stillness or StillnessConfig(), product_file=product_file,
             simulator=SimConfig(time_scale=time_scale, **sim),  # type: ignore[arg-type]
         )
         assert config.simulator is not None

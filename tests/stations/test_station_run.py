@@ -23,13 +23,16 @@ from stations.config import MaestroConfig, SlotConfig, StationConfig
 from stations.imu.framed import FrameFormat
 from stations.runner import Station, build_station
 from stations.sim.world import SimConfig
+from tests.stations.conftest import report_routine_file
 
 TIME_SCALE = 50.0
 
 
-def station_config(name: str, router: str, **sim: object) -> StationConfig:
+def station_config(name: str, router: str, routine_file: Path | None = None, **sim: object) -> StationConfig:
+    """The simulated station; its run ends with the routine's steps (``routine_file``, no verification:
+    the intake below only listens, no solver fits, so nothing would come back to write and verify)."""
     return StationConfig(
-        station=name, line="test", bus=BusConfig(connect=[router]),
+        station=name, line="test", bus=BusConfig(connect=[router]), routine_file=routine_file,
         maestro=MaestroConfig(port=f"linecalsim://{name}/maestro", timeout_s=0.5),
         slots=[SlotConfig(slot=0, port=f"linecalsim://{name}/imu0"),
                SlotConfig(slot=1, port=f"linecalsim://{name}/imu1", adapter=FrameFormat())],
@@ -50,11 +53,12 @@ def outcomes(client: Callable[[], zenoh.Session]) -> Iterator[queue.Queue[Outcom
 
 
 @pytest.fixture
-def make_station(router: str) -> Iterator[Callable[..., Station]]:
+def make_station(router: str, tmp_path: Path) -> Iterator[Callable[..., Station]]:
     made: list[Station] = []
+    routine = report_routine_file(tmp_path)
 
     def make(name: str, **sim: object) -> Station:
-        st = build_station(station_config(name, router, **sim))
+        st = build_station(station_config(name, router, routine, **sim))
         made.append(st)
         return st
 

@@ -108,9 +108,10 @@ def _slot(output: str = "raw", truth: Truth | None = None, lsb: OutputLsb = LSB)
                             writer="tests:write" if output == "unit" else "", poses=out)
 
 
-def _checks(slot: SlotVerification, record: CalibrationRecord | None = None, lsb: OutputLsb | None = LSB,
-            mounting_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> dict[str, LimitCheck]:
-    _, checks = verify_unit(slot, record or _record(), lsb, RATE_HZ, mounting_deg, G, 1.0, LIMITS)
+def _checks(slot: SlotVerification, record: CalibrationRecord | None = None, limits: CheckLimits = LIMITS,
+            lsb: OutputLsb | None = LSB, mounting_deg: tuple[float, float, float] = (0.0, 0.0, 0.0),
+            ) -> dict[str, LimitCheck]:
+    _, checks = verify_unit(slot, record or _record(), lsb, RATE_HZ, mounting_deg, G, 1.0, limits)
     return {c.name: c for c in checks}
 
 
@@ -183,13 +184,14 @@ def test_a_gyro_gain_twice_too_big_fails_the_rotation_angle_only() -> None:
     assert not _failed(half)
 
 
-def test_a_gyro_bias_left_in_fails_the_gyro_at_rest() -> None:
-    checks = _checks(_slot(), _record(gyro_bias=np.zeros(3)))
+def test_a_gyro_bias_with_its_sign_flipped_fails_the_gyro_at_rest() -> None:
+    checks = _checks(_slot(), _record(gyro_bias=-TRUE_B["gyro"]))
     assert "verify_gyro_rest" in _failed(checks)
-    assert checks["verify_gyro_rest"].value == pytest.approx(0.8)  # the largest bias component, deg/s
-    # half the limit's worth of bias left is fine
-    small = _checks(_slot(), _record(gyro_bias=TRUE_B["gyro"] - np.array([0.25, 0.0, 0.0])))
-    assert "verify_gyro_rest" not in _failed(small)
+    assert checks["verify_gyro_rest"].value == pytest.approx(1.6)  # twice the largest bias component, deg/s
+    left = _checks(_slot(), _record(gyro_bias=np.zeros(3)))  # 0.8 deg/s left: within the limit of 1
+    assert "verify_gyro_rest" not in _failed(left) and left["verify_gyro_rest"].value == pytest.approx(0.8)
+    tight = _checks(_slot(), _record(gyro_bias=np.zeros(3)), CheckLimits(verify_gyro_rest_max_dps=0.5))
+    assert "verify_gyro_rest" in _failed(tight)
 
 
 def test_a_unit_seated_rotated_fails_the_gravity_direction() -> None:
