@@ -17,8 +17,8 @@
   virtual clock;
 - ``cal-write-corrupt``: the unit in ``slot`` acknowledges a calibration write (``$CAL,W``) but its register
   stores one value wrong: the float32 image of value ``index`` (0-35 in the write's order; 0: the
-  accelerometer's K[0][0]) with bit ``bit`` flipped (22, the mantissa's top bit: that gain off by a third
-  or so), a flash write error the unit does not notice. Only the verification poses can find it.
+  accelerometer's K[0][0]) with bit ``bit`` flipped (22, the mantissa's top bit: the simulated units' accelerometer
+  x gain becomes 1.41x), a flash write error the unit does not notice. Only the verification poses can find it.
 """
 
 from __future__ import annotations

@@ -22,6 +22,7 @@ def test_affected_units_are_one_slot_or_the_whole_gimbal() -> None:
     assert affected_units(None, "g1", 2) == set()
     assert affected_units("rate-error", "g1", 2) == {("g1", 0)}
     assert affected_units("mounted-rotated", "g1", 2) == {("g1", 0)}
+    assert affected_units("cal-write-corrupt", "g1", 2) == {("g1", 0)}
     for gimbal_fault in ("servo-short", "moved-pose", "lag"):
         assert affected_units(gimbal_fault, "g1", 2) == {("g1", 0), ("g1", 1)}
 
@@ -71,6 +72,7 @@ def test_demo_with_a_moved_pose_fails_exactly_that_gimbal_and_writes_the_truth(
     ("rate-error", "unit.sample_period"),     # the IMU runs 2 % fast
     ("mounted-rotated", "unit.pose_angle_max"),  # seated 90 deg off: its gyro axes are not the ones turned
     ("lag", "unit.segment_time"),             # the agent stalled mid-rotation
+    ("cal-write-corrupt", "unit.verify_accel_magnitude"),  # its register stores one gain 1.41x: the fit is good
 ])
 def test_each_fault_fails_only_its_units_naming_the_check(tmp_path: Path, capsys: pytest.CaptureFixture[str],
                                                           fault: str, check: str) -> None:

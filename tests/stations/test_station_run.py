@@ -125,13 +125,15 @@ def test_a_maestro_that_stops_answering_aborts_the_run(make_station: Callable[..
     assert "aborted" in failed.reason and failed.serials
 
 
-def _sim_station_file(tmp_path: Path, name: str, router: str) -> Path:
-    """A one-slot simulated station's file, as an operator would write it, on the test's router."""
+def _sim_station_file(tmp_path: Path, name: str, router: str, verify: bool = True) -> Path:
+    """A one-slot simulated station's file, as an operator would write it, on the test's router; without
+    ``verify`` its routine is the report's without the verification (for a bus where nobody fits)."""
     path = tmp_path / "station.toml"
+    routine = "" if verify else f'routine_file = "{report_routine_file(tmp_path).name}"\n'
     path.write_text(f"""
 station = "{name}"
 line = "test"
-[bus]
+{routine}[bus]
 connect = ["{router}"]
 [maestro]
 port = "linecalsim://{name}/maestro"
@@ -146,7 +148,7 @@ time_scale = {TIME_SCALE}
 
 def test_cli_station_takes_its_batch_from_a_serials_file(router: str, outcomes: queue.Queue[Outcome],
                                                          tmp_path: Path) -> None:
-    station_file = _sim_station_file(tmp_path, "cli1", router)
+    station_file = _sim_station_file(tmp_path, "cli1", router, verify=False)
     batch = tmp_path / "next-batch"
     batch.write_text("0=IMU-0042\n")
     # this bus has a run assembler, not a solver: nobody reports on the run, so the station does not wait
