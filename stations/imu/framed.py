@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import binascii
 import struct
-import threading
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
@@ -25,7 +24,7 @@ from stations.imu.base import (
     SeqUnwrapper,
     is_reply_text,
 )
-from stations.serialport import close_port, open_port, port_errors, read_waiting
+from stations.imu.port import SerialImu
 
 HEADER = b"\xa5\x5a"
 PAYLOAD = struct.Struct("<I9h")
@@ -154,28 +153,8 @@ class FrameStream:
         return RawBlock.of(seqs, rows)
 
 
-class FramedImu:
+class FramedImu(SerialImu):
     """An IMU that sends binary frames over a serial port, and answers commands with ``$`` lines between them."""
 
     def __init__(self, port: str, fmt: FrameFormat, timeout_s: float = 0.02) -> None:
-        self.port = port
-        self.rate_hz = fmt.rate_hz
-        self._stream = FrameStream()
-        self.stats = self._stream.stats
-        # the reader thread reads while the agent's thread sends: one port call at a time
-        self._io = threading.Lock()
-        self._serial = open_port(port, baudrate=fmt.baudrate, timeout_s=timeout_s, what="IMU")
-
-    def read_available(self) -> RawBlock:
-        with self._io:
-            return self._stream.feed(read_waiting(self._serial, self.port))
-
-    def send(self, data: bytes) -> None:
-        with self._io, port_errors("IMU", self.port, "writing"):
-            self._serial.write(data)
-
-    def take_replies(self) -> list[bytes]:
-        return self._stream.replies.take()
-
-    def close(self) -> None:
-        close_port(self._serial)
+        super().__init__(port, FrameStream(), fmt.rate_hz, fmt.baudrate, timeout_s)

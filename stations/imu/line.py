@@ -9,13 +9,12 @@ starting with ``$`` is the device's reply to a command: it goes to the adapter's
 
 from __future__ import annotations
 
-import threading
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from stations.imu.base import N_VALUES, REPLY_START, AdapterStats, RawBlock, ReplyStore, SeqUnwrapper
-from stations.serialport import close_port, open_port, port_errors, read_waiting
+from stations.imu.port import SerialImu
 
 VALUE_COLUMNS = ("ax", "ay", "az", "gx", "gy", "gz", "mx", "my", "mz")
 
@@ -132,30 +131,9 @@ class LineDecoder:
             self._counter.lost()  # no counter to tell: a garbled sample line is a lost sample
 
 
-class LineImu:
+class LineImu(SerialImu):
     """An IMU that prints one line per sample over a serial port, and answers commands with ``$`` lines."""
 
     def __init__(self, port: str, fmt: LineFormat, timeout_s: float = 0.02) -> None:
-        self.port = port
         self.fmt = fmt
-        self.rate_hz = fmt.rate_hz
-        self._decoder = LineDecoder(fmt)
-        self.stats = self._decoder.stats
-        self._replies = self._decoder.replies
-        # the reader thread reads while the agent's thread sends: one port call at a time
-        self._io = threading.Lock()
-        self._serial = open_port(port, baudrate=fmt.baudrate, timeout_s=timeout_s, what="IMU")
-
-    def read_available(self) -> RawBlock:
-        with self._io:
-            return self._decoder.feed(read_waiting(self._serial, self.port))
-
-    def send(self, data: bytes) -> None:
-        with self._io, port_errors("IMU", self.port, "writing"):
-            self._serial.write(data)
-
-    def take_replies(self) -> list[bytes]:
-        return self._replies.take()
-
-    def close(self) -> None:
-        close_port(self._serial)
+        super().__init__(port, LineDecoder(fmt), fmt.rate_hz, fmt.baudrate, timeout_s)
