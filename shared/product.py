@@ -46,6 +46,9 @@ class Writer(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
     entry_point: str | None = Field(default=None, pattern=r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$")
     command: list[str] | None = Field(default=None, min_length=1)
+    #: ``module:function`` that puts a unit back to raw output before its fit (a written unit tested again),
+    #: called as ``function(port, serial, timeout_s)``; None: the units stream raw until written.
+    raw_entry_point: str | None = Field(default=None, pattern=r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$")
     output_lsb: OutputLsb
     #: Longest a write may take, s.
     timeout_s: float = Field(default=10.0, gt=0)

@@ -34,7 +34,7 @@ import logging
 import threading
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from contextlib import suppress
 from dataclasses import dataclass
 from datetime import UTC, datetime
@@ -70,7 +70,7 @@ from stations.maestro.driver import MaestroDriver, ServoController
 from stations.publisher import StationPublisher
 from stations.reader import SegmentStats, SlotReader
 from stations.routine import GridStep, PosesStep, RotationStep, Routine, VerifyPhase, _axis_dps, rotation_sign
-from stations.writer import SourcePort, write_unit
+from stations.writer import SourcePort, raw_output, write_unit
 
 log = logging.getLogger("linecal.station")
 
@@ -742,6 +742,7 @@ class StationAgent:
                 self._check_abort()
                 self._servos_failed(str(exc))
                 raise
+            self._raw_output(serials)
             for slot, r in self._active.items():
                 r.begin_run(run_id, serials[slot])
             self.publisher.event(RunStarted(
@@ -767,10 +768,9 @@ class StationAgent:
             self.publisher.event(RunCompleted(run_id=run_id, ended_at=_utc(), segments=self._segments_done,
                                               blocks=blocks), ends_run=verify is None)
             log.info("run %s completed: %d segments", run_id, self._segments_done)
-            if verify is not None:
-                self._verification(run_id, serials, verify)
+            unverified = self._verification(run_id, serials, verify) if verify is not None else ""
             self._publish_state(Pose(), Pose(), False, "done", force=True)
-            return RunOutcome(run_id, True)
+            return RunOutcome(run_id, True, unverified)
         except LinecalError as exc:
             for r in self.readers.values():
                 r.end_run(publish=False)  # the run is void: its last samples are not needed
@@ -790,7 +790,7 @@ class StationAgent:
                 self.publish_idle()
 
     # -- verification --------------------------------------------------------------------------------
-    def _verification(self, run_id: str, serials: dict[int, str], phase: VerifyPhase) -> None:
+    def _verification(self, run_id: str, serials: dict[int, str], phase: VerifyPhase) -> str:
         """The routine's last phase: the solver's fit written into each unit (the product's writer; without
         one the solver applies it to raw counts, on the line), then read at the verification poses, and
         ``RunVerified`` published. Whatever goes wrong here (no fit in time, a write refused, an abort, a
@@ -809,7 +809,7 @@ class StationAgent:
                                    "(fit_wait_s of the routine's [verify]); the units were not verified")
             if report.final:  # failed: nothing was fitted, the solver has said its last word on the run
                 log.warning("run %s: no verification, the solver failed the run: %s", run_id, report.reason)
-                return
+                return f"not verified: the solver failed the run ({report.reason})"
             params = {u.unit_serial: u.parameters for u in report.units}
             measured: list[int] = []
             for slot, sv in slots.items():
@@ -833,13 +833,30 @@ class StationAgent:
         except LinecalError as exc:
             reason = str(exc)
             log.error("run %s: verification cut short: %s", run_id, reason)
-        out = [sv.model_copy(update={"poses": poses[slot]}) for slot, sv in sorted(slots.items())]
+        # a phase cut short leaves every slot it was verifying short: each says so itself
+        out = [sv.model_copy(update={"poses": poses[slot], "reason": sv.reason or (reason if not sv.skipped else "")})
+               for slot, sv in sorted(slots.items())]
         try:
             self.publisher.event(RunVerified(run_id=run_id, ended_at=_utc(), slots=out, reason=reason))
         except LinecalError as exc:
             log.error("could not publish the verification of run %s: %s", run_id, exc)
         if reason:
             self._follow_to_rest()
+        return f"verification cut short: {reason}" if reason else ""
+
+    def _raw_output(self, serials: dict[int, str]) -> None:
+        """Before the fit, every unit back to raw output (the product writer's ``raw_entry_point``): a unit
+        tested again still holds the calibration written last time. A unit that will not is a failed device:
+        the run is aborted naming it."""
+        writer = self.product.writer if self.product is not None else None
+        if writer is None or writer.raw_entry_point is None:
+            return
+        for slot in self._active:
+            try:
+                said = raw_output(writer, SourcePort(self._source_of(slot), self._port_of(slot), slot), serials[slot])
+            except LinecalError as exc:
+                raise DeviceError(f"IMU slot {slot}: {exc}; the fit needs raw counts") from exc
+            log.debug("slot %d: %s", slot, said)
 
     def _await_fit(self, run_id: str, wait_s: float) -> RunReport | None:
         """The solver's first report on the run (``fitted``, or a final ``failed``); None after ``wait_s``
@@ -875,10 +892,15 @@ class StationAgent:
     def _port_of(self, slot: int) -> str:
         return next(s.port for s in self.config.slots if s.slot == slot)
 
-    def _released(self, slot: int) -> contextlib.AbstractContextManager[None]:
-        """The slot's port closed for a writer command, opened again after it (from the configuration)."""
+    @contextlib.contextmanager
+    def _released(self, slot: int) -> Iterator[None]:
+        """The slot's port closed for a writer command, opened again after it (from the configuration); done
+        once the device streams again, so that the next mark has its sample numbers."""
         cfg = next(s for s in self.config.slots if s.slot == slot)
-        return self.readers[slot].released(lambda: self._reopen_imu(cfg))
+        with self.readers[slot].released(lambda: self._reopen_imu(cfg)):
+            yield
+        if why := self._await_samples([f"imu{slot}"]).get(f"imu{slot}"):
+            raise DeviceError(why)
 
     def close(self) -> None:
         self._closing.set()

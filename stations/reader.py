@@ -158,12 +158,13 @@ class SlotReader:
             try:
                 source = reopen()
             except (LinecalError, OSError) as exc:
-                with self._lock:
+                why = f"could not open the port again after the calibration writer: {exc}"
+                with self._lock:  # down before the loop may read the closed port again
+                    self.error = f"IMU slot {self.slot}: {why}"
                     self._released = False
-                self.error = None
-                self.fail(f"could not open the port again after the calibration writer: {exc}")
-                raise LinecalError(f"IMU slot {self.slot}: could not open its port again after the calibration "
-                                   f"writer: {exc}") from exc
+                log.error("%s", self.error)
+                self._on_error(self.error)
+                raise LinecalError(f"IMU slot {self.slot}: {why}") from exc
             self.replace(source)
             with self._lock:
                 self._released = False

@@ -119,6 +119,46 @@ def _tail(stream: bytes | str | None) -> str:
     return " | ".join(lines[-_STDERR_LINES:]) or "(nothing on stderr)"
 
 
+#: Grace beyond a writer's own ``timeout_s`` before the station stops waiting for an entry point.
+_GRACE_S = 2.0
+
+
+def _within(call: Callable[[], object], timeout_s: float, what: str) -> str:
+    """``call()``'s result as text, waited for at most ``timeout_s`` (and a grace): an entry point that hangs
+    (a vendor library blocked on a read) must not hang the station's run. Its exceptions become
+    ``LinecalError``s saying what failed."""
+    out: list[object] = []
+    failed: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            out.append(call())
+        except BaseException as exc:
+            failed.append(exc)
+
+    worker = threading.Thread(target=run, name=what, daemon=True)
+    worker.start()
+    worker.join(timeout_s + _GRACE_S)
+    if worker.is_alive():
+        raise LinecalError(f"{what} failed: the product's writer entry point did not return within "
+                           f"{timeout_s + _GRACE_S:g} s (its [writer] timeout_s and {_GRACE_S:g} s); the station "
+                           "goes on without it: check the unit and its port")
+    if failed:
+        raise LinecalError(f"{what} failed: {failed[0]}") from failed[0]
+    return str(out[0])
+
+
+def raw_output(writer: Writer, port: UnitPort, serial: str) -> str | None:
+    """Put unit ``serial`` back to raw output before its fit (a unit tested again still holds the calibration
+    written last time, and would stream calibrated values): the writer's ``raw_entry_point``, called as
+    ``function(port, serial, timeout_s)``; None when the writer has none."""
+    if writer.raw_entry_point is None:
+        return None
+    fn: Callable[..., object] = load_entry_point(writer.raw_entry_point)  # function(port, serial, timeout_s)
+    return _within(lambda: fn(port, serial, writer.timeout_s), writer.timeout_s,
+                   f"putting unit {serial} back to raw output")
+
+
 def write_unit(writer: Writer, port: UnitPort, serial: str, parameters: UnitParameters,
                release: Callable[[], contextlib.AbstractContextManager[None]]) -> str:
     """Store ``parameters`` in unit ``serial`` on ``port`` with the product's writer; returns what it did.
@@ -127,10 +167,8 @@ def write_unit(writer: Writer, port: UnitPort, serial: str, parameters: UnitPara
     command opens it itself) and opens it again after."""
     if writer.entry_point is not None:
         fn = load_entry_point(writer.entry_point)
-        try:
-            return str(fn(port, serial, parameters, writer.timeout_s))
-        except Exception as exc:
-            raise LinecalError(f"writing unit {serial}'s calibration failed: {exc}") from exc
+        return _within(lambda: fn(port, serial, parameters, writer.timeout_s), writer.timeout_s,
+                       f"writing unit {serial}'s calibration")
     assert writer.command is not None  # the model holds one or the other
     with tempfile.TemporaryDirectory(prefix="linecal-writer-") as tmp:
         params_file = Path(tmp) / "parameters.json"

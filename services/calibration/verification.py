@@ -120,9 +120,13 @@ def verify_unit(slot: SlotVerification, record: CalibrationRecord, lsb: OutputLs
                 missing_moves.append(f"the move to {where} has no samples")
             else:
                 integral = calibrated("gyro", vp.move.mean[_GYRO]) * vp.move.count / rate_hz
-                move_gyro = float(np.linalg.norm(integral))
-                moves.append((abs(move_gyro - move_angle), f"the move to {where}: the gyro integrates "
-                              f"{move_gyro:.2f} deg, the gimbal turned {move_angle:.2f} deg"))
+                turned = float(np.linalg.norm(integral))
+                if math.isfinite(turned):
+                    move_gyro = turned
+                    moves.append((abs(turned - move_angle), f"the move to {where}: the gyro integrates "
+                                  f"{turned:.2f} deg, the gimbal turned {move_angle:.2f} deg"))
+                else:  # max() would pass over a NaN that is not first: no evidence is a failure
+                    missing_moves.append(f"the move to {where} has non-finite gyro means")
         if vp.dwell.count == 0:
             unmeasured.append(f"{where} has no samples")
             continue

@@ -598,24 +598,14 @@ class SolverService:
         # what the station would have read: the unit's own output with a writer, else raw counts
         output: Literal["unit", "raw"] = "unit" if lsb is not None else "raw"
         requests: list[StoreRequest] = []
+        verify_doc = held.run.started.routine.get("verify")
+        expected = len(verify_doc.get("poses_deg", [])) if isinstance(verify_doc, dict) else 0
         for req in held.requests:
             rec = req.record
-            if rec.unit_serial not in held.verify:
+            slot = self._verified_slot(key[0], rec, held, event, slots, output, expected)
+            if slot is None:  # it fails already: nothing was to be written
                 requests.append(req)
                 continue
-            slot = slots.get(rec.slot)
-            if event is None:
-                slot = SlotVerification(slot=rec.slot, unit_serial=rec.unit_serial, output=output, reason=(
-                    f"no verification from station {key[0]} within {self.config.verify_timeout_s:g} s; the unit "
-                    "was not verified: test it again"))
-            elif slot is None or slot.unit_serial != rec.unit_serial:
-                found = (f"no slot {rec.slot}" if slot is None else
-                         f"unit {slot.unit_serial!r} in slot {rec.slot}, not {rec.unit_serial!r}")
-                why = f" ({event.reason})" if event.reason else ""
-                slot = SlotVerification(slot=rec.slot, unit_serial=rec.unit_serial, output=output, reason=(
-                    f"station {key[0]}'s verification has {found}{why}; the unit was not verified: test it again"))
-            elif slot.skipped:  # the station was told to verify it: not doing so is no verification
-                slot = slot.model_copy(update={"skipped": False, "reason": slot.reason or "the station skipped it"})
             try:
                 verification, checks = verify_unit(slot, rec, lsb, rates[rec.slot],
                                                    held.run.started.mounting_deg, self.config.fit.accel_field,
@@ -641,6 +631,37 @@ class SolverService:
                 "reasons": unit.reasons + [f"verification: {c.name}: {c.detail}" for c in failed
                                            if c.name == "verification"]})
         self._file(key, held.run, held.units, requests, fitted=False)
+
+    def _verified_slot(self, station: str, rec: CalibrationRecord, held: _Held, event: RunVerified | None,
+                       slots: dict[int, SlotVerification], output: Literal["unit", "raw"],
+                       expected: int) -> SlotVerification | None:
+        """What the station's verification says of the unit, or why it says nothing that counts (then its
+        checks fail); None for a unit that was not to be written (it fails already)."""
+        def unverified(reason: str) -> SlotVerification:
+            return SlotVerification(slot=rec.slot, unit_serial=rec.unit_serial, output=output, reason=reason)
+
+        if rec.unit_serial not in held.verify:
+            if rec.verdict in (Verdict.PASS, Verdict.UNRATED):  # good numbers that could not be written
+                return unverified("its calibration has an axis without a gain or bias, so no parameters could be "
+                                  "written into the unit: it was not verified")
+            return None
+        if event is None:
+            return unverified(f"no verification from station {station} within {self.config.verify_timeout_s:g} s; "
+                              "the unit was not verified: test it again")
+        slot = slots.get(rec.slot)
+        if slot is None or slot.unit_serial != rec.unit_serial:
+            found = (f"no slot {rec.slot}" if slot is None else
+                     f"unit {slot.unit_serial!r} in slot {rec.slot}, not {rec.unit_serial!r}")
+            why = f" ({event.reason})" if event.reason else ""
+            return unverified(f"station {station}'s verification has {found}{why}; the unit was not verified: "
+                              "test it again")
+        if slot.skipped:  # the station was told to verify it: not doing so is no verification
+            return slot.model_copy(update={"skipped": False, "reason": slot.reason or "the station skipped it"})
+        if not slot.reason and (event.reason or len(slot.poses) < expected):
+            # cut short (an abort, a device): what was measured is checked, but it is no whole verification
+            return slot.model_copy(update={"reason": event.reason or (
+                f"{len(slot.poses)} of the routine's {expected} verification poses measured")})
+        return slot
 
     def _unit_report(self, record: CalibrationRecord, fit: UnitFit) -> UnitReport:
         return UnitReport(

@@ -109,11 +109,10 @@ class LineDecoder:
         seqs: list[int] = []
         rows: list[list[int]] = []
         for line in lines:
-            if line[:1] == bytes([REPLY_START]):
-                self.replies.add(line)
-                continue
             parsed = parse_line(line, self.fmt)
-            if parsed is False:
+            if not isinstance(parsed, tuple) and line[:1] == bytes([REPLY_START]):
+                self.replies.add(line)  # not a sample (a device may tag its samples with '$' too): a reply
+            elif parsed is False:
                 self._garbage(line)
             elif parsed is not None:
                 counter, values = parsed

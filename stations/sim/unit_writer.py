@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from shared.errors import LinecalError
 from shared.wire.results import UnitParameters
-from stations.sim.calregister import Err, encode_write, parse_reply
+from stations.sim.calregister import Err, encode_raw, encode_write, parse_reply
 from stations.writer import UnitPort
 
 
@@ -22,3 +22,16 @@ def write_calibration(port: UnitPort, serial: str, parameters: UnitParameters, t
         raise LinecalError(f"unit {serial} on {port.port} refused the calibration write ({reply.reason}); the "
                            "register is unchanged, write it again")
     return f"linecal simulated register, first calibrated sample {reply.first_seq}"
+
+
+def raw_output(port: UnitPort, serial: str, timeout_s: float) -> str:
+    """Send ``$CAL,RAW`` (the unit streams raw counts again, its register kept) and wait for ``$CAL,OK``."""
+    port.send(encode_raw())
+    line = port.reply(b"$CAL,", timeout_s)
+    if line is None:
+        raise LinecalError(f"unit {serial} on {port.port} did not answer $CAL,RAW within {timeout_s:g} s; check the "
+                           "unit is powered and its firmware has the calibration register")
+    reply = parse_reply(line)
+    if isinstance(reply, Err):
+        raise LinecalError(f"unit {serial} on {port.port} refused $CAL,RAW ({reply.reason})")
+    return f"raw output from sample {reply.first_seq}"

@@ -72,6 +72,8 @@ class RecordingPublisher:
     #: Every gimbal state published, in order (the run's and the supervision's).
     states: queue.Queue[GimbalState] = field(default_factory=queue.Queue)
     _lock: threading.Lock = field(default_factory=threading.Lock)
+    #: Per event, whether the agent said it ends its run's retention (``ends_run``).
+    ends_run: list[bool] = field(default_factory=list)
     answer: Callable[[str], RunReport | None] = field(default=lambda run_id: RunReport(
         station="?", run_id=run_id, status="failed", reason="no solver in this test"))
 
@@ -85,6 +87,7 @@ class RecordingPublisher:
     def event(self, event: RunStarted | Segment | RunCompleted | RunAborted | RunVerified,
               ends_run: bool = True) -> None:
         self.events.append(event)
+        self.ends_run.append(ends_run)
 
     def wait_report(self, run_id: str, timeout_s: float, final: bool = True) -> RunReport | None:
         """The solver's word on a run: ``answer``'s (a test's fitted report, to verify), by default that the

@@ -10,10 +10,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from shared.errors import LinecalError
 from shared.kinematics import mounting_matrix, sensor_to_world
 from shared.product import builtin_path, load_product
 from shared.records import Verdict
@@ -74,6 +76,9 @@ def test_the_fit_is_written_into_each_unit_and_read_back_at_the_verification_pos
     assert {s: len(b) - blocks_before.get(s, 0) for s, b in sa.publisher.blocks.items()} == done.blocks
     (verified,) = sa.publisher.verified()
     assert verified.run_id == outcome.run_id and not verified.reason
+    # the station keeps the run for a solver until the verification, not only until the fit's data
+    ends = {type(e).__name__: end for e, end in zip(sa.publisher.events, sa.publisher.ends_run, strict=True)}
+    assert ends["RunCompleted"] is False
     assert [sv.slot for sv in verified.slots] == [0, 1]  # slot 0 streams lines, slot 1 frames
     for sv in verified.slots:
         assert sv.output == "unit" and sv.writer == "stations.sim.unit_writer:write_calibration"
@@ -157,3 +162,69 @@ def test_an_abort_during_the_verification_keeps_what_was_measured_and_says_why(
     (verified,) = sa.publisher.verified()
     assert "operator pressed Abort" in verified.reason
     assert all(len(sv.poses) == 2 for sv in verified.slots)
+
+
+def test_a_unit_tested_again_is_put_back_to_raw_output_before_its_fit(sim_agent: Callable[..., SimAgent]) -> None:
+    sa = sim_agent(_verifying(), product_file=builtin_path("sim-imu"))
+    serials = {0: "T-0", 1: "T-1"}
+    sa.publisher.answer = _fitted(sa, serials, {s: _parameters(sa.world.truth[s]) for s in serials})
+    assert sa.agent.run(serials).completed  # written: the units now stream calibrated counts
+    assert all(sv.output == "unit" and len(sv.poses) == 4 for sv in sa.publisher.verified()[0].slots)
+    sa.publisher.blocks.clear()
+    sa.publisher.answer = lambda run_id: RunReport(station="?", run_id=run_id, status="failed", reason="test")
+    assert sa.agent.run(serials).completed  # the same units again, as after a FAIL
+    for slot in serials:
+        _, data = sa.publisher.raw(slot)
+        accel = np.linalg.norm(data[:, 0:3].astype(float), axis=1)
+        # raw counts (about 16,384 per g) from the first published sample, not 1e-3 m/s^2 counts (9,810)
+        assert accel.min() > 14_000, (slot, accel.min())
+
+
+def test_an_entry_point_that_hangs_does_not_hang_the_run(sim_agent: Callable[..., SimAgent], tmp_path: Path,
+                                                        monkeypatch: Any) -> None:
+    import sys
+    import threading
+
+    release = threading.Event()
+    module = tmp_path / "hanging_writer.py"
+    module.write_text("def write(port, serial, parameters, timeout_s):\n    HANG.wait()\n    return 'late'\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    import hanging_writer  # type: ignore[import-not-found]
+
+    hanging_writer.HANG = release
+    product = load_product(builtin_path("sim-imu"))
+    assert product.writer is not None
+    hanging = product.model_copy(update={"writer": product.writer.model_copy(update={
+        "entry_point": "hanging_writer:write", "raw_entry_point": None, "timeout_s": 0.2})})
+    sa = sim_agent(_verifying())
+    sa.agent.product = hanging
+    serials = {0: "H-0", 1: "H-1"}
+    sa.publisher.answer = _fitted(sa, serials, {s: _parameters(sa.world.truth[s]) for s in serials})
+    try:
+        assert sa.agent.run(serials).completed
+    finally:
+        release.set()
+        sys.modules.pop("hanging_writer", None)
+    (verified,) = sa.publisher.verified()
+    for sv in verified.slots:
+        assert sv.poses == [] and "did not return within 2.2 s" in sv.reason, sv.reason
+
+
+def test_a_port_released_for_a_writer_command_is_opened_again_and_streams(sim_agent: Callable[..., SimAgent]) -> None:
+    sa = sim_agent(_verifying())
+    reader = sa.agent.readers[0]
+    assert reader.wait_first_sample(5.0)
+    before = reader.source
+    with sa.agent._released(0):
+        assert reader._released  # the reader leaves the closed port alone while the command runs
+    assert reader.source is not before and reader.seen_sample and reader.error is None
+    # a port that cannot be opened again is a failed device, said as such (the supervision takes it up)
+    sa.agent._reopen_imu = lambda cfg: (_ for _ in ()).throw(OSError(2, "No such file or directory"))  # type: ignore[method-assign]
+    try:
+        with sa.agent._released(0):
+            pass
+    except LinecalError as exc:
+        assert "could not open the port again after the calibration writer" in str(exc)
+    else:
+        raise AssertionError("a port that does not open again must fail")
+    assert reader.error is not None and "could not open the port again" in reader.error

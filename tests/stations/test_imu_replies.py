@@ -38,6 +38,15 @@ def test_a_line_starting_with_dollar_is_a_reply_not_a_sample_nor_garbage() -> No
     assert dec.replies.take() == [OK] and dec.stats.garbage == 0 and dec.stats.dropped == 0
 
 
+def test_samples_a_device_tags_with_dollar_stay_samples() -> None:
+    """NMEA-style devices start their sample lines with '$' as well: a line that parses as a sample is one."""
+    dec = LineDecoder(LineFormat(tag="$IMU"))
+    stream = b"".join(b"$IMU," + str(i).encode() + b"," + b",".join(str(v).encode() for v in VALUES) + b"\n"
+                      for i in range(3)) + OK + b"\n"
+    assert dec.feed(stream).seq.tolist() == [0, 1, 2]
+    assert dec.replies.take() == [OK] and dec.stats.garbage == 0
+
+
 def frames(*seqs: int) -> bytes:
     return b"".join(encode_frame(s, VALUES) for s in seqs)
 

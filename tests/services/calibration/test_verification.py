@@ -4,6 +4,7 @@ and each way the calibration (or its reading) can be wrong fails the check that 
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -251,3 +252,15 @@ def test_a_pose_or_move_without_samples_cannot_be_measured_and_fails() -> None:
     assert all(checks[n].value is None for n in CHECK_NAMES)
     assert "pose 2 (pan 0, roll 110, tilt -50 deg) has no samples" in checks["verify_accel_magnitude"].detail
     assert "the move to pose 2" in checks["verify_rotation_angle"].detail
+
+
+def test_a_move_with_non_finite_gyro_means_fails_the_rotation_check_wherever_it_is() -> None:
+    slot = _slot()
+    for i in (1, 3):  # not only the first move: a NaN must not slip past the worst of the others
+        poses = list(slot.poses)
+        move = poses[i].move
+        assert move is not None
+        poses[i] = poses[i].model_copy(update={"move": move.model_copy(update={"mean": [math.nan] * 9})})
+        checks = _checks(slot.model_copy(update={"poses": poses}))
+        assert "verify_rotation_angle" in _failed(checks)
+        assert "non-finite gyro means" in checks["verify_rotation_angle"].detail

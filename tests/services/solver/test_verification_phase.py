@@ -232,8 +232,28 @@ def test_the_assembler_ignores_a_verification() -> None:
 def test_a_unit_the_verification_does_not_name_fails_as_not_verified(line: Line) -> None:
     line.solver._on_outcome(_run("r7"))
     line.report("r7", "fitted")
-    line.publish(RunVerified(run_id="r7", ended_at="t2", slots=_slots()[:1], reason="the gimbal stalled"))
+    line.publish(RunVerified(run_id="r7", ended_at="t2", slots=_slots()[:1]))
     by = {u.unit_serial: u for u in line.report("r7", "filed").units}
     assert by["V0"].verdict is Verdict.UNRATED
     assert by["V1"].verdict is Verdict.FAIL and by["V1"].failed_checks == ["unit.verification"]
-    assert any("has no slot 1 (the gimbal stalled); the unit was not verified" in r for r in by["V1"].reasons)
+    assert any("has no slot 1; the unit was not verified" in r for r in by["V1"].reasons)
+
+
+def test_a_verification_cut_short_fails_every_unit_it_left_short(line: Line) -> None:
+    """All that was measured may pass, but a phase the station stopped (an abort) is no verification."""
+    line.solver._on_outcome(_run("r8"))
+    line.report("r8", "fitted")
+    short = [s.model_copy(update={"poses": s.poses[:2]}) for s in _slots()]
+    line.publish(RunVerified(run_id="r8", ended_at="t2", slots=short, reason="operator pressed Abort"))
+    by = {u.unit_serial: u for u in line.report("r8", "filed").units}
+    for u in by.values():
+        assert u.verdict is Verdict.FAIL and u.failed_checks == ["unit.verification"], u
+        assert any("operator pressed Abort" in r for r in u.reasons)
+    # the station's slot missing poses without a word is cut short too
+    line.solver._on_outcome(_run("r9"))
+    line.report("r9", "fitted")
+    line.publish(RunVerified(run_id="r9", ended_at="t2", slots=[short[0], _slots()[1]]))
+    by = {u.unit_serial: u for u in line.report("r9", "filed").units}
+    assert by["V0"].failed_checks == ["unit.verification"] and by["V1"].verdict is Verdict.UNRATED
+    assert any("2 of the routine's 4 verification poses measured" in r for r in by["V0"].reasons)
+
