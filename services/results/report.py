@@ -83,6 +83,27 @@ def _sensor_rows(cal: SensorCalibration | FitFailure) -> list[str]:
     return out
 
 
+def _verification(r: CalibrationRecord) -> list[str]:
+    """The verification poses as the unit read them back (the ``verify_*`` checks are in the checks)."""
+    v = r.verification
+    if v is None:
+        return []
+    how = (f"read from the unit after the write ({escape(v.writer)})" if v.output == "unit" else
+           "the new calibration applied on the line to raw counts (the product names no writer)")
+    out = ["<h2>Verification: the calibration written into the unit, read back at poses the fit did not use</h2>",
+           f"<p>{how}{'; ' + escape(v.reason) if v.reason else ''}</p>"]
+    if v.poses:
+        rows = [f"<tr><td class=num>{', '.join(f'{a:g}' for a in p.pose_deg)}</td>"
+                f"<td class=num>{p.accel_magnitude_error_rel * 100:+.3f}</td>"
+                f"<td class=num>{p.mag_magnitude_error_rel * 100:+.3f}</td><td class=num>{p.gravity_angle_deg:.2f}</td>"
+                f"<td class=num>{p.dip_deg:.2f}</td><td class=num>{_num(p.move_angle_deg, '.2f')}</td>"
+                f"<td class=num>{_num(p.move_gyro_deg, '.2f')}</td></tr>" for p in v.poses]
+        out.append("<table><tr><th>pose (pan, roll, tilt) deg</th><th>|a| error %</th><th>|m| error %</th>"
+                   "<th>gravity direction error deg</th><th>dip deg</th><th>move deg (gimbal)</th>"
+                   "<th>move deg (gyro)</th></tr>" + "".join(rows) + "</table>")
+    return out
+
+
 def _img(name: str, images: dict[str, bytes], embed: bool) -> str:
     if embed:
         return "data:image/png;base64," + base64.b64encode(images[name]).decode()
@@ -119,6 +140,7 @@ def unit_report(record: CalibrationRecord, images: dict[str, bytes], embed: bool
         "<th>bias b ± sd</th><th>bias in counts B</th><th>fit</th></tr>",
         *(row for c in cals for row in _sensor_rows(c)), "</table>",
         f"<p>gains in {gain_units}; biases in the sensor's unit</p>" if units else "",
+        *_verification(r),
         "<h2>Checks</h2>",
         f'<div class="checks">{"".join(checks)}</div>' if checks else "<p>no checks were made</p>",
         "<h2>Plots</h2>",

@@ -132,6 +132,11 @@ def test_a_batch_scanned_in_passes_and_is_on_file(page: Any, served: tuple[InPro
     expect(page.locator("h2")).to_contain_text("BR-0001", timeout=30_000)
     expect(page.locator("h2 [data-verdict]")).to_have_text("PASS")
     expect(page.locator('[data-check="rotation_angle_x"]')).to_contain_text("PASS")
+    # the calibration written into the unit and read back at the verification poses
+    verification = page.locator('[data-role="verification"]')
+    expect(verification).to_contain_text("read from the unit after the write")
+    expect(verification.locator("tr[data-pose]")).to_have_count(4)
+    expect(page.locator('[data-check="verify_accel_magnitude"]')).to_contain_text("PASS")
     page.wait_for_function("""() => { const i = document.querySelector('img[data-plot="accel.png"]');
                                       return i !== null && i.complete && i.naturalWidth > 0; }""", timeout=LONG_MS)
     expect(page.locator('[data-file="calibration.json"]')).to_be_visible()

@@ -66,3 +66,10 @@ def test_the_unit_report_lists_the_verify_checks() -> None:
     for name in ("verify_accel_magnitude", "verify_mag_magnitude", "verify_gravity_angle", "verify_dip_spread",
                  "verify_gyro_rest", "verify_rotation_angle"):
         assert f"unit.{name}" in html
+    # and the poses themselves, as the unit read them back
+    rec = _verified()
+    assert rec.verification is not None and rec.verification.poses
+    assert "read back at poses the fit did not use" in html and "applied on the line to raw counts" in html
+    first = rec.verification.poses[0]
+    assert f"<td class=num>{first.accel_magnitude_error_rel * 100:+.3f}</td>" in html
+    assert html.count("<td class=num>") >= 7 * len(rec.verification.poses)

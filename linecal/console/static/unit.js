@@ -49,6 +49,27 @@ function sensorSection(name, cal) {
     checksTable(`${name} checks`, cal.checks));
 }
 
+function verificationSection(v) {
+  // the calibration written into the unit, read back at poses the fit did not use (its checks: verify_*)
+  if (!v) return null;
+  const how = v.output === "unit" ? `read from the unit after the write (${v.writer})`
+    : "the new calibration applied on the line to raw counts (the product names no writer)";
+  const pct = (x) => (x === null || x === undefined ? "–" : `${(x * 100).toFixed(3)} %`);
+  return h("section", { "data-role": "verification" },
+    h("h3", {}, "verification"),
+    h("p", {}, how, v.reason ? `; ${v.reason}` : ""),
+    v.poses.length ? h("table", {},
+      h("tr", {}, ["pose (pan, roll, tilt)", "|a| error", "|m| error", "gravity error", "dip", "move (gimbal)",
+        "move (gyro)"].map((t) => h("th", {}, t))),
+      h("tr", { class: "units" }, ["deg", "", "", "deg", "deg", "deg", "deg"].map((t) => h("th", {}, t))),
+      v.poses.map((p) => h("tr", { "data-pose": p.pose_deg.join(",") },
+        h("td", { class: "num" }, p.pose_deg.map((a) => fmt(a, 4)).join(", ")),
+        h("td", { class: "num" }, pct(p.accel_magnitude_error_rel)), h("td", { class: "num" }, pct(p.mag_magnitude_error_rel)),
+        h("td", { class: "num" }, fmt(p.gravity_angle_deg, 3)), h("td", { class: "num" }, fmt(p.dip_deg, 4)),
+        h("td", { class: "num" }, fmt(p.move_angle_deg, 4)), h("td", { class: "num" }, fmt(p.move_gyro_deg, 4)))))
+      : null);
+}
+
 function render(data, index) {
   const entry = data.history[index];
   const rec = entry.record;
@@ -67,6 +88,7 @@ function render(data, index) {
       [h("a", { href: `/export/${encodeURIComponent(row.unit_serial)}/${encodeURIComponent(row.run_id)}?format=${f}`,
         "data-export": f }, label), " "])),
     sensorSection("accel", rec.accel), sensorSection("mag", rec.mag), sensorSection("gyro", rec.gyro),
+    verificationSection(rec.verification),
     checksTable("unit checks", rec.checks),
     h("h3", {}, "plots"),
     plots.length ? h("div", { class: "plots" }, plots.map((f) => h("img", { src: fileUrl(row, f), alt: `${f} of ${serial}`, "data-plot": f })))

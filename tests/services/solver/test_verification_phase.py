@@ -5,6 +5,7 @@ that never comes files the units as not verified."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import queue
 from collections.abc import Callable, Iterator
@@ -257,3 +258,17 @@ def test_a_verification_cut_short_fails_every_unit_it_left_short(line: Line) -> 
     assert by["V0"].failed_checks == ["unit.verification"] and by["V1"].verdict is Verdict.UNRATED
     assert any("2 of the routine's 4 verification poses measured" in r for r in by["V0"].reasons)
 
+
+
+def test_a_passing_unit_whose_parameters_cannot_be_written_is_not_verified(line: Line) -> None:
+    run = _run("r10", units=1)
+    ds = run.datasets[0]
+    no_z = dataclasses.replace(ds, gyro={axis: g for axis, g in ds.gyro.items() if axis != 2})  # no z rotation
+    line.solver._on_outcome(dataclasses.replace(run, datasets=[no_z]))
+    fitted = line.report("r10", "fitted")
+    assert fitted.units[0].verdict is Verdict.UNRATED and fitted.units[0].parameters is None  # gyro z: no gain
+    skipped = _slots(1)[0].model_copy(update={"skipped": True, "poses": [], "reason": "no parameters"})
+    line.publish(_verified("r10", [skipped]))
+    unit = line.report("r10", "filed").units[0]
+    assert unit.verdict is Verdict.FAIL and unit.failed_checks == ["unit.verification"]
+    assert any("no parameters could be written into the unit" in r for r in unit.reasons)
