@@ -7,8 +7,10 @@
 from __future__ import annotations
 
 import logging
+import socket
 import threading
 import time
+from collections.abc import Callable
 from contextlib import suppress
 from typing import Any
 
@@ -46,6 +48,17 @@ def query_command(session: zenoh.Session, line: str, station: str, payload: dict
     return reply.model_dump()
 
 
+class _Server(uvicorn.Server):
+    """uvicorn's server, calling ``on_started`` once its sockets listen (uvicorn has no event for it)."""
+
+    on_started: Callable[[], None] | None = None
+
+    async def startup(self, sockets: list[socket.socket] | None = None) -> None:
+        await super().startup(sockets)
+        if self.started and self.on_started is not None:
+            self.on_started()
+
+
 class Console:
     """The console on its own Zenoh client session. ``port`` is the bound one once started (0 in the file:
     any free port)."""
@@ -65,7 +78,7 @@ class Console:
             raise
         self.stopping = threading.Event()
         self.app = create_app(cfg, self.view, self.send_command, self.stopping)
-        self.server = uvicorn.Server(uvicorn.Config(
+        self.server = _Server(uvicorn.Config(
             self.app, host=cfg.host, port=cfg.port, log_level="warning", access_log=False,
             timeout_graceful_shutdown=SHUTDOWN_GRACE_S, lifespan="off"))
         self._thread: threading.Thread | None = None
@@ -99,8 +112,9 @@ class Console:
         return self.url
 
     def serve_forever(self) -> None:
-        """In the foreground until SIGINT/SIGTERM (uvicorn's own signal handling)."""
-        log.info("console of line %s on %s", self.cfg.line, self.url)
+        """In the foreground until SIGINT/SIGTERM (uvicorn's own signal handling). It says where it serves
+        once its socket listens: whoever waits for that line can connect at once."""
+        self.server.on_started = lambda: log.info("console of line %s on %s", self.cfg.line, self.url)
         self.server.run()
         if not self.server.started:
             raise ConfigError(f"the console could not serve on {self.cfg.host}:{self.cfg.port}: is the port in use? "
