@@ -56,6 +56,11 @@ def _station(line: Line, creds: Path, name: str, identity: str, endpoint: str, s
     line.stations[name].remove(proc)
     text = path.read_text().replace(f'connect = ["tcp/127.0.0.1:{line.port}"]',
                                     f'connect = ["{endpoint}"]\nconfig_file = "{creds / f"client-{identity}.json5"}"')
+    if identity != name:  # a forger: no solver hears its run, so no fit comes back to verify; it waits 20 s for one
+        routine = path.parent / f"routine-{name}.toml"
+        routine.write_text((path.parent / "routine.toml").read_text().replace("fit_wait_s = 300", "fit_wait_s = 20"))
+        assert 'routine_file = "routine.toml"' in text
+        text = text.replace('routine_file = "routine.toml"', f'routine_file = "{routine.name}"')
     path.write_text(text)
     again = line.restart(proc)
     line.stations[name] = [again]
@@ -146,4 +151,5 @@ def test_the_secure_line_as_processes(line: Line, record: Record, tmp_path: Path
     assert by_solver == ["stored"], by_solver
     assert not forged_files, forged_files
     assert forger_code == 1 and any(re.search(r"no report from the solver", ln) for ln in forger.lines)
+    assert any("no fit of run" in ln and "the units were not verified" in ln for ln in forger.lines)
     assert outcome.meets_target and (outcome.expected, outcome.filed, outcome.aborted) == (2, 1, 1), outcome
