@@ -165,6 +165,8 @@ class StationPublisher:
     def _put(self, pub: zenoh.Publisher, payload: bytes) -> None:
         try:
             pub.put(payload)
+        except RuntimeError as exc:  # zenoh-python: another thread is undeclaring it (the station is closing)
+            raise BusError(f"station {self.station}: publishing failed while the station closes: {exc}") from exc
         except zenoh.ZError as exc:
             try:
                 where = f" on {pub.key_expr}"
@@ -173,10 +175,17 @@ class StationPublisher:
             raise BusError(f"station {self.station}: publishing{where} failed: {exc}") from exc
 
     def close(self) -> None:
+        pause = threading.Event()
         for entity in (self._token, self._samples, self._events, self._state, self._report_sub, self._runs,
                        self._notices):
-            with suppress(zenoh.ZError):  # the session is already closed
-                entity.undeclare()
+            for _ in range(50):  # zenoh-python refuses ("Already borrowed") while another thread puts on it
+                try:
+                    entity.undeclare()
+                    break
+                except zenoh.ZError:  # the session is already closed
+                    break
+                except RuntimeError:
+                    pause.wait(0.01)
         with suppress(queue.Full):
             self._queries.put(None, timeout=5)
         self._replayer.join(timeout=5)

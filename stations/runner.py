@@ -49,12 +49,14 @@ class Station:
         if self.closed:
             return
         self.closed = True
-        self.agent.close()
-        if self.world is not None:
-            self.world.unregister()
-        if self.owns_session:
-            with suppress(zenoh.ZError):
-                self.session.close()
+        try:
+            self.agent.close()
+        finally:  # whatever the agent's close ran into, the simulated devices and the session go
+            if self.world is not None:
+                self.world.unregister()
+            if self.owns_session:
+                with suppress(zenoh.ZError):
+                    self.session.close()
 
 
 def build_station(config: StationConfig, session: zenoh.Session | None = None) -> Station:
