@@ -18,6 +18,8 @@ REPORT_TIMEOUT_S = 40.0
 RUN_TIMEOUT_S = 180.0
 
 _STARTED = re.compile(r"run (\S+) started: units (.+)$")
+#: A station's log line when its run starts.
+STARTED = r"run \S+ started"
 #: A station's word that a run was not filed: aborted, not fitted or filed, or no final report in time.
 _STATION_REASON = re.compile(r"run (\S+?):? (?:aborted: |was not (?:fitted|filed): |(?:no|only an? '?\w+'?) report "
                              r"from the solver)(.*)$")
@@ -118,6 +120,14 @@ class Line:
                                 str(REPORT_TIMEOUT_S), name=name))
         self.stations.setdefault(name, []).append(proc)
         return proc
+
+    def two_stations(self, started: bool = True) -> list[Proc]:
+        """The two stations of most faults, sim-01 and sim-02 (seeds 1 and 2), one batch each; with
+        ``started``, once both runs started."""
+        stations = [self.station("sim-01", 1), self.station("sim-02", 2)]
+        for st in stations if started else []:
+            st.wait_for(STARTED)
+        return stations
 
     def wait_stations(self, names: list[str] | None = None) -> dict[str, int]:
         """Exit codes of the last process of each station, once each has ended by itself."""

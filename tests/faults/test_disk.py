@@ -18,7 +18,7 @@ def test_a_full_results_disk_then_space_freed(line: Line, record: Record) -> Non
     with tmpfs(line.out, DISK_BYTES) as disk:
         line.start_server()
         filled = fill(disk)  # full before the first record comes
-        stations = [line.station("sim-01", 1), line.station("sim-02", 2)]
+        stations = line.two_stations(started=False)
         assert line.results is not None
         line.results.wait_for("No space left on device", timeout_s=240)
         for st in stations:
@@ -38,9 +38,7 @@ def test_a_full_results_disk_then_space_freed(line: Line, record: Record) -> Non
 def test_a_results_directory_turned_read_only(line: Line, record: Record) -> None:
     with tmpfs(line.out, 64 * DISK_BYTES):
         line.start_server()
-        stations = [line.station("sim-01", 1), line.station("sim-02", 2)]
-        for st in stations:
-            st.wait_for(r"run \S+ started")
+        line.two_stations()
         make_read_only(line.out)
         results = line.results
         assert results is not None

@@ -10,10 +10,9 @@ from shared.bus import BusConfig, open_session
 from shared.wire.keys import LineKeys
 from shared.wire.messages import GimbalState
 from tests.deploy.procs import Proc
-from tests.faults.line import Line, Outcome
+from tests.faults.line import STARTED, Line, Outcome
 
 Record = Callable[[Outcome], Outcome]
-STARTED = r"run \S+ started"
 KEYS = LineKeys("line-a")
 
 
@@ -51,9 +50,7 @@ def test_a_station_killed_mid_run_and_restarted(line: Line, record: Record) -> N
 
 def test_the_results_service_killed_mid_run_and_restarted(line: Line, record: Record) -> None:
     line.start_server()
-    stations = [line.station("sim-01", 1), line.station("sim-02", 2)]
-    for st in stations:
-        st.wait_for(STARTED)
+    stations = line.two_stations()
     assert line.results is not None
     line.results.kill9()
     for st in stations:  # the runs end, their records wait in the solver's spool
@@ -71,9 +68,7 @@ def test_the_results_service_killed_mid_run_and_restarted(line: Line, record: Re
 
 def test_the_solver_killed_mid_run_and_restarted(line: Line, record: Record) -> None:
     line.start_server()
-    stations = [line.station("sim-01", 1), line.station("sim-02", 2)]
-    for st in stations:
-        st.wait_for(STARTED)
+    line.two_stations()
     assert line.solver is not None
     line.solver.kill9()
     line.restart(line.solver).wait_for(r"solver \S+ ready")
@@ -111,9 +106,7 @@ def test_one_of_two_solvers_killed_mid_batch(line: Line, record: Record) -> None
 
 def test_the_router_killed_mid_run_and_restarted(line: Line, record: Record) -> None:
     line.start_server()
-    stations = [line.station("sim-01", 1), line.station("sim-02", 2)]
-    for st in stations:
-        st.wait_for(STARTED)
+    line.two_stations()
     assert line.router is not None
     line.router.kill9()
     line.restart(line.router).wait_for("router ready")

@@ -14,7 +14,7 @@ from services.results.store import RECORD_FILE
 from shared.bus import BusConfig, open_session
 from shared.wire.keys import LineKeys
 from shared.wire.samples import MAGIC, SampleBlockHeader, encode_block
-from tests.faults.line import Line, Outcome
+from tests.faults.line import STARTED, Line, Outcome
 from tests.services.results.units import store_request
 
 Record = Callable[[Outcome], Outcome]
@@ -60,8 +60,8 @@ def _store_payloads() -> list[bytes]:
 
 def test_malformed_payloads_on_every_key_while_stations_run(line: Line, record: Record) -> None:
     line.start_server()
-    stations = [line.station("sim-01", 1), line.station("sim-02", 2)]
-    victim_run = re.search(r"run (\S+) started", stations[0].wait_for(r"run \S+ started")).group(1)  # type: ignore[union-attr]
+    stations = line.two_stations(started=False)
+    victim_run = re.search(r"run (\S+) started", stations[0].wait_for(STARTED)).group(1)  # type: ignore[union-attr]
     rogue = open_session(BusConfig(connect=[f"tcp/127.0.0.1:{line.port}"]))
     answers: list[str] = []
     try:
