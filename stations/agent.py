@@ -30,6 +30,7 @@ unpublished.
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import threading
 import time
@@ -44,7 +45,7 @@ import numpy as np
 
 from linecal import __version__
 from shared.errors import ConfigError, DeviceError, LinecalError
-from shared.product import load_product
+from shared.product import Writer, load_product
 from shared.wire.messages import (
     GimbalState,
     Pose,
@@ -294,8 +295,7 @@ class StationAgent:
                 self._servos_down = None
             else:
                 slot = int(name[3:])
-                cfg = next(s for s in self.config.slots if s.slot == slot)
-                self.readers[slot].replace(self._reopen_imu(cfg))
+                self.readers[slot].replace(self._reopen_imu(self._slot_config(slot)))
         except (LinecalError, OSError) as exc:
             return str(exc)
         log.info("%s opened again", name)
@@ -796,7 +796,7 @@ class StationAgent:
         ``RunVerified`` published. Whatever goes wrong here (no fit in time, a write refused, an abort, a
         device) is said in the event: the fit's data are good, so the run is not aborted, but its units
         are not verified and the solver fails them."""
-        writer = self.product.writer if self.product is not None else None
+        writer = self._writer
         output: Literal["unit", "raw"] = "unit" if writer is not None else "raw"
         slots = {slot: SlotVerification(slot=slot, unit_serial=serials[slot], output=output,
                                         writer=writer.describe() if writer else "") for slot in self._active}
@@ -820,8 +820,8 @@ class StationAgent:
                     continue
                 if writer is not None:
                     try:
-                        said = write_unit(writer, SourcePort(self._source_of(slot), self._port_of(slot), slot),
-                                          sv.unit_serial, p, lambda slot=slot: self._released(slot))  # type: ignore[misc]
+                        said = write_unit(writer, self._unit_port(slot), sv.unit_serial, p,
+                                          functools.partial(self._released, slot))
                     except LinecalError as exc:
                         log.error("run %s slot %d: %s", run_id, slot, exc)
                         slots[slot] = sv.model_copy(update={"reason": str(exc)})
@@ -848,12 +848,12 @@ class StationAgent:
         """Before the fit, every unit back to raw output (the product writer's ``raw_entry_point``): a unit
         tested again still holds the calibration written last time. A unit that will not is a failed device:
         the run is aborted naming it."""
-        writer = self.product.writer if self.product is not None else None
+        writer = self._writer
         if writer is None or writer.raw_entry_point is None:
             return
         for slot in self._active:
             try:
-                said = raw_output(writer, SourcePort(self._source_of(slot), self._port_of(slot), slot), serials[slot])
+                said = raw_output(writer, self._unit_port(slot), serials[slot])
             except LinecalError as exc:
                 raise DeviceError(f"IMU slot {slot}: {exc}; the fit needs raw counts") from exc
             log.debug("slot %d: %s", slot, said)
@@ -885,18 +885,24 @@ class StationAgent:
                                             t_first_s=first.t_s, t_end_s=end.t_s))
             self._verified_done += 1
 
-    def _source_of(self, slot: int) -> Callable[[], object]:
-        reader = self.readers[slot]
-        return lambda: reader.source
+    @property
+    def _writer(self) -> Writer | None:
+        """The product's calibration writer; None: the verification applies the calibration on the line."""
+        return self.product.writer if self.product is not None else None
 
-    def _port_of(self, slot: int) -> str:
-        return next(s.port for s in self.config.slots if s.slot == slot)
+    def _slot_config(self, slot: int) -> SlotConfig:
+        return next(s for s in self.config.slots if s.slot == slot)
+
+    def _unit_port(self, slot: int) -> SourcePort:
+        """The slot's unit as a writer talks to it: its reader's current device (a reopened one replaces it)."""
+        reader = self.readers[slot]
+        return SourcePort(lambda: reader.source, self._slot_config(slot).port, slot)
 
     @contextlib.contextmanager
     def _released(self, slot: int) -> Iterator[None]:
         """The slot's port closed for a writer command, opened again after it (from the configuration); done
         once the device streams again, so that the next mark has its sample numbers."""
-        cfg = next(s for s in self.config.slots if s.slot == slot)
+        cfg = self._slot_config(slot)
         with self.readers[slot].released(lambda: self._reopen_imu(cfg)):
             yield
         if why := self._await_samples([f"imu{slot}"]).get(f"imu{slot}"):

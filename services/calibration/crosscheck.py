@@ -178,7 +178,8 @@ class PoseConsistency:
     residual_rms_deg: float
 
 
-def _angle_between(a: FloatArray, b: FloatArray) -> FloatArray:
+def angle_between_deg(a: FloatArray, b: FloatArray) -> FloatArray:
+    """The angle between vectors, row by row (deg; any lengths)."""
     a = a / np.linalg.norm(a, axis=-1, keepdims=True)
     b = b / np.linalg.norm(b, axis=-1, keepdims=True)
     cross = np.linalg.norm(np.cross(a, b), axis=-1)
@@ -188,14 +189,14 @@ def _angle_between(a: FloatArray, b: FloatArray) -> FloatArray:
 def pose_consistency(measured: FloatArray, predicted: FloatArray) -> PoseConsistency:
     """Compare calibrated accelerometer vectors (N, 3) with predicted gravity directions (N, 3)."""
     m = measured / np.linalg.norm(measured, axis=1, keepdims=True)
-    angles = _angle_between(m, predicted)
+    angles = angle_between_deg(m, predicted)
     # Wahba's problem: the rotation Q with m_i ~ Q p_i (Kabsch, proper rotation). A unit seated rotated by
     # S reads g = S^T p, so S = Q^T.
     U, _, Vt = np.linalg.svd(predicted.T @ m)
     d = np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0
     Q = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
     S = Q.T
-    resid = _angle_between(m, predicted @ Q.T)
+    resid = angle_between_deg(m, predicted @ Q.T)
     worst = int(np.argmax(angles))
     return PoseConsistency(
         angles_deg=angles, worst_deg=float(angles[worst]), worst_pose=worst,

@@ -18,7 +18,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from services.calibration.crosscheck import predicted_gravity
+from services.calibration.crosscheck import angle_between_deg, predicted_gravity
 from shared.calibration import gain_and_bias
 from shared.errors import DataError
 from shared.kinematics import mounting_matrix, pose_angle_deg
@@ -39,7 +39,7 @@ def _angles(pose: Pose) -> tuple[float, float, float]:
 
 
 def _angle_deg(a: FloatArray, b: FloatArray) -> float:
-    return math.degrees(math.atan2(float(np.linalg.norm(np.cross(a, b))), float(a @ b)))
+    return float(angle_between_deg(a, b))
 
 
 def _where(i: int, pose: Pose) -> str:
@@ -135,7 +135,7 @@ def verify_unit(slot: SlotVerification, record: CalibrationRecord, lsb: OutputLs
         if not all(np.all(np.isfinite(x)) for x in (a, g, m)):
             unmeasured.append(f"{where} has non-finite means")
             continue
-        up = predicted_gravity(np.array([[vp.pose.pan_deg, vp.pose.roll_deg, vp.pose.tilt_deg]]), mounting)[0]
+        up = predicted_gravity(np.array([_angles(vp.pose)]), mounting)[0]
         a_rel = float(np.linalg.norm(a)) / gravity_mps2 - 1.0
         m_rel = float(np.linalg.norm(m)) / mag_field - 1.0
         g_ang = _angle_deg(a, up)
@@ -146,7 +146,7 @@ def verify_unit(slot: SlotVerification, record: CalibrationRecord, lsb: OutputLs
         gyro_rest.append((float(np.max(np.abs(g))), f"{where}: {np.round(g, 3).tolist()} deg/s at rest"))
         dips.append((dip, where))
         poses.append(VerificationPose(
-            pose_deg=(vp.pose.pan_deg, vp.pose.roll_deg, vp.pose.tilt_deg), accel_mps2=a.tolist(), mag=m.tolist(),
+            pose_deg=_angles(vp.pose), accel_mps2=a.tolist(), mag=m.tolist(),
             gyro_dps=g.tolist(), accel_magnitude_error_rel=a_rel, mag_magnitude_error_rel=m_rel,
             gravity_angle_deg=g_ang, dip_deg=dip, move_angle_deg=move_angle, move_gyro_deg=move_gyro))
 

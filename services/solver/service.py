@@ -118,10 +118,9 @@ class _Held:
 
     run: RunReady
     product: Product | None
+    #: Each unit's report; those given ``parameters`` to write are the ones verified.
     units: dict[str, UnitReport]
     requests: list[StoreRequest]
-    #: Units given parameters to write: only they are verified.
-    verify: set[str]
     fitted_at: float
 
 
@@ -538,20 +537,18 @@ class SolverService:
         """Report the fit with each verifiable unit's parameters, and keep the records until the station's
         ``RunVerified`` (or the timeout)."""
         key = (run.started.station, run.started.run_id)
-        verify: set[str] = set()
         for req in requests:
-            params = _parameters(req.record)
-            if params is not None:
+            if (params := _parameters(req.record)) is not None:
                 serial = req.record.unit_serial
                 units[serial] = units[serial].model_copy(update={"parameters": params})
-                verify.add(serial)
-        held = _Held(run, product, units, requests, verify, time.monotonic())
+        held = _Held(run, product, units, requests, time.monotonic())
+        given = sum(u.parameters is not None for u in units.values())
         with self._lock:
             self._held[key] = held
             early = self._early.pop(key, None)
         self._report(RunReport(station=key[0], run_id=key[1], status="fitted", units=list(units.values())))
         log.info("run %s of station %s fitted; %d of %d unit(s) given parameters, waiting for the station's "
-                 "verification", key[1], key[0], len(verify), len(units))
+                 "verification", key[1], key[0], given, len(units))
         if early is not None:
             self._on_verified(key[0], early, True)
 
@@ -640,7 +637,7 @@ class SolverService:
         def unverified(reason: str) -> SlotVerification:
             return SlotVerification(slot=rec.slot, unit_serial=rec.unit_serial, output=output, reason=reason)
 
-        if rec.unit_serial not in held.verify:
+        if held.units[rec.unit_serial].parameters is None:
             if rec.verdict in (Verdict.PASS, Verdict.UNRATED):  # good numbers that could not be written
                 return unverified("its calibration has an axis without a gain or bias, so no parameters could be "
                                   "written into the unit: it was not verified")
