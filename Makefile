@@ -1,15 +1,22 @@
 # The two commands a new machine needs: `make demo` (the in-process line) and `make test`.
 # Both create the virtual environment in .venv first (Python 3.11+, packages from PyPI). `make test-faults`
 # runs the fault-injection suite on the multi-process line (root for its tmpfs mounts); CI runs it after `make test`.
+# The development environment installs from constraints.txt: every package pinned, the linters and the type
+# checker included, so a new release cannot change a verdict on code nobody changed. `make lock` upgrades
+# the pins on purpose (commit constraints.txt on its own); `make test-latest` proves the newest releases
+# that pyproject.toml's ranges allow, the ones a user's fresh install gets.
+SHELL := bash
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
+LATEST ?= .venv-latest
+PIP := pip install --quiet --disable-pip-version-check
 
-.PHONY: demo test test-browser test-faults lint bench clean
+.PHONY: demo test test-browser test-faults test-latest lint lock bench clean
 
-$(VENV)/.installed: pyproject.toml
+$(VENV)/.installed: pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install --quiet --disable-pip-version-check -e '.[dev]'
+	$(BIN)/$(PIP) --constraint constraints.txt -e '.[dev]'
 	touch $@
 
 demo: $(VENV)/.installed
@@ -27,6 +34,32 @@ test-faults: $(VENV)/.installed
 	$(BIN)/python -m pytest -q -m faults tests/faults
 	$(BIN)/python -m tests.faults.table
 
+# What a virtual environment holds, as constraints.txt pins it (linecal itself and pip's own tools left out).
+freeze = $(1)/bin/pip list --disable-pip-version-check --format=freeze \
+	| grep -v -e '^linecal=' -e '^pip=' -e '^setuptools=' | sort -f
+
+# The newest releases pyproject.toml's ranges allow, in a fresh virtual environment without constraints.
+$(LATEST)/.installed: pyproject.toml
+	rm -rf $(LATEST)
+	$(PYTHON) -m venv $(LATEST)
+	$(LATEST)/bin/$(PIP) --upgrade -e '.[dev]'
+	touch $@
+
+# The suite on those newest releases, the ones a user's fresh install gets; it names what differs from the pins.
+test-latest:
+	rm -f $(LATEST)/.installed
+	$(MAKE) $(LATEST)/.installed
+	$(call freeze,$(LATEST)) | diff <(grep -v '^#' constraints.txt) - | grep '^[<>]' \
+	  || echo "the newest releases in range are the pinned ones"
+	$(LATEST)/bin/python -m pytest -q -m "not browser and not faults"
+
+# Pins the newest releases in range into constraints.txt; then `make test test-latest lint`, and commit it alone.
+lock:
+	rm -f $(LATEST)/.installed
+	$(MAKE) $(LATEST)/.installed
+	{ echo "# Every package of the development environment, pinned; regenerate with \`make lock\`."; \
+	  $(call freeze,$(LATEST)); } > constraints.txt
+
 lint: $(VENV)/.installed
 	$(BIN)/ruff check .
 	$(BIN)/mypy linecal shared services stations
@@ -35,4 +68,4 @@ bench: $(VENV)/.installed
 	$(BIN)/python bench/fits.py
 
 clean:
-	rm -rf $(VENV) build *.egg-info
+	rm -rf $(VENV) $(LATEST) build *.egg-info

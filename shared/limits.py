@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from shared.records import LimitCheck, SensorCalibration, Verdict
@@ -113,8 +114,8 @@ class SensorLimits(_Model):
                 checks.append(Window(high=self.bias_sd_max).check(
                     f"bias_sd_{axis}", sd, unit, "" if sd is not None else "the bias sd is not estimable"))
         if self.cross_axis_max_rel is not None and cal.model.value == "full":
-            K = cal.gain
-            worst = max(abs(K[i][j]) / math.sqrt(abs(K[i][i] * K[j][j]))  # type: ignore[index]
+            K = np.asarray(cal.gain, dtype=float)
+            worst = max(float(abs(K[i, j]) / math.sqrt(abs(K[i, i] * K[j, j])))
                         for i in range(3) for j in range(3) if i != j)
             checks.append(Window(high=self.cross_axis_max_rel).check("cross_axis", worst, "relative"))
         return checks

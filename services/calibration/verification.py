@@ -69,9 +69,11 @@ class _Apply:
     def __call__(self, name: str, mean: Sequence[float]) -> FloatArray:
         u = np.asarray(mean, dtype=float)
         if self.scale:
-            return u * self.scale[name]
+            scaled: FloatArray = u * self.scale[name]
+            return scaled
         K, b = self.cal[name]
-        return np.asarray(K @ u - b, dtype=float)
+        calibrated: FloatArray = K @ u - b
+        return calibrated
 
 
 def _failed(name: str, detail: str, unit: str = "") -> LimitCheck:
