@@ -57,9 +57,38 @@ def nan_to_none(value: Any) -> Any:
     return value
 
 
+#: The coverage factor of the expanded uncertainty a record states, ``U = k u`` (about 95 %, as a calibration
+#: certificate gives it); the product's uncertainty ceilings apply to ``U``.
+COVERAGE_FACTOR = 2.0
+
+
+class BudgetTerm(Frozen):
+    """One source of uncertainty (the GUM's way) and its standard uncertainty in every parameter, in the
+    parameter's own units and the shape of ``gain`` and ``bias``. Terms are independent of one another, so
+    the combined standard uncertainty is the root sum of their squares (``FitQuality.gain_std``)."""
+
+    #: ``noise`` (white noise of the samples), ``misfit`` (residuals beyond the noise), ``field`` (the
+    #: reference field's magnitude, eq. 6's ``m``), ``angle`` (the rotation angle of eq. 7, as measured),
+    #: ``period`` (eq. 7's ``T``), ``quantisation`` (the ADC step where noise does not dither it),
+    #: ``drift`` (the gyro bias's departure from eq. 8's straight line).
+    name: str
+    detail: str = ""
+    gain: list[float | None] | list[list[float | None]]
+    bias: list[float | None]
+
+    @field_validator("gain", "bias", mode="before")
+    @classmethod
+    def _unknown_is_none(cls, v: Any) -> Any:
+        return nan_to_none(v)
+
+
 class FitQuality(Frozen):
     """How good a fit is, in the sensor's output units. A standard deviation that cannot be estimated
-    is ``None`` (JSON null), never a made-up number."""
+    is ``None`` (JSON null), never a made-up number.
+
+    ``gain_std`` and ``bias_std`` are the combined standard uncertainties ``u`` of the parameters: every
+    term of ``uncertainty_budget`` together (records before format 4: the white noise alone). The expanded
+    uncertainty is ``U = COVERAGE_FACTOR u``."""
 
     n_samples: int
     rms: float
@@ -70,6 +99,7 @@ class FitQuality(Frozen):
     iterations: int
     residual_unit: str
     note: str = ""
+    uncertainty_budget: list[BudgetTerm] = []
 
     @field_validator("gain_std", "bias_std", mode="before")
     @classmethod
@@ -146,9 +176,10 @@ class Verification(Frozen):
 
 FORMAT = "linecal.calibration"
 #: 2 added the product, the unit-level independent checks and the UNRATED verdict; 3 the verification
-#: phase (``verification``). Version 1 and 2 records still load.
-FORMAT_VERSION = 3
-KNOWN_VERSIONS = (1, 2, 3)
+#: phase (``verification``); 4 the uncertainty budget (``quality.uncertainty_budget``), with ``gain_std`` and
+#: ``bias_std`` the combined uncertainty of every term. Versions 1 to 3 still load.
+FORMAT_VERSION = 4
+KNOWN_VERSIONS = (1, 2, 3, 4)
 
 SensorResult = SensorCalibration | FitFailure
 

@@ -28,7 +28,7 @@ def test_several_stations_through_one_router(make_line: Callable[..., Any]) -> N
     assert len(recs) == 6 and {r.verdict for r in recs} == {Verdict.PASS}
     for rec in recs:
         assert_matches_truth(line, rec)
-        assert rec.routine_hash.startswith("sha256:") and rec.format_version == 3
+        assert rec.routine_hash.startswith("sha256:") and rec.format_version == 4
     assert line.results.wait_plots(60)  # plots follow the acknowledgement, drawn in worker processes
     d = unit_dirs(line.out)[0]
     names = {p.name for p in d.iterdir()}
