@@ -12,8 +12,8 @@ from collections.abc import Sequence
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from shared.records import LimitCheck, SensorCalibration, Verdict
-from shared.sensor_model import SensorKind
+from shared.records import COVERAGE_FACTOR, LimitCheck, SensorCalibration, Verdict
+from shared.sensor_model import GainModel, SensorKind
 
 
 class _Model(BaseModel):
@@ -66,9 +66,12 @@ class SensorLimits(_Model):
     cross_axis_max_rel: float | None = Field(default=None, gt=0)
     rms_max: float | None = Field(default=None, gt=0)
     max_abs_residual_max: float | None = Field(default=None, gt=0)
-    #: Ceiling on every gain's standard deviation relative to the gain, and on every bias sd (output units).
+    #: Ceilings on every gain's expanded uncertainty ``U = 2u`` relative to the gain, and on every bias's
+    #: (output units): a calibration certificate states U, k = 2.
     gain_sd_max_rel: float | None = Field(default=None, gt=0)
     bias_sd_max: float | None = Field(default=None, gt=0)
+    #: The gain model the line fits for this product; None: the line's default (the full 3x3 model).
+    model: GainModel | None = None
 
     @model_validator(mode="after")
     def _one_gain_window(self) -> SensorLimits:
@@ -103,16 +106,20 @@ class SensorLimits(_Model):
                 continue
             checks.append(window.check(f"gain_{axis}", value, f"{unit} per count"))
             if self.gain_sd_max_rel is not None:
-                rel = None if sd is None else sd / abs(value)
+                rel = None if sd is None else COVERAGE_FACTOR * sd / abs(value)
                 checks.append(Window(high=self.gain_sd_max_rel).check(
-                    f"gain_sd_{axis}", rel, "relative", "" if sd is not None else "the gain's sd is not estimable"))
+                    f"gain_U_{axis}", rel, "relative",
+                    f"expanded uncertainty U = {COVERAGE_FACTOR:g}u of the gain" if sd is not None
+                    else "the gain's uncertainty is not estimable"))
         for axis, b, sd in zip("xyz", cal.bias, q.bias_std, strict=True):
             if b is None:
                 continue
             checks.append(self.bias.check(f"bias_{axis}", b, unit))
             if self.bias_sd_max is not None:
                 checks.append(Window(high=self.bias_sd_max).check(
-                    f"bias_sd_{axis}", sd, unit, "" if sd is not None else "the bias sd is not estimable"))
+                    f"bias_U_{axis}", None if sd is None else COVERAGE_FACTOR * sd, unit,
+                    f"expanded uncertainty U = {COVERAGE_FACTOR:g}u of the bias" if sd is not None
+                    else "the bias's uncertainty is not estimable"))
         if self.cross_axis_max_rel is not None and cal.model.value == "full":
             K = np.asarray(cal.gain, dtype=float)
             worst = max(float(abs(K[i, j]) / math.sqrt(abs(K[i, i] * K[j, j])))

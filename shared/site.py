@@ -25,6 +25,8 @@ _SOMIGLIANA_K = 0.00193185265241
 _E2 = 0.00669437999013
 #: Free-air gradient of gravity, s^-2 (m/s^2 per metre of height).
 FREE_AIR_PER_S2 = 3.086e-6
+#: Standard uncertainty of that model at a site without a survey (m/s^2): the size of local anomalies.
+NORMAL_GRAVITY_SD_MPS2 = 3e-4
 
 
 def normal_gravity_mps2(latitude_deg: float, altitude_m: float = 0.0) -> float:

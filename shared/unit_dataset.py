@@ -30,6 +30,9 @@ class GyroDataset:
     #: Samples averaged into the first and last rows.
     still_counts: tuple[int, int] | None = None
     period_sd_s: float = 0.0
+    #: Raw sd per axis of the accelerometer and magnetometer columns (2, 6) in the still windows before and
+    #: after: the noise of the first and last rows' field means (the measured turn's uncertainty).
+    field_still_sd: FloatArray | None = None
 
 
 @dataclass(frozen=True)
@@ -42,6 +45,7 @@ class Stillness:
     gyro_mean: FloatArray  # (3,)
     gyro_sd: FloatArray  # (3,)
     accel_sd: FloatArray  # (3,)
+    samples: int = 0
 
 
 @dataclass(frozen=True)
@@ -88,6 +92,11 @@ class UnitDataset:
     timing: Timing | None = None
     #: Whether the device numbers its samples (None: not known).
     counter: bool | None = None
+    #: Per static pose, the raw sd per axis of the samples behind each mean (N, 3) and their count (N,):
+    #: the measured noise of every mean (None: not known, e.g. a dataset read from files).
+    accel_pose_sd: FloatArray | None = None
+    mag_pose_sd: FloatArray | None = None
+    pose_counts: FloatArray | None = None
 
     def files(self) -> dict[str, str]:
         """The report's dataset files: name -> CSV text."""

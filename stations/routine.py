@@ -237,15 +237,19 @@ DEFAULT_VERIFY_POSES_DEG = [[0.0, 20.0, 30.0], [0.0, 110.0, 30.0], [0.0, 110.0, 
 def default_routine(verify: bool = True) -> Routine:
     """The report's script: pan omitted (UK field inclination ~70 deg), roll -180:45:180, tilt -90:45:90,
     1 s means; then 180 deg rotations about x, y and z with 2 s stationary means; then (``verify``) the
-    verification of the written calibration at four poses the fit does not use (the report's Figures 5-6)."""
+    verification of the written calibration at four poses the fit does not use (the report's Figures 5-6).
+
+    The report turns z by the pan axis, about the vertical, where only the magnetometer sees the turn (its
+    field's horizontal part). Here z turns by the roll axis with the sensor on its side (tilt 90 deg), about
+    a horizontal axis, so gravity measures every rotation's real angle (eq. 7's ``r``)."""
     return Routine(
         name="madgwick-2010",
-        description="Madgwick 2010, section 6: 45-pose grid, then x, y, z rotations of 180 deg",
+        description="Madgwick 2010, section 6: 45-pose grid, then x, y, z rotations of 180 deg about horizontal axes",
         steps=[
             GridStep(),
             RotationStep(axis="x", gimbal_axis="roll", start_deg=-90, end_deg=90),
             RotationStep(axis="y", gimbal_axis="tilt", start_deg=-90, end_deg=90),
-            RotationStep(axis="z", gimbal_axis="pan", start_deg=-90, end_deg=90),
+            RotationStep(axis="z", gimbal_axis="roll", start_deg=-90, end_deg=90, pose=Pose(tilt_deg=90)),
         ],
         verify=VerifyPhase(poses_deg=DEFAULT_VERIFY_POSES_DEG) if verify else None,
     )

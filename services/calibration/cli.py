@@ -36,6 +36,13 @@ def register(sub: Any) -> None:
         g.add_argument(f"--{a}", type=Path, metavar="FILE", dest=f"file_{a}", help=f"rotation about {a}")
     g.add_argument("--angle-deg", type=float, default=180.0,
                    help="known rotation angle r, signed by the rotation direction (default 180)")
+    g.add_argument("--accel-mag", type=Path, metavar="FILE",
+                   help="the unit's static poses (accelMagData.csv; default: that file beside the gyro files): its "
+                        "accelerometer and magnetometer calibrations measure the angle each rotation really turned, "
+                        "which eq. 7 then uses instead of --angle-deg")
+    g.add_argument("--gravity", type=float, default=9.8, help="gravity for the --accel-mag fit (default 9.8)")
+    g.add_argument("--angle-sd-deg", type=float, default=0.3,
+                   help="the rig's accuracy of --angle-deg where no field can measure the turn (default 0.3)")
     g.add_argument("--period-s", type=float,
                    help="sampling period T in seconds (default: from the file's t_s column; refused if the two "
                         "disagree by more than 1 %%)")
@@ -134,14 +141,50 @@ def _period(path: Path, t_s: Any, given: float | None) -> float:
     return given
 
 
+def _field_calibrations(args: argparse.Namespace, first: Path) -> tuple[Any, Any, str]:
+    """The accelerometer's and magnetometer's calibrations that measure each rotation's real turn: fitted
+    from ``--accel-mag`` (or the unit's accelMagData.csv beside the gyro files), each with the full model
+    where its poses excite it, else the diagonal one; ``(None, None, why)`` without such a file."""
+    import numpy as np
+
+    from services.calibration.field import FieldFitter, FieldJob
+    from services.calibration.turn import FieldCalibration
+    from shared.calibration import gain_and_bias
+    from shared.datasets import ACCEL_MAG_FILE, COLUMNS, read_columns
+    from shared.records import SensorCalibration
+    from shared.sensor_model import GainModel, SensorKind
+
+    path = args.accel_mag
+    if path is None:
+        beside = first.parent / ACCEL_MAG_FILE
+        if not beside.exists():
+            return None, None, f"no --accel-mag and no {ACCEL_MAG_FILE} beside the gyro files"
+        path = beside
+    cals: list[Any] = []
+    for kind, m in ((SensorKind.ACCEL, args.gravity), (SensorKind.MAG, 1.0)):
+        raw = read_columns(path, COLUMNS[kind])
+        fitter = FieldFitter()
+        for model in (GainModel.FULL, GainModel.DIAGONAL):
+            (got,) = fitter.fit_outcomes([FieldJob(kind, np.asarray(raw, dtype=float), field=m, model=model)])
+            if isinstance(got.result, SensorCalibration) and got.direction_cov is not None:
+                K, b = gain_and_bias(got.result)
+                cals.append(FieldCalibration(K, b, model, got.direction_cov))
+                break
+        else:
+            cals.append(None)
+    return cals[0], cals[1], f"the turns measured with the calibrations fitted from {path}"
+
+
 def _run_gyro(args: argparse.Namespace) -> int:
     import numpy as np
 
     from services.calibration.evidence import rotation_checks
-    from services.calibration.gyro import GyroFitter, GyroJob, GyroRotation
+    from services.calibration.gyro import GyroFitter, GyroJob, rate_noise
+    from services.calibration.rotations import RigAccuracy, eq7_rotations
     from shared.datasets import COLUMNS, read_optional_columns
     from shared.limits import Limits
     from shared.sensor_model import GainModel, SensorKind
+    from shared.unit_dataset import GyroDataset
 
     files: dict[int, Path] = {ax: f for a, ax in _AXES.items() if (f := getattr(args, f"file_{a}"))}
     if args.file is not None:
@@ -154,27 +197,32 @@ def _run_gyro(args: argparse.Namespace) -> int:
         raise ConfigError(f"--angle-deg {args.angle_deg:g}: expected the non-zero angle the rotation turned")
     product = _product(args.limits)
     limits = product.limits() if product is not None else Limits()
-    rotations = {}
-    fields: dict[int, tuple[Any, float]] = {}
+    datasets: dict[int, GyroDataset] = {}
     for ax, f in files.items():
         table = read_optional_columns(f, COLUMNS[SensorKind.GYRO],
                                       ("t_s", "n_averaged", "ax", "ay", "az", "mx", "my", "mz"))
         gyro = np.column_stack([table[c] for c in COLUMNS[SensorKind.GYRO]])
         counts = table.get("n_averaged")
         still = (int(counts[0]), int(counts[-1])) if counts is not None and counts[0] > 1 else None
-        rotations[ax] = GyroRotation(gyro, args.angle_deg, _period(f, table.get("t_s"), args.period_s),
-                                     still_counts=still)
         names = ("ax", "ay", "az", "mx", "my", "mz")
-        fields[ax] = (np.column_stack([table[c] for c in names]) if all(c in table for c in names) else None,
-                      args.angle_deg)
+        field_rows = np.column_stack([table[c] for c in names]) if all(c in table for c in names) else None
+        datasets[ax] = GyroDataset(axis=ax, raw=gyro, angle_deg=args.angle_deg,
+                                   period_s=_period(f, table.get("t_s"), args.period_s), noise_sd=rate_noise(gyro),
+                                   field_raw=field_rows, still_counts=still)
+    accel, mag, source = _field_calibrations(args, next(iter(files.values())))
+    rotations, turns = eq7_rotations(datasets, accel, mag, RigAccuracy(args.angle_sd_deg, args.angle_sd_deg))
     job = GyroJob(rotations, model=GainModel(args.model), raw_range=_raw_range(args.raw_range))
     result = GyroFitter().fit([job])[0]
-    checks = rotation_checks(fields, None, None, limits.checks)
+    checks = rotation_checks(turns, {a: d.angle_deg for a, d in datasets.items()}, limits.checks)
+    if accel is None:
+        source = f"{source}: the turns measured from the field's trace alone, less precisely"
+    result = result if not hasattr(result, "quality") else result.model_copy(
+        update={"quality": result.quality.model_copy(update={"note": f"{result.quality.note}; {source}"})})
     return _report(_rated(result, limits.gyro, checks), args.json, product)
 
 
 def _report(result: Any, as_json: bool, product: Any) -> int:
-    from shared.records import FitFailure, Verdict, nan_to_none
+    from shared.records import COVERAGE_FACTOR, FitFailure, Verdict, nan_to_none
 
     if isinstance(result, FitFailure):
         if as_json:
@@ -192,6 +240,8 @@ def _report(result: Any, as_json: bool, product: Any) -> int:
             "output_unit": result.output_unit,
             "rms": q.rms, "max_abs_residual": q.max_abs_residual, "residual_unit": q.residual_unit,
             "gain_std": nan_to_none(q.gain_std), "bias_std": nan_to_none(q.bias_std),
+            "coverage_factor": COVERAGE_FACTOR,
+            "uncertainty_budget": [t.model_dump() for t in q.uncertainty_budget],
             "status": q.solver_status, "iterations": q.iterations, "n_samples": q.n_samples,
             "verdict": verdict.value, "checks": [c.model_dump() for c in result.checks],
             "product": product.name if product is not None else None,

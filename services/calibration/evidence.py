@@ -15,9 +15,9 @@ from services.calibration.crosscheck import (
     describe_rotation,
     pose_consistency,
     predicted_gravity,
-    rotation_angle,
     wrap_deg,
 )
+from services.calibration.turn import MeasuredTurn
 from shared.kinematics import mounting_matrix
 from shared.limits import CheckLimits, Window, not_done
 from shared.records import LimitCheck, SensorCalibration, SensorResult
@@ -34,36 +34,31 @@ def calibration_of(result: SensorResult) -> Calibration | None:
     return as_gain_matrix(np.asarray(result.gain, dtype=float)), np.asarray(bias, dtype=float)
 
 
-def rotation_checks(rotations: Mapping[int, tuple[np.ndarray | None, float]], accel: Calibration | None,
-                    mag: Calibration | None, limits: CheckLimits) -> list[LimitCheck]:
-    """``rotation_angle_<axis>``: the angle turned (measured by accelerometer or magnetometer) minus the
-    commanded ``r`` of eq. 7, per rotation; ``rotations`` maps axis -> (accel+mag rows or None, r)."""
+def rotation_checks(turns: Mapping[int, MeasuredTurn | str], commanded: Mapping[int, float],
+                    limits: CheckLimits) -> list[LimitCheck]:
+    """``rotation_angle_<axis>``, the rig's check: the angle each rotation really turned (measured by the
+    accelerometer or the magnetometer, ``rotations.py``) minus the angle the routine commanded. Eq. 7 uses the
+    measured angle, so a servo off by more than the limit no longer corrupts the gain: it says the rig needs
+    its servos seen to (every unit of the run fails it together)."""
     out = []
     tol = limits.rotation_angle_max_error_deg
-    for axis, (field_rows, commanded) in sorted(rotations.items()):
+    for axis, got in sorted(turns.items()):
         name = f"rotation_angle_{AXES[axis]}"
-        if field_rows is None:
-            out.append(not_done(name, "the rotation dataset has no accelerometer and magnetometer columns "
-                                      "(ax..mz), so the angle actually turned cannot be measured", "deg"))
-            continue
-        got = rotation_angle(field_rows, axis, accel, mag)
+        r = commanded[axis]
         if isinstance(got, str):
-            out.append(not_done(name, got, "deg"))
+            out.append(not_done(name, f"the turn could not be measured: {got}", "deg"))
             continue
         # A full turn of 360 deg leaves the field where it was: compare the unwrapped angle itself.
-        error = got.angle_deg - commanded if abs(commanded) >= 180 else wrap_deg(got.angle_deg - commanded)
-        # The limit holds for a field wholly perpendicular to the axis. A field only partly so (the Earth
-        # field's horizontal part, 0.34 of it at 70 deg inclination) turns on a smaller circle, where the
-        # same calibration error (cross-axis terms a diagonal model leaves out) moves the angle 1/share as
-        # much: the limit is divided by the share. Without the unit's calibration (a file alone) the
-        # measurement is itself uncertain: it is widened by 3 sd.
-        band = tol / got.perpendicular + (3 * got.sd_deg if np.isfinite(got.sd_deg) else 0.0)
-        sd = f", sd {got.sd_deg:.2f} deg" if got.sd_deg else ""
-        sd += f"; limit {band:.2f} deg" if band != tol else ""
+        error = got.angle_deg - r if abs(r) >= 180 else wrap_deg(got.angle_deg - r)
+        # The limit holds for a field wholly perpendicular to the axis; a field only partly so (the Earth
+        # field's horizontal part) turns on a smaller circle, where the same calibration error moves the
+        # angle 1/share as much; the measurement's own uncertainty widens it by 3 sd.
+        band = tol / got.share + 3 * got.sd_deg
         out.append(Window(low=-band, high=band).check(
             name, error, "deg",
-            f"turned {got.angle_deg:.2f} deg by the {got.sensor} ({got.method}{sd}; {got.perpendicular:.2f} of "
-            f"the field perpendicular to the axis) against {commanded:.2f} deg commanded"))
+            f"the rig's rotation: turned {got.angle_deg:.3f} deg by the {got.sensor} (sd {got.sd_deg:.3f} deg; "
+            f"{got.share:.2f} of the field perpendicular to the axis) against {r:.2f} deg commanded; limit "
+            f"{band:.2f} deg. Eq. 7 used the measured angle; a servo out of this limit needs service"))
     return out
 
 

@@ -22,7 +22,9 @@ import numpy as np
 from services.calibration._checks import check_pose_count, check_samples, excitation, unexcited
 from services.calibration._ellipsoid import ellipsoid_guess
 from services.calibration._stacked import StackedSolver
-from services.calibration._uncertainty import field_jacobian, field_residuals, parameter_std
+from services.calibration._uncertainty import field_jacobian, field_residuals
+from services.calibration.budget import record_std, record_terms
+from services.calibration.field_budget import field_budget
 from shared.errors import FitRefusedError
 from shared.limits import Limits, rate
 from shared.records import FitFailure, FitQuality, SensorCalibration, Verdict
@@ -39,6 +41,21 @@ N_PARAMS = {GainModel.DIAGONAL: 6, GainModel.FULL: 9}
 _OFF_DIAGONAL = ((0, 1), (0, 2), (1, 2))
 #: Largest factor by which a fitted gain may differ from the closed-form guess before it is degenerate.
 MAX_GAIN_MOVE = 5.0
+
+
+def check_pose_noise(job: FieldJob, what: str) -> None:
+    """Per-pose noise, where given, matches the poses: a spread and a count for every one."""
+    if not (np.isfinite(job.field_sd) and job.field_sd >= 0):
+        raise FitRefusedError(f"{what}: field magnitude uncertainty {job.field_sd}; expected a finite sd >= 0")
+    if (job.pose_sd is None) != (job.pose_n is None):
+        raise FitRefusedError(f"{what}: per-pose noise needs both the samples' sd and their count; got one")
+    if job.pose_sd is None or job.pose_n is None:
+        return
+    sd, n = np.asarray(job.pose_sd, dtype=float), np.asarray(job.pose_n, dtype=float)
+    if sd.shape != np.shape(job.raw) or n.shape != (len(job.raw),) or not (np.all(np.isfinite(sd)) and
+                                                                          np.all(sd >= 0) and np.all(n >= 1)):
+        raise FitRefusedError(f"{what}: per-pose noise of shape {sd.shape} and counts {n.shape}; expected a finite "
+                              f"sd >= 0 per axis and a count >= 1 for each of the {len(job.raw)} poses")
 
 
 def pose_bucket(n: int) -> int:
@@ -58,6 +75,14 @@ class FieldJob:
     raw_range: tuple[float, float] | None = None
     #: Optional initial guess ``(K, b)`` (report section 5); by default the closed-form ellipsoid fit.
     initial: tuple[FloatArray, FloatArray] | None = None
+    #: Per pose, the raw samples' standard deviation per axis (N, 3) and how many were averaged (N,): the
+    #: noise of every mean, measured. Without them the noise is estimated from the residuals.
+    pose_sd: FloatArray | None = None
+    pose_n: FloatArray | None = None
+    #: Standard uncertainty of ``m`` (output units) and where it comes from (the site's gravity model, a
+    #: survey, the magnetometer's normalisation).
+    field_sd: float = 0.0
+    field_source: str = "the field magnitude given, taken as exact"
 
     @property
     def m(self) -> float:
@@ -141,15 +166,20 @@ class FieldFitter:
 
     def fit(self, jobs: Sequence[FieldJob]) -> list[SensorCalibration | FitFailure]:
         """Fit every job; each gets a calibration (PASS or FAIL) or a failure with its reason."""
-        out: list[SensorCalibration | FitFailure | None] = [None] * len(jobs)
+        return [o.result for o in self.fit_outcomes(jobs)]
+
+    def fit_outcomes(self, jobs: Sequence[FieldJob]) -> list[FieldOutcome]:
+        """``fit``, with each calibration's parameter covariance (``FieldOutcome``)."""
+        out: list[FieldOutcome | None] = [None] * len(jobs)
         groups: dict[tuple[GainModel, int], list[int]] = {}
         for i, job in enumerate(jobs):
             what = f"{job.sensor.value} dataset"
             try:
                 check_samples(np.asarray(job.raw, dtype=float), what, job.raw_range)
                 check_pose_count(len(job.raw), N_PARAMS[job.model], what)
+                check_pose_noise(job, what)
             except FitRefusedError as exc:
-                out[i] = FitFailure(sensor=job.sensor, model=job.model, reason=str(exc))
+                out[i] = FieldOutcome(FitFailure(sensor=job.sensor, model=job.model, reason=str(exc)), None)
                 continue
             groups.setdefault((job.model, pose_bucket(len(job.raw))), []).append(i)
         for (model, n_b), members in groups.items():
@@ -157,9 +187,7 @@ class FieldFitter:
                 out[i] = result
         return [o for o in out if o is not None]
 
-    def _fit_group(
-        self, model: GainModel, n_b: int, jobs: list[FieldJob]
-    ) -> list[SensorCalibration | FitFailure]:
+    def _fit_group(self, model: GainModel, n_b: int, jobs: list[FieldJob]) -> list[FieldOutcome]:
         B = len(jobs)
         raw = np.empty((B, n_b, 3))
         w = np.zeros((B, n_b))
@@ -169,9 +197,15 @@ class FieldFitter:
             raw[j, n:] = job.raw[0]  # padding: a real pose with zero weight keeps every norm finite
             w[j, :n] = 1.0
         m = np.array([job.m for job in jobs])
-        results: list[SensorCalibration | FitFailure | None] = [None] * B
+        results: list[FieldOutcome | None] = [None] * B
         ratio, directions = excitation(raw, w)
         K0, b0, on_ellipsoid = ellipsoid_guess(raw, w, m, model)
+        if model is GainModel.FULL and not np.all(on_ellipsoid):
+            # Poses along the axes alone leave the full quadric undetermined: start such units from the
+            # diagonal fit, so that the cross-axis check names what is missing.
+            Kd, bd, ok_d = ellipsoid_guess(raw, w, m, GainModel.DIAGONAL)
+            redo = ~on_ellipsoid & ok_d
+            K0[redo], b0[redo], on_ellipsoid[redo] = Kd[redo], bd[redo], True
         for j, job in enumerate(jobs):
             if job.initial is not None:
                 Kj = np.asarray(job.initial[0], dtype=float)
@@ -188,15 +222,21 @@ class FieldFitter:
                     "many orientations. Check that the sensor was still at every pose and that no pose is "
                     "an outlier."
                 )
+            if refusal is None and model is GainModel.FULL:
+                n = len(job.raw)
+                J0 = field_jacobian(raw[j:j + 1, :n], K0[j:j + 1], b0[j:j + 1], model)[0]
+                why = unexcited_cross_axis(J0, model, what)
+                refusal = FitRefusedError(why) if why is not None else None
             if refusal is not None:
-                results[j] = FitFailure(sensor=job.sensor, model=model, reason=str(refusal))
+                results[j] = FieldOutcome(FitFailure(sensor=job.sensor, model=model, reason=str(refusal)), None)
         live = [j for j in range(B) if results[j] is None]
         if live:
             sol = self._solve(model, n_b, raw[live], w[live], m[live], K0[live], b0[live])
             for k, j in enumerate(live):
                 got = sol[k]
                 results[j] = (
-                    FitFailure(sensor=jobs[j].sensor, model=model, reason=f"{jobs[j].sensor.value} dataset: {got}")
+                    FieldOutcome(FitFailure(sensor=jobs[j].sensor, model=model,
+                                            reason=f"{jobs[j].sensor.value} dataset: {got}"), None)
                     if isinstance(got, str) else self._record(jobs[j], *got)
                 )
         return [r for r in results if r is not None]
@@ -204,13 +244,12 @@ class FieldFitter:
     def _solve(
         self, model: GainModel, n_b: int, raw: FloatArray, w: FloatArray, m: FloatArray,
         K0: FloatArray, b0: FloatArray,
-    ) -> list[tuple[FloatArray, FloatArray, FloatArray, FloatArray, str, int] | str]:
+    ) -> list[tuple[FloatArray, FloatArray, FloatArray, str, int] | str]:
         theta0, params, scaling = normalise(raw, w, m, K0, b0, model)
         sol = self.solver(model, n_b).solve(theta0, params)
         K, b = denormalise(sol.theta, scaling, model)
         resid = field_residuals(raw, K, b, m)
-        std = parameter_std(field_jacobian(raw, K, b, model), resid, w)
-        out: list[tuple[FloatArray, FloatArray, FloatArray, FloatArray, str, int] | str] = []
+        out: list[tuple[FloatArray, FloatArray, FloatArray, str, int] | str] = []
         # Eq. 6 has the trap K -> 0, |b| = m that zeroes every residual; a gain that ends far from the
         # closed-form guess (Kt = 1) has fallen into it.
         drift = np.abs(sol.theta[:, :3])
@@ -225,32 +264,71 @@ class FieldFitter:
                     "not describe one field seen from many orientations. Check the sensor and the poses."
                 )
             else:
-                n = int(w[j].sum())
                 # The unit's own solve: its batch's status and iterations, or its own if solved alone.
-                out.append((K[j], b[j], resid[j, :n], std[j], str(sol.status[j]), int(sol.iterations[j])))
+                out.append((K[j], b[j], resid[j], str(sol.status[j]), int(sol.iterations[j])))
         return out
 
     def _record(
-        self, job: FieldJob, K: FloatArray, b: FloatArray, residuals: FloatArray, std: FloatArray,
-        status: str, iterations: int,
-    ) -> SensorCalibration:
+        self, job: FieldJob, K: FloatArray, b: FloatArray, residuals: FloatArray, status: str, iterations: int,
+    ) -> FieldOutcome:
         model = job.model
+        raw = np.asarray(job.raw, dtype=float)
+        n = len(raw)
+        residuals = residuals[:n]
+        J = field_jacobian(raw[None], K[None], b[None], model)[0]
+        refusal = unexcited_cross_axis(J, model, f"{job.sensor.value} dataset")
+        if refusal is not None:
+            return FieldOutcome(FitFailure(sensor=job.sensor, model=model, reason=refusal), None)
+        budget = field_budget(J, residuals, raw, K, b, model, job.m, job.field_sd, job.field_source,
+                              job.pose_sd, job.pose_n)
         rms = float(np.sqrt(np.mean(residuals**2)))
         max_abs = float(np.max(np.abs(residuals)))
         gain: list[float | None] | list[list[float]]
-        gain_std: list[float | None] | list[list[float | None]]
-        if model is GainModel.DIAGONAL:
-            gain, gain_std = np.diag(K).tolist(), std[:3].tolist()
-        else:
-            gain, gain_std = K.tolist(), _gains_np(std[None, :6], model)[0].tolist()
+        gain = np.diag(K).tolist() if model is GainModel.DIAGONAL else K.tolist()
+        gain_std, bias_std = record_std(budget.terms, model)
+        note = "" if n > N_PARAMS[model] else "as many poses as parameters: the uncertainty cannot be estimated (NaN)"
         quality = FitQuality(
-            n_samples=len(residuals), rms=rms, max_abs_residual=max_abs, gain_std=gain_std,
-            bias_std=std[-3:].tolist(), solver_status=status, iterations=iterations,
-            residual_unit=OUTPUT_UNITS[job.sensor],
-            note="" if len(residuals) > N_PARAMS[model]
-            else "as many poses as parameters: the uncertainty cannot be estimated (NaN)",
+            n_samples=n, rms=rms, max_abs_residual=max_abs, gain_std=gain_std,
+            bias_std=bias_std, solver_status=status, iterations=iterations,
+            residual_unit=OUTPUT_UNITS[job.sensor], note=note,
+            uncertainty_budget=record_terms(budget.terms, model),
         )
-        return rate(SensorCalibration(
+        return FieldOutcome(rate(SensorCalibration(
             sensor=job.sensor, model=model, gain=gain, bias=b.tolist(), bias_raw=bias_raw(K, b).tolist(),
             output_unit=OUTPUT_UNITS[job.sensor], quality=quality, verdict=Verdict.PASS,
-        ), self._limits.sensor(job.sensor))
+        ), self._limits.sensor(job.sensor)), budget.direction_cov)
+
+
+#: Largest variance inflation of a cross-axis term (its variance from the poses against that of an
+#: orthogonal design of the same size) before the poses are said not to excite it: 20x the sd.
+MAX_CROSS_AXIS_INFLATION = 400.0
+
+
+def unexcited_cross_axis(J: FloatArray, model: GainModel, what: str) -> str | None:
+    """Why the full model cannot be fitted from these poses, or None: its cross-axis terms need the field
+    between two axes at some poses (a routine of poses along the axes alone leaves them unobservable)."""
+    if model is not GainModel.FULL:
+        return None
+    norms = np.linalg.norm(J, axis=0)
+    if np.any(norms == 0):
+        inflation = np.full(J.shape[1], np.inf)
+    else:
+        Jn = J / norms
+        inflation = np.diag(np.linalg.pinv(Jn.T @ Jn))
+    worst = 3 + int(np.argmax(inflation[3:6]))
+    if inflation[worst] <= MAX_CROSS_AXIS_INFLATION:
+        return None
+    i, j = _OFF_DIAGONAL[worst - 3]
+    return (f"{what}: the poses do not excite the cross-axis term K_{'xyz'[i]}{'xyz'[j]} of the full model (its "
+            f"variance is {inflation[worst]:.0f}x that of a balanced design, over {MAX_CROSS_AXIS_INFLATION:g}): "
+            f"it needs poses with the field between the {'xyz'[i]} and {'xyz'[j]} axes. Add such poses (the "
+            "report's 45-pose grid has them), or fit the diagonal model.")
+
+
+@dataclass(frozen=True)
+class FieldOutcome:
+    """A fit's result and, for a calibration, the covariance of its parameters from the terms random between
+    poses (theta order: diagonal gains, off-diagonal gains, bias), for the measured gyro turns."""
+
+    result: SensorCalibration | FitFailure
+    direction_cov: FloatArray | None

@@ -43,6 +43,8 @@ import numpy as np
 
 from services.calibration._checks import AXES, check_gyro_rotation, check_samples
 from services.calibration._stacked import StackedSolver
+from services.calibration.budget import record_std, record_terms
+from services.calibration.gyro_budget import RotationInputs, bias_curvature, gyro_budget
 from shared.errors import FitRefusedError
 from shared.limits import Limits, rate
 from shared.records import FitFailure, FitQuality, SensorCalibration, Verdict
@@ -64,6 +66,14 @@ class GyroRotation:
     #: Raw samples averaged into the first and last rows ``(n0, n1)``; None when not known (a file that
     #: holds only the means), and then the means' noise is left out of the uncertainty (the note says so).
     still_counts: tuple[int, int] | None = None
+    #: Standard uncertainty of ``angle_deg`` and where the angle comes from (measured against a field, or
+    #: commanded with the rig's stated accuracy).
+    angle_sd_deg: float = 0.0
+    angle_source: str = "as given, taken as exact"
+    #: The axis the rotation turned about, in the sensor frame (unit vector), where it was measured, and
+    #: its direction's standard uncertainty (rad); None: the sensor axis itself, to ``axis_sd_rad``.
+    axis_vector: FloatArray | None = None
+    axis_sd_rad: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -73,6 +83,9 @@ class GyroJob:
     rotations: Mapping[int, GyroRotation]
     model: GainModel = GainModel.DIAGONAL
     raw_range: tuple[float, float] | None = None
+    #: The bias over the run: still means' times (s), raw means (W, 3) and their noise (W, 3), for the
+    #: curvature eq. 8's straight line leaves out (``gyro_budget.bias_curvature``); None: not known.
+    bias_track: tuple[FloatArray, FloatArray, FloatArray] | None = None
 
 
 def interpolated_bias(raw: FloatArray) -> FloatArray:
@@ -126,17 +139,6 @@ def eq7_objective() -> ca.Function:
     return ca.Function("eq7", [kt, p], [(1 - integral) ** 2])
 
 
-def full_objective() -> ca.Function:
-    """``sum_a |r_a e_a - K S_a|^2 / r_a^2`` with ``K = k_s Kt``; parameters ``S`` (9), ``r`` (3), ``k_s``."""
-    kt = ca.SX.sym("Kt", 9)
-    p = ca.SX.sym("p", 13)
-    K = ca.reshape(kt, 3, 3) * p[12]
-    S = ca.reshape(p[:9], 3, 3)
-    r = p[9:12]
-    err = (ca.diag(r) - K @ S) @ ca.diag(1 / r)
-    return ca.Function("gyro_full", [kt, p], [ca.sumsqr(err)])
-
-
 @dataclass
 class _Axis:
     job: int
@@ -146,6 +148,14 @@ class _Axis:
     ubar: FloatArray
     integral: FloatArray  # S: T sum_t (u_t - ubar_t), all three axes, raw counts * s
     integral_sd: FloatArray  # sd of S per axis from the sample noise (integral_sd)
+    noise: FloatArray  # white-noise sd per raw sample and axis
+
+
+def _axis_vector(a: _Axis) -> FloatArray:
+    if a.rotation.axis_vector is not None:
+        return np.asarray(a.rotation.axis_vector, dtype=float)
+    e: FloatArray = np.eye(3)[a.axis]
+    return e
 
 
 class GyroFitter:
@@ -154,7 +164,6 @@ class GyroFitter:
     def __init__(self, limits: Limits | None = None) -> None:
         self._limits = limits or Limits()
         self.axis_solver = StackedSolver(eq7_objective())
-        self._full_solver: StackedSolver | None = None
 
     def fit(self, jobs: Sequence[GyroJob]) -> list[SensorCalibration | FitFailure]:
         failures: dict[int, str] = {}
@@ -226,7 +235,7 @@ class GyroFitter:
             integral = rot.period_s * (raw - ubar).sum(axis=0)
             noise = rate_noise(raw) if rot.noise_sd is None else np.asarray(rot.noise_sd, dtype=float)
             sd_S = integral_sd(noise, len(raw), rot.period_s, rot.still_counts)
-            out.append(_Axis(i, axis, rot, raw, ubar, integral, sd_S))
+            out.append(_Axis(i, axis, rot, raw, ubar, integral, sd_S, noise))
         return out
 
     def _solve_axes(self, group: list[_Axis]) -> tuple[list[float], np.ndarray, np.ndarray, np.ndarray]:
@@ -244,23 +253,18 @@ class GyroFitter:
     def _solve_full(
         self, jobs: list[int], axes: list[_Axis]
     ) -> tuple[dict[int, FloatArray | None], dict[int, tuple[str, int]]]:
-        if self._full_solver is None:
-            self._full_solver = StackedSolver(full_objective())
-        params, theta0, scales = [], [], []
+        """``K S = D`` (module doc) with ``D = [r_a n_a]``: nine equations in nine unknowns, solved exactly."""
+        gains: dict[int, FloatArray | None] = {}
+        solves: dict[int, tuple[str, int]] = {}
         for i in jobs:
             mine = sorted((a for a in axes if a.job == i), key=lambda a: a.axis)
             S = np.column_stack([a.integral for a in mine])
-            r = np.array([a.rotation.angle_deg for a in mine])
-            k_s = float(np.mean(np.abs(r) / np.abs(np.diag(S))))
-            params.append(np.r_[S.ravel(order="F"), r, k_s])
-            theta0.append(np.diag(np.sign(r / np.diag(S))).ravel(order="F"))
-            scales.append(k_s)
-        sol = self._full_solver.solve(np.vstack(theta0), np.vstack(params))
-        gains = {
-            i: (sol.theta[j].reshape(3, 3, order="F") * scales[j] if sol.converged[j] else None)
-            for j, i in enumerate(jobs)
-        }
-        return gains, {i: (str(sol.status[j]), int(sol.iterations[j])) for j, i in enumerate(jobs)}
+            D = np.column_stack([a.rotation.angle_deg * _axis_vector(a) for a in mine])
+            if np.linalg.cond(S) > 1e8:
+                gains[i], solves[i] = None, ("singular", 0)
+                continue
+            gains[i], solves[i] = np.asarray(np.linalg.solve(S.T, D.T).T, dtype=float), ("closed_form", 0)
+        return gains, solves
 
     def _record(
         self, job: GyroJob, mine: list[_Axis], gains: dict[tuple[int, int], float], K: FloatArray | None,
@@ -268,49 +272,80 @@ class GyroFitter:
     ) -> SensorCalibration:
         stationary = np.vstack([np.vstack([a.raw[0], a.raw[-1]]) for a in mine])
         bias_raw = stationary.mean(axis=0)
+        model = GainModel.DIAGONAL if K is None else GainModel.FULL
         gain: list[float | None] | list[list[float]]
-        gain_std: list[float | None] | list[list[float | None]]
         if K is None:
             diag: list[float | None] = [gains.get((mine[0].job, ax)) for ax in range(3)]
-            residuals = []
-            stds: list[float | None] = [float("nan")] * 3
-            for a in mine:
-                k = gains[(a.job, a.axis)]
-                residuals.append(k * a.integral[a.axis] - a.rotation.angle_deg)  # final angle minus r
-                # k = r / S (eq. 7), so sd(k)/|k| combines sd(S)/|S| and sd(T)/T (module doc).
-                rel_S = a.integral_sd[a.axis] / abs(a.integral[a.axis])
-                rel_T = a.rotation.period_sd_s / a.rotation.period_s
-                stds[a.axis] = abs(k) * float(np.hypot(rel_S, rel_T))
-            gain, gain_std = diag, stds
-            bias = [None if d is None else d * bias_raw[ax] for ax, d in enumerate(diag)]
+            residuals = [gains[(a.job, a.axis)] * a.integral[a.axis] - a.rotation.angle_deg for a in mine]
+            K_used = np.diag([0.0 if d is None else d for d in diag])
+            gain = diag
+            bias: list[float | None] = [None if d is None else d * bias_raw[ax] for ax, d in enumerate(diag)]
         else:
             S = np.column_stack([a.integral for a in mine])
-            r = np.array([a.rotation.angle_deg for a in mine])
-            residuals = list((K @ S - np.diag(r)).ravel())
-            S_inv = np.linalg.inv(S)
-            sd_S = np.column_stack([a.integral_sd for a in mine])  # sd of S[k, l], independent entries
-            # dK = -K dS S^-1 (from K S = diag(r)): the noise of every S[k, l] to first order.
-            var = np.einsum("ik,lj,kl->ij", K**2, S_inv**2, sd_S**2)
-            # A relative period error e_l scales column l of S; with K S = diag(r) (9 equations, 9
-            # unknowns) that scales row l of K by (1 - e_l), whether the rotations share a clock or not.
-            rel_period = np.array([a.rotation.period_sd_s / a.rotation.period_s for a in mine])
-            var = var + (K * rel_period[:, None]) ** 2
-            gain, gain_std = K.tolist(), np.sqrt(var).tolist()
+            D = np.column_stack([a.rotation.angle_deg * _axis_vector(a) for a in mine])
+            residuals = list((K @ S - D).ravel())
+            K_used = K
+            gain = K.tolist()
             bias = (K @ bias_raw).tolist()
+        terms = gyro_budget(K_used, [_inputs(a) for a in mine], bias_raw, _bias_sem(mine), _period_rel(mine),
+                            _curvature(job), model)
+        gain_std, bias_std = record_std(terms, model)
+        if K is None:  # an axis not fitted has no uncertainty either
+            gain_std = [sd if d is not None else None  # type: ignore[assignment]
+                        for sd, d in zip(gain_std, gain, strict=True)]
+            bias_std = [sd if d is not None else None for sd, d in zip(bias_std, bias, strict=True)]
         res = np.asarray(residuals, dtype=float)
         rms = float(np.sqrt(np.mean(res**2)))
         max_abs = float(np.max(np.abs(res)))
-        note = "bias from the stationary means; it drifts, so its uncertainty is not estimated (NaN)"
+        note = ("bias: the mean over the rotations' still windows (it drifts: see the still checks); eq. 7's r: "
+                + "; ".join(f"{AXES[a.axis]} {a.rotation.angle_source}" for a in mine))
         unknown = [AXES[a.axis] for a in mine if a.rotation.still_counts is None]
         if unknown:
             note += (f"; gain_std leaves out the noise of the stationary means of rotation(s) {', '.join(unknown)} "
                      "(the number of samples averaged into them is not known), so it understates the uncertainty")
         quality = FitQuality(
             n_samples=int(sum(len(a.raw) for a in mine)), rms=rms, max_abs_residual=max_abs,
-            gain_std=gain_std, bias_std=[float("nan")] * 3, solver_status=status, iterations=iterations,
-            residual_unit="deg (final integrated angle minus target)", note=note,
+            gain_std=gain_std, bias_std=bias_std, solver_status=status, iterations=iterations,
+            residual_unit="deg (final integrated angle minus r)", note=note,
+            uncertainty_budget=record_terms(terms, model),
         )
         return rate(SensorCalibration(
             sensor=SensorKind.GYRO, model=job.model, gain=gain, bias=bias, bias_raw=bias_raw.tolist(),
             output_unit=OUTPUT_UNITS[SensorKind.GYRO], quality=quality, verdict=Verdict.PASS,
         ), self._limits.gyro)
+
+
+def _inputs(a: _Axis) -> RotationInputs:
+    rot = a.rotation
+    return RotationInputs(
+        axis=a.axis, S=a.integral, S_noise_sd=a.integral_sd, r_deg=rot.angle_deg, r_sd_deg=rot.angle_sd_deg,
+        r_source=rot.angle_source, n=_axis_vector(a), n_sd_rad=rot.axis_sd_rad,
+        duration_s=(len(a.raw) - 2) * rot.period_s, rows=len(a.raw) - 2, period_s=rot.period_s,
+        quantised=np.asarray(a.noise < 0.5) & _integer_counts(a.raw))
+
+
+def _integer_counts(raw: FloatArray) -> bool:
+    """Whether the rotation samples are an ADC's whole counts (then a quiet sensor's step is not dithered)."""
+    inner = raw[1:-1]
+    return bool(np.all(inner == np.round(inner)))
+
+
+def _bias_sem(mine: list[_Axis]) -> FloatArray:
+    """Noise of the raw bias, the mean of every still mean: ``sd sqrt(sum_j 1/n_j) / W`` per axis."""
+    total = np.zeros(3)
+    for a in mine:
+        counts = a.rotation.still_counts or (1, 1)
+        total = total + a.noise**2 * (1 / counts[0] + 1 / counts[1])
+    return np.asarray(np.sqrt(total) / (2 * len(mine)), dtype=float)
+
+
+def _period_rel(mine: list[_Axis]) -> float:
+    """The rotations share the unit's clock: the largest relative period uncertainty among them."""
+    return max(a.rotation.period_sd_s / a.rotation.period_s for a in mine)
+
+
+def _curvature(job: GyroJob) -> FloatArray | None:
+    if job.bias_track is None:
+        return None
+    t, means, sems = job.bias_track
+    return bias_curvature(t, means, sems)

@@ -252,10 +252,10 @@ class RunAssembler:
             if r is not None and len(x) >= 2:
                 still.append(Stillness(segment=seg.index, kind=seg.kind.value, mid_seq=(r.first_seq + r.end_seq) / 2,
                                        gyro_mean=x[:, 3:6].mean(axis=0), gyro_sd=x[:, 3:6].std(axis=0, ddof=1),
-                                       accel_sd=x[:, 0:3].std(axis=0, ddof=1)))
+                                       accel_sd=x[:, 0:3].std(axis=0, ddof=1), samples=len(x)))
 
         as_static = _still_as_static_steps(run.started)
-        poses, accel, mag = [], [], []
+        poses, accel, mag, accel_sd, mag_sd, counts = [], [], [], [], [], []
         for seg in segs:
             window = seg.kind in (SegmentKind.STILL_BEFORE, SegmentKind.STILL_AFTER) and seg.step in as_static
             if seg.kind is not SegmentKind.STATIC and not window:
@@ -272,6 +272,10 @@ class RunAssembler:
             poses.append([seg.pose.pan_deg, seg.pose.roll_deg, seg.pose.tilt_deg])
             accel.append(x[:, 0:3].mean(axis=0))
             mag.append(x[:, 6:9].mean(axis=0))
+            spread = x[:, 0:9].std(axis=0, ddof=1) if len(x) >= 2 else np.full(9, np.nan)
+            accel_sd.append(spread[0:3])
+            mag_sd.append(spread[6:9])
+            counts.append(len(x))
         gyro: dict[int, GyroDataset] = {}
         by_step: dict[int, dict[SegmentKind, Segment]] = {}
         for seg in segs:
@@ -306,12 +310,16 @@ class RunAssembler:
                 noise_sd=still_dev.std(axis=0, ddof=1),
                 field_raw=np.vstack([xb[:, f].mean(axis=0), xr[:, f], xa[:, f].mean(axis=0)]).astype(float),
                 still_counts=(len(xb), len(xa)), period_sd_s=timing.measured_sd_s or 0.0,
+                field_still_sd=np.vstack([xb[:, f].std(axis=0, ddof=1), xa[:, f].std(axis=0, ddof=1)]),
             )
         return UnitDataset(
             unit_serial=info.unit_serial, slot=slot, poses_deg=np.asarray(poses, dtype=float).reshape(-1, 3),
             accel=np.asarray(accel, dtype=float).reshape(-1, 3), mag=np.asarray(mag, dtype=float).reshape(-1, 3),
             gyro=gyro, rate_hz=info.rate_hz, ranges=ranges, problems=problems,
             mounting_deg=run.started.mounting_deg, stillness=tuple(still), timing=timing, counter=info.counter,
+            accel_pose_sd=np.asarray(accel_sd, dtype=float).reshape(-1, 3),
+            mag_pose_sd=np.asarray(mag_sd, dtype=float).reshape(-1, 3),
+            pose_counts=np.asarray(counts, dtype=float),
         )
 
 

@@ -7,13 +7,16 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from services.calibration.evidence import calibration_of, rotation_checks, unit_checks
+from services.calibration.evidence import rotation_checks, unit_checks
 from services.calibration.field import FieldFitter, FieldJob
-from services.calibration.gyro import GyroFitter, GyroJob, GyroRotation
+from services.calibration.gyro import GyroFitter, GyroJob
+from services.calibration.rotations import RigAccuracy, bias_track, eq7_rotations
+from services.calibration.turn import FieldCalibration, MeasuredTurn
+from shared.calibration import gain_and_bias
 from shared.limits import Limits, rate
 from shared.records import FitFailure, LimitCheck, SensorCalibration, SensorResult
 from shared.sensor_model import GainModel, SensorKind
-from shared.site import Site
+from shared.site import NORMAL_GRAVITY_SD_MPS2, Site
 from shared.unit_dataset import UnitDataset
 
 
@@ -26,11 +29,22 @@ class FitSettings(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
     #: Local gravity in m/s^2 (the report uses 9.8; set your site's value, or give the site).
     accel_field: float = Field(default=9.81, gt=0)
+    #: Standard uncertainty of that gravity (m/s^2); None: the site model's (NORMAL_GRAVITY_SD_MPS2) with a
+    #: site, else exact (a surveyed value: give its uncertainty).
+    accel_field_sd_mps2: float | None = Field(default=None, ge=0)
     site: Site | None = None
     mag_field: float = Field(default=1.0, gt=0)
-    accel_model: GainModel = GainModel.DIAGONAL
-    mag_model: GainModel = GainModel.DIAGONAL
-    gyro_model: GainModel = GainModel.DIAGONAL
+    #: Standard uncertainty of ``mag_field``; 0: the magnetometer is calibrated to the local field's
+    #: magnitude, 1 by definition.
+    mag_field_sd: float = Field(default=0.0, ge=0)
+    #: The symmetric 3x3 gain (cross-axis, soft iron) by default; a product may choose the report's diagonal.
+    accel_model: GainModel = GainModel.FULL
+    mag_model: GainModel = GainModel.FULL
+    #: The gyro's 3x3 gain from the three rotations about their measured axes (cross-axis and alignment).
+    gyro_model: GainModel = GainModel.FULL
+    #: The rig's accuracy where a unit cannot measure a rotation's angle or axis itself (deg, 1 sd).
+    rig_angle_sd_deg: float = Field(default=0.3, ge=0)
+    rig_axis_sd_deg: float = Field(default=0.3, ge=0)
 
     @model_validator(mode="before")
     @classmethod
@@ -43,6 +57,14 @@ class FitSettings(BaseModel):
             raise ValueError(f"accel_field {data['accel_field']} m/s^2 and the site's gravity {g:.6f} m/s^2 "
                              "disagree; give either accel_field or the site, not both")
         return {**data, "site": site, "accel_field": g}
+
+    def gravity_sd(self) -> tuple[float, str]:
+        """The accelerometer's ``m`` uncertainty and where it comes from."""
+        if self.accel_field_sd_mps2 is not None:
+            return self.accel_field_sd_mps2, "the configured gravity's stated uncertainty"
+        if self.site is not None:
+            return NORMAL_GRAVITY_SD_MPS2, "WGS84 normal gravity at the site, against local anomalies"
+        return 0.0, "the configured gravity, taken as exact (give accel_field_sd_mps2, or the site)"
 
 
 @dataclass(frozen=True)
@@ -66,29 +88,58 @@ class BatchFitter:
         for model in {self.settings.accel_model, self.settings.mag_model}:
             self.field.solver(model, n_poses).warm(batch)
 
+    def _field_jobs(self, d: UnitDataset, limits: Limits) -> list[tuple[SensorKind, FieldJob | FitFailure]]:
+        s = self.settings
+        g_sd, g_source = s.gravity_sd()
+        out: list[tuple[SensorKind, FieldJob | FitFailure]] = []
+        for kind, raw, sd, m, m_sd, source, model in (
+                (SensorKind.ACCEL, d.accel, d.accel_pose_sd, s.accel_field, g_sd, g_source,
+                 limits.accel.model or s.accel_model),
+                (SensorKind.MAG, d.mag, d.mag_pose_sd, s.mag_field, s.mag_field_sd,
+                 "the local field's magnitude, 1 by definition" if s.mag_field_sd == 0 else "the configured field",
+                 limits.mag.model or s.mag_model)):
+            if kind in d.problems:
+                out.append((kind, FitFailure(sensor=kind, model=model, reason=d.problems[kind])))
+                continue
+            out.append((kind, FieldJob(kind, raw, field=m, model=model, raw_range=d.ranges[kind],
+                                       pose_sd=sd if d.pose_counts is not None else None,
+                                       pose_n=d.pose_counts if sd is not None else None,
+                                       field_sd=m_sd, field_source=source)))
+        return out
+
     def fit(self, datasets: list[UnitDataset], limits: list[Limits] | None = None) -> list[UnitFit]:
-        """Fit every unit; ``limits[i]`` rates unit ``i`` (its product), the sanity defaults without."""
+        """Fit every unit; ``limits[i]`` rates unit ``i`` (its product), the sanity defaults without.
+
+        The accelerometers and magnetometers first: their calibrations measure the angle each gyro rotation
+        really turned (``rotations.py``), which eq. 7 then uses."""
         s = self.settings
         rating = limits or [Limits()] * len(datasets)
         results: dict[SensorKind, list[SensorResult | None]] = {k: [None] * len(datasets) for k in SensorKind}
+        covs: dict[SensorKind, list[FieldCalibration | None]] = {k: [None] * len(datasets) for k in SensorKind}
         field_jobs: list[tuple[int, FieldJob]] = []
-        gyro_jobs: list[tuple[int, GyroJob]] = []
         for i, d in enumerate(datasets):
-            for kind, raw, m, model in ((SensorKind.ACCEL, d.accel, s.accel_field, s.accel_model),
-                                        (SensorKind.MAG, d.mag, s.mag_field, s.mag_model)):
-                if kind in d.problems:
-                    results[kind][i] = FitFailure(sensor=kind, model=model, reason=d.problems[kind])
+            for kind, job in self._field_jobs(d, rating[i]):
+                if isinstance(job, FitFailure):
+                    results[kind][i] = job
                 else:
-                    field_jobs.append((i, FieldJob(kind, raw, field=m, model=model, raw_range=d.ranges[kind])))
+                    field_jobs.append((i, job))
+        for (i, job), got in zip(field_jobs, self.field.fit_outcomes([j for _, j in field_jobs]), strict=True):
+            results[job.sensor][i] = got.result
+            if isinstance(got.result, SensorCalibration) and got.direction_cov is not None:
+                K, b = gain_and_bias(got.result)
+                covs[job.sensor][i] = FieldCalibration(K, b, got.result.model, got.direction_cov)
+        rig = RigAccuracy(s.rig_angle_sd_deg, s.rig_axis_sd_deg)
+        gyro_jobs: list[tuple[int, GyroJob]] = []
+        turns: list[dict[int, MeasuredTurn | str]] = [{} for _ in datasets]
+        for i, d in enumerate(datasets):
+            model = rating[i].gyro.model or s.gyro_model
             if SensorKind.GYRO in d.problems:
-                results[SensorKind.GYRO][i] = FitFailure(sensor=SensorKind.GYRO, model=s.gyro_model,
+                results[SensorKind.GYRO][i] = FitFailure(sensor=SensorKind.GYRO, model=model,
                                                          reason=d.problems[SensorKind.GYRO])
-            else:
-                rotations = {a: GyroRotation(g.raw, g.angle_deg, g.period_s, g.noise_sd, still_counts=g.still_counts,
-                                             period_sd_s=g.period_sd_s) for a, g in d.gyro.items()}
-                gyro_jobs.append((i, GyroJob(rotations, model=s.gyro_model)))
-        for (i, job), res in zip(field_jobs, self.field.fit([j for _, j in field_jobs]), strict=True):
-            results[job.sensor][i] = res
+                continue
+            rotations, turns[i] = eq7_rotations(d.gyro, covs[SensorKind.ACCEL][i], covs[SensorKind.MAG][i], rig)
+            period = d.timing.period_s if d.timing is not None else 1.0 / d.rate_hz
+            gyro_jobs.append((i, GyroJob(rotations, model=model, bias_track=bias_track(d.stillness, period))))
         for (i, _), res in zip(gyro_jobs, self.gyro.fit([j for _, j in gyro_jobs]), strict=True):
             results[SensorKind.GYRO][i] = res
         out = []
@@ -101,8 +152,7 @@ class BatchFitter:
             if isinstance(mag, SensorCalibration):
                 mag = rate(mag, lim.mag)
             if isinstance(gyr, SensorCalibration):
-                fields = {a: (g.field_raw, g.angle_deg) for a, g in d.gyro.items()}
-                gyr = rate(gyr, lim.gyro, rotation_checks(fields, calibration_of(acc), calibration_of(mag),
-                                                          lim.checks))
+                commanded = {a: g.angle_deg for a, g in d.gyro.items()}
+                gyr = rate(gyr, lim.gyro, rotation_checks(turns[i], commanded, lim.checks))
             out.append(UnitFit(d, acc, mag, gyr, unit_checks(d, acc, gyr, lim.checks)))
         return out

@@ -204,19 +204,19 @@ def test_table_columns_say_their_units(tmp_path: Path, rng: np.random.Generator,
     assert "gain (field/count)" in out and "field: field units (1 = local field magnitude)" in out
 
 
-def test_the_gyro_bias_sd_is_not_measured_in_words_and_null_in_json(tmp_path: Path, rng: np.random.Generator,
-                                                                    capsys: pytest.CaptureFixture[str]) -> None:
+def test_the_gyro_bias_has_an_uncertainty_in_words_and_in_json(tmp_path: Path, rng: np.random.Generator,
+                                                               capsys: pytest.CaptureFixture[str]) -> None:
     raw = rotation(rng, np.diag([0.0076, 0.0077, 0.0078]), 0, 180.0, np.array([10.0, -5.0, 2.0]), np.zeros(3),
                    noise=1.0)
     f = _write(tmp_path / "gx.csv", {"gx": raw[:, 0], "gy": raw[:, 1], "gz": raw[:, 2]})
     assert main(["fit", "gyro", str(f), "--axis", "x", "--period-s", str(T)]) == 3
     out = capsys.readouterr().out
-    assert "NaN" not in out and "uncertainty is not estimated (not measured)" in out
+    assert "NaN" not in out
     row_x = next(line for line in out.splitlines() if line.strip().startswith("x "))
-    assert row_x.split()[-2:-1] == ["measured"]  # the bias sd cell: "not measured"
+    assert "measured" not in row_x  # the bias sd cell holds a number
     assert main(["fit", "gyro", str(f), "--axis", "x", "--period-s", str(T), "--json"]) == 3
     doc = json.loads(capsys.readouterr().out)
-    assert doc["bias_std"] == [None, None, None] and "NaN" not in doc["note"]
+    assert doc["bias_std"][0] is not None and doc["bias_std"][0] > 0 and "NaN" not in doc["note"]
 
 
 @pytest.mark.parametrize(("text", "says"), [("", "empty"), ("x,y\n1,2\n", "no column mx, my, mz")])

@@ -105,5 +105,7 @@ def test_gyro_records_carry_their_own_solves(rng: np.random.Generator) -> None:
     for job, res in zip((diag, full), batch, strict=True):
         alone = fitter.fit([job])[0]
         assert isinstance(res, SensorCalibration) and isinstance(alone, SensorCalibration)
-        assert res.quality.solver_status == alone.quality.solver_status == "Solve_Succeeded"
+        # the full model's K S = D is nine equations in nine unknowns: solved exactly, no Ipopt
+        expected = "Solve_Succeeded" if job is diag else "closed_form"
+        assert res.quality.solver_status == alone.quality.solver_status == expected
         assert res.quality.iterations == alone.quality.iterations >= 0  # 0: the scaled start is exact

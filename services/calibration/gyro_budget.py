@@ -1,0 +1,135 @@
+"""The uncertainty budget of a gyroscope fit (eq. 7-8), term by term (``budget.py``).
+
+Write eq. 7 for every rotation ``a`` as ``K S_a = r_a n_a``: ``S_a = T sum_t (u_t - ubar_t)`` the bias-free
+integral (raw counts * s), ``r_a`` the angle turned and ``n_a`` the axis it turned about (the sensor axis
+``e_a`` for the diagonal model, whose gain is ``k_a = r_a / S_aa``). With ``S = [S_a]`` and ``D = [r_a n_a]``,
+``K = D S^-1`` and every input's perturbation moves the gain by ``dK = (dD - K dS) S^-1``; the bias of eq. 1
+is ``b = K ubar`` (``ubar`` the raw mean of every still window), so ``db = dK ubar + K dubar``. The terms:
+
+- ``noise``: white noise of the rotation samples and of the two still means of eq. 8 in every ``S`` entry
+  (``gyro.integral_sd``), and of the bias's still means;
+- ``angle``: ``r_a`` as measured (``turn.py``) or, where no field could measure it, as commanded with the
+  rig's stated accuracy;
+- ``axis``: the direction ``n_a`` (full model), measured or taken from the rig's accuracy likewise;
+- ``period``: eq. 7's ``T`` (one clock for every rotation: ``S`` and ``K`` scale together);
+- ``drift``: eq. 8 draws the bias as a straight line between the still means; a bias that curves (a
+  warm-up) of second derivative ``gamma`` leaves ``gamma L^3 / 12`` in the integral of a rotation ``L``
+  long, ``gamma`` from a parabola through the bias's still means over the run;
+- ``quantisation``: where the rate noise is under half a count the ADC step is not dithered: ``1/sqrt(12)``
+  count per sample in ``S`` and in each still mean.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.calibration.budget import Term
+from shared.sensor_model import FloatArray, GainModel
+
+
+@dataclass(frozen=True)
+class RotationInputs:
+    """What one rotation contributes, all in raw counts, seconds and degrees."""
+
+    axis: int
+    S: FloatArray  # (3,) bias-free integral
+    S_noise_sd: FloatArray  # (3,)
+    r_deg: float
+    r_sd_deg: float
+    r_source: str
+    n: FloatArray  # (3,) unit axis
+    n_sd_rad: float
+    duration_s: float
+    quantised: np.ndarray  # (3,) bool: noise below half a count, per gyro axis
+    rows: int
+    period_s: float
+
+
+def _perpendiculars(n: FloatArray) -> tuple[FloatArray, FloatArray]:
+    helper = np.eye(3)[int(np.argmin(np.abs(n)))]
+    p1 = np.cross(n, helper)
+    p1 /= np.linalg.norm(p1)
+    return p1, np.cross(n, p1)
+
+
+def gyro_budget(K: FloatArray, rotations: list[RotationInputs], ubar: FloatArray, ubar_sem: FloatArray,
+                period_rel_sd: float, curvature: FloatArray | None, model: GainModel) -> list[Term]:
+    """The terms for one unit: ``K`` (3x3; diagonal for that model) fitted from ``rotations``; ``ubar`` the raw
+    bias and ``ubar_sem`` its noise; ``curvature`` the bias's second derivative per axis (raw counts/s^2),
+    None if unknown."""
+    full = model is GainModel.FULL
+    if full:
+        S = np.column_stack([r.S for r in sorted(rotations, key=lambda r: r.axis)])
+        S_inv = np.linalg.inv(S)
+    mine = sorted(rotations, key=lambda r: r.axis)
+
+    def from_dD_dS(dD: FloatArray, dS: FloatArray) -> FloatArray:
+        """``dK`` of a perturbation of the rotations' ``D`` and ``S`` (full), or of one axis (diagonal)."""
+        if full:
+            return np.asarray((dD - K @ dS) @ S_inv, dtype=float)
+        dK = np.zeros((3, 3))
+        for r in mine:
+            a = r.axis
+            if dD[a, a] or dS[a, a]:
+                dK[a, a] = K[a, a] * (dD[a, a] / r.r_deg - dS[a, a] / r.S[a])
+        return dK
+
+    def term(name: str, detail: str, perturbations: list[tuple[FloatArray, FloatArray]],
+             extra_db: list[FloatArray] | None = None) -> Term:
+        dK = [from_dD_dS(dD, dS) for dD, dS in perturbations]
+        db = [k @ ubar for k in dK]
+        extra = extra_db or []
+        return Term.from_perturbations(name, detail, dK + [np.zeros((3, 3))] * len(extra), db + extra)
+
+    def col(a: int, v: FloatArray) -> FloatArray:
+        m = np.zeros((3, 3))
+        m[:, a] = v
+        return m
+
+    z = np.zeros((3, 3))
+    noise = [(z, col(r.axis, np.eye(3)[k] * r.S_noise_sd[k])) for r in mine for k in range(3)
+             if full or k == r.axis]
+    terms = [term("noise", "white rate noise of the rotation samples and of eq. 8's still means, and of the "
+                           "bias's still means", noise, [K @ (np.eye(3)[i] * ubar_sem[i]) for i in range(3)])]
+    angle = [(col(r.axis, r.n * r.r_sd_deg), z) for r in mine]
+    sources = "; ".join(f"{'xyz'[r.axis]} {r.r_deg:.3f} deg +- {r.r_sd_deg:.3f} ({r.r_source})" for r in mine)
+    terms.append(term("angle", f"the angle each rotation turned: {sources}", angle))
+    if full:
+        axis = [(col(r.axis, p * r.r_deg * r.n_sd_rad), z) for r in mine for p in _perpendiculars(r.n)]
+        terms.append(term("axis", "the direction each rotation turned about: "
+                          + "; ".join(f"{'xyz'[r.axis]} +- {np.degrees(r.n_sd_rad):.3f} deg" for r in mine), axis))
+    dK_T = -K * period_rel_sd
+    terms.append(Term.from_perturbations("period", f"eq. 7's sample period, {period_rel_sd:.2g} relative",
+                                         [dK_T], [dK_T @ ubar]))
+    if curvature is None:
+        terms.append(Term.zero("drift", "not estimated: too few still means over the run to see the bias curve"))
+    else:
+        drift = [(z, col(r.axis, np.eye(3)[k] * abs(curvature[k]) * r.duration_s**3 / 12)) for r in mine
+                 for k in range(3) if full or k == r.axis]
+        terms.append(term("drift", "the bias's curvature over each rotation, which eq. 8's straight line leaves in "
+                                   "the integral (gamma L^3 / 12)", drift))
+    q = [(z, col(r.axis, np.eye(3)[k] * r.period_s * np.sqrt(r.rows / 12 + 2 * (r.rows / 2) ** 2 / 12)))
+         for r in mine for k in range(3) if r.quantised[k] and (full or k == r.axis)]
+    terms.append(term("quantisation", "the ADC step where the rate noise is under half a count (zero where the "
+                                      "noise dithers it)", q))
+    return terms
+
+
+def bias_curvature(times_s: FloatArray, means: FloatArray, sems: FloatArray) -> FloatArray | None:
+    """The bias's second derivative per axis (raw counts/s^2) from a parabola through the still means over
+    the run, widened by its own standard error; None with fewer than 4 means."""
+    t = np.asarray(times_s, dtype=float)
+    if len(t) < 4 or np.ptp(t) <= 0:
+        return None
+    x = (t - t.mean()) / np.ptp(t)
+    A = np.column_stack([np.ones_like(x), x, x**2])
+    coef, *_ = np.linalg.lstsq(A, np.asarray(means, dtype=float), rcond=None)
+    cov = np.linalg.pinv(A.T @ A)
+    resid = np.asarray(means, dtype=float) - A @ coef
+    dof = max(len(t) - 3, 1)
+    s2 = np.maximum(np.sum(resid**2, axis=0) / dof, np.mean(np.asarray(sems, dtype=float) ** 2, axis=0))
+    gamma = 2 * coef[2] / np.ptp(t) ** 2
+    gamma_sd = 2 * np.sqrt(cov[2, 2] * s2) / np.ptp(t) ** 2
+    return np.asarray(np.hypot(gamma, gamma_sd), dtype=float)

@@ -1,0 +1,229 @@
+"""The angle a gyro rotation really turned, and the axis it turned about, measured against a field.
+
+Eq. 7 needs the rotation angle ``r``. A servo's potentiometer is not linear, so the angle commanded is not
+the angle turned (0.2-0.4 deg over 180 deg here, 1-2e-3 of the gain). For a rotation about an axis the
+field is not parallel to, the field turns in the sensor's frame by the same angle the other way: gravity
+for a horizontal axis (the accelerometer), the Earth field's horizontal part for the vertical one (the
+magnetometer, with a larger uncertainty: only part of that field turns, and the magnetometer is noisier).
+
+With the unit's own calibration of that sensor, the calibrated vectors of the dataset's rows (first and
+last: the still means) are projected on the plane perpendicular to the rotation's sensor axis; the angle
+turned is the change of their direction from the first row to the last, unwrapped along the rows so that
+turns beyond 180 deg count. Only the still means fix the angle (the rows between only count whole turns),
+so an acceleration during the move (a sensor off the axis) does not enter it.
+
+Its uncertainty, to first order, from (a) the still means' noise and (b) the calibration's own uncertainty
+(the covariance of its parameters from the terms that are random between poses): both pushed through the
+angle numerically. A uniform error of the field magnitude scales every vector and turns none.
+
+The axis: the calibrated vectors of the rows lie on a circle about the rotation axis, so the axis is the
+normal of the best plane through them (the least spread direction of the centred rows); its uncertainty
+is the out-of-plane scatter over the in-plane spread, and the calibration's, as above.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared.sensor_model import FloatArray, GainModel
+
+#: The two sensor axes spanning the plane perpendicular to each rotation axis, right-handed.
+PLANE = {0: (1, 2), 1: (2, 0), 2: (0, 1)}
+#: Smallest share of a field perpendicular to the rotation axis for each sensor to measure the turn.
+MIN_SHARE = {"accel": 0.5, "mag": 0.2}
+_OFF_DIAGONAL = ((0, 1), (0, 2), (1, 2))
+
+
+@dataclass(frozen=True)
+class FieldCalibration:
+    """One sensor's eq. 1 calibration and the covariance of its parameters (theta order: diagonal gains,
+    off-diagonal gains of the full model, bias), from the terms random between poses."""
+
+    K: FloatArray
+    b: FloatArray
+    model: GainModel
+    cov: FloatArray | None = None
+
+    def theta(self) -> FloatArray:
+        parts = [np.diag(self.K)]
+        if self.model is GainModel.FULL:
+            parts.append(np.array([self.K[i, j] for i, j in _OFF_DIAGONAL]))
+        parts.append(self.b)
+        return np.concatenate(parts)
+
+    def with_theta(self, theta: FloatArray) -> tuple[FloatArray, FloatArray]:
+        K = np.diag(theta[:3]) if self.model is GainModel.DIAGONAL else self.K.copy()
+        if self.model is GainModel.FULL:
+            K[[0, 1, 2], [0, 1, 2]] = theta[:3]
+            for col, (i, j) in enumerate(_OFF_DIAGONAL, start=3):
+                K[i, j] = K[j, i] = theta[col]
+        return K, theta[-3:]
+
+
+@dataclass(frozen=True)
+class MeasuredTurn:
+    angle_deg: float
+    #: Standard uncertainty of the angle from the still means' noise and from the calibration.
+    noise_sd_deg: float
+    calibration_sd_deg: float
+    sensor: str  # accel or mag
+    #: Share of the field perpendicular to the rotation axis (1: ideal).
+    share: float
+    #: The rotation axis in the calibrated sensor frame (unit; its component along the named axis > 0) and
+    #: the standard uncertainty of its direction (rad, per perpendicular direction).
+    axis_vector: FloatArray
+    axis_sd_rad: float
+
+    @property
+    def sd_deg(self) -> float:
+        return float(np.hypot(self.noise_sd_deg, self.calibration_sd_deg))
+
+
+def _turned_deg(c: FloatArray, n: FloatArray) -> float:
+    """Angle (deg) the sensor turned about the unit axis ``n``: a fixed field seen from a sensor turning by
+    +theta turns by -theta in its frame. The field's part along the axis stays put, so the angle is taken in
+    the plane perpendicular to ``n``; unwrapped along the rows, the ends are the still means."""
+    p = c - np.outer(c @ n, n)
+    e1 = p[0] / np.linalg.norm(p[0])
+    e2 = np.cross(n, e1)
+    phi = np.unwrap(np.arctan2(p @ e2, p @ e1))
+    return float(-np.degrees(phi[-1] - phi[0]))
+
+
+def _normal(c: FloatArray, axis: int) -> tuple[FloatArray, float]:
+    """The rotation axis as the normal of the plane through the calibrated rows, and its direction's sd."""
+    centred = c - c.mean(axis=0)
+    _, sing, vt = np.linalg.svd(centred, full_matrices=False)
+    n = vt[2] * (1.0 if vt[2][axis] >= 0 else -1.0)
+    dof = max(len(c) - 3, 1)
+    out_sd = float(sing[2] / np.sqrt(dof))  # per-row scatter off the plane
+    in_plane = float(min(sing[0], sing[1]))  # the narrower in-plane spread bounds the tilt's precision
+    return n, out_sd / in_plane if in_plane > 0 else float("inf")
+
+
+def _along(ends: FloatArray, axis: int) -> FloatArray:
+    """The axis of a rotation the field does not turn (it lies along it): the mean direction of its ends."""
+    d = ends / np.linalg.norm(ends, axis=1, keepdims=True)
+    n = d.mean(axis=0)
+    n = n / np.linalg.norm(n)
+    return np.asarray(n * (1.0 if n[axis] >= 0 else -1.0), dtype=float)
+
+
+def _jacobian(f: Callable[[FloatArray], FloatArray], x: FloatArray, step: FloatArray) -> FloatArray:
+    """Central differences of ``f`` at ``x`` (outputs, inputs)."""
+    cols = []
+    for i in range(len(x)):
+        e = np.zeros_like(x)
+        e[i] = step[i]
+        cols.append((f(x + e) - f(x - e)) / (2 * step[i]))
+    return np.column_stack(cols)
+
+
+def _still_noise(rows: FloatArray) -> FloatArray:
+    """Per-sample white-noise sd per axis from second differences of the rows between the still means
+    (the trace is smooth at the sample rate), for a dataset that does not carry the still samples' spread."""
+    d2 = np.diff(rows[1:-1], n=2, axis=0)
+    if len(d2) < 4:
+        return np.full(3, np.nan)
+    mad = np.median(np.abs(d2 - np.median(d2, axis=0)), axis=0)
+    return np.asarray(1.4826 * mad / np.sqrt(6.0), dtype=float)
+
+
+@dataclass(frozen=True)
+class AxisReference:
+    """A sensor whose field lies along a rotation's axis (gravity, for a turn about the vertical): its still
+    means give the axis far more precisely than the other field's trace can."""
+
+    ends: FloatArray  # (2, 3) raw still means before and after
+    cal: FieldCalibration
+    sem: FloatArray  # (2, 3) their noise, raw counts
+
+
+def measure_turn(rows: FloatArray, axis: int, sensor: str, cal: FieldCalibration,
+                 still_counts: tuple[int, int] | None, still_sd: FloatArray | None = None,
+                 reference: AxisReference | None = None) -> MeasuredTurn | str:
+    """The turn about sensor ``axis`` seen by one calibrated sensor, or why it cannot be measured.
+
+    ``rows`` (n, 3): that sensor's raw counts along the rotation dataset (first and last: the still means of
+    ``still_counts`` samples, whose raw sd per axis is ``still_sd`` (2, 3), if known). The rotation's axis is
+    the normal of the plane the calibrated rows turn in, or, with a ``reference``, the direction of the
+    field that lies along it."""
+    rows = np.asarray(rows, dtype=float)
+    if len(rows) < 5 or not np.all(np.isfinite(rows)):
+        return f"the {sensor} rows are too few or not finite"
+    c = rows @ cal.K.T - cal.b
+    j, k = PLANE[axis]
+    ends = c[[0, -1]]
+    share = float(np.min(np.hypot(ends[:, j], ends[:, k]) / np.linalg.norm(ends, axis=1)))
+    if share < MIN_SHARE[sensor]:
+        return (f"the {sensor} field is {share:.2f} perpendicular to the rotation axis (needs {MIN_SHARE[sensor]}): "
+                "the rotation hardly turns it")
+    n_trace, n_sd = _normal(c, axis)
+    ref_ends = None if reference is None else reference.ends @ reference.cal.K.T - reference.cal.b
+    n = n_trace if ref_ends is None else _along(ref_ends, axis)
+    angle = _turned_deg(c, n)
+
+    # (a) the still means' noise: each end's raw mean, sd / sqrt(count) per axis (and the reference's)
+    sd = np.asarray(still_sd, dtype=float) if still_sd is not None else np.tile(_still_noise(rows), (2, 1))
+    counts = np.asarray(still_counts if still_counts is not None else (1, 1), dtype=float)
+    sem = sd / np.sqrt(counts)[:, None]
+    x = rows[[0, -1]].ravel()
+    x_sem = sem.ravel()
+    if reference is not None:
+        x = np.r_[x, reference.ends.ravel()]
+        x_sem = np.r_[x_sem, np.asarray(reference.sem, dtype=float).ravel()]
+
+    def angle_of_ends(v: FloatArray) -> FloatArray:
+        r = rows.copy()
+        r[[0, -1]] = v[:6].reshape(2, 3)
+        ct = r @ cal.K.T - cal.b
+        nt = n if reference is None else _along(v[6:].reshape(2, 3) @ reference.cal.K.T - reference.cal.b, axis)
+        return np.asarray([_turned_deg(ct, nt)], dtype=float)
+
+    if np.all(np.isfinite(x_sem)) and np.all(x_sem > 0):
+        g = _jacobian(angle_of_ends, x, np.maximum(x_sem, 1e-9))[0]
+        noise_deg = float(np.sqrt(np.sum((g * x_sem) ** 2)))
+    else:
+        noise_deg = float("nan")
+
+    # (b) the calibrations' uncertainty (the turning sensor's, and the reference's for the axis)
+    cal_var, axis_var = 0.0, 0.0
+    parts: list[tuple[FieldCalibration, Callable[[FloatArray], FloatArray]]] = []
+
+    def own(t: FloatArray) -> FloatArray:
+        K, b = cal.with_theta(t)
+        ct = rows @ K.T - b
+        nt_trace = _normal(ct, axis)[0]
+        return np.asarray(np.r_[_turned_deg(ct, nt_trace if reference is None else n), nt_trace], dtype=float)
+
+    parts.append((cal, own))
+    if reference is not None:
+        ref = reference
+
+        def of_reference(t: FloatArray) -> FloatArray:
+            K, b = ref.cal.with_theta(t)
+            nt = _along(ref.ends @ K.T - b, axis)
+            return np.asarray(np.r_[_turned_deg(c, nt), nt], dtype=float)
+
+        parts.append((ref.cal, of_reference))
+    for which, f in parts:
+        if which.cov is None:
+            continue
+        theta = which.theta()
+        cov = np.asarray(which.cov, dtype=float)
+        step = np.maximum(np.sqrt(np.clip(np.diag(cov), 0, None)), np.abs(theta) * 1e-9 + 1e-15)
+        G = _jacobian(f, theta, step)
+        var = G @ cov @ G.T
+        cal_var += max(var[0, 0], 0.0)
+        # the axis direction's spread: the trace of its 3x3 covariance spreads over the two perpendiculars
+        if (which is cal) == (reference is None):
+            axis_var += max(float(np.trace(var[1:, 1:])), 0.0) / 2
+    if reference is not None and ref_ends is not None:
+        # the reference's noise moves the axis by its calibrated noise over the field's size (two ends)
+        n_sd = float(np.linalg.norm(reference.cal.K @ np.asarray(reference.sem, dtype=float)[0])
+                     / np.linalg.norm(ref_ends[0]) / np.sqrt(2))
+    return MeasuredTurn(angle, noise_deg, float(np.sqrt(cal_var)), sensor, share, n,
+                        float(np.sqrt(n_sd**2 + axis_var)))
