@@ -10,7 +10,8 @@ is unweighted least squares, so a perturbation ``dr`` of the residuals moves the
   ``s_i^2 = sum_a ((K^T n_i)_a sd_ia)^2 / N_i``. Without them (a file of means) the residuals' own
   variance stands for noise and misfit together, widened to Student's t for its few degrees of freedom.
 - ``quantisation``: a mean of samples whose noise is below half a count is not dithered: the ADC step
-  stays in it, ``1/sqrt(12)`` count per axis and pose (zero where the noise dithers it).
+  stays in it, ``1/sqrt(12)`` count per axis and pose (shared by the poses that repeat one orientation;
+  zero where the noise dithers it).
 - ``misfit``: residuals beyond the noise (a model that leaves cross-axis terms out, a field disturbed at
   some poses): when their chi-square exceeds its 95 % point, the excess variance over the noise, spread
   like white noise (``(J^T J)^-1`` times it).
@@ -48,6 +49,20 @@ def _term_of_covariance(name: str, detail: str, cov: FloatArray, model: GainMode
     return Term.from_perturbations(name, detail, [p[0] for p in pert], [p[1] for p in pert])
 
 
+def _rounding(J: FloatArray, along: FloatArray, raw: FloatArray, quiet: np.ndarray) -> FloatArray:
+    """``J^T cov(dr) J`` of the ADC step kept in the means of quiet axes: a pose visited again (the grid's
+    poses along one axis, whatever the roll) rounds the same way, so its rounding is shared, not averaged."""
+    out = np.zeros((J.shape[1], J.shape[1]))
+    groups: dict[tuple[float, ...], list[int]] = {}
+    for i, row in enumerate(np.round(raw)):
+        groups.setdefault(tuple(row.tolist()), []).append(i)
+    for members in groups.values():
+        for a in range(3):
+            v = sum((J[i] * along[i, a] for i in members if quiet[i, a]), np.zeros(J.shape[1]))
+            out += np.outer(v, v) / 12.0
+    return out
+
+
 @dataclass(frozen=True)
 class FieldBudget:
     terms: list[Term]
@@ -75,12 +90,13 @@ def field_budget(J: FloatArray, resid: FloatArray, raw: FloatArray, K: FloatArra
         sd = np.asarray(pose_sd, dtype=float)
         counts = np.asarray(pose_n, dtype=float)[:, None]
         noise_var = np.sum((along * sd) ** 2 / counts, axis=1)
-        q_var = np.sum(along**2 * np.where(sd < 0.5, 1.0 / 12.0, 0.0), axis=1)
+        quiet = sd < 0.5
+        q_var = np.sum(along**2 * np.where(quiet, 1.0 / 12.0, 0.0), axis=1)
         sandwich = info_inv @ (J.T * noise_var) @ J @ info_inv
         terms.append(_term_of_covariance(
             "noise", f"white noise of the {n} pose means, measured on their samples (raw sd / sqrt(count))",
             sandwich, model))
-        q_cov = info_inv @ (J.T * q_var) @ J @ info_inv
+        q_cov = info_inv @ _rounding(J, along, raw, quiet) @ info_inv
         terms.append(_term_of_covariance(
             "quantisation", "the ADC step where the noise is under half a count (1/sqrt(12) count); zero where "
             "the noise dithers it", q_cov, model))

@@ -42,6 +42,24 @@ def _angle_deg(a: FloatArray, b: FloatArray) -> float:
     return float(angle_between_deg(a, b))
 
 
+#: Smallest share of a field perpendicular to a move's axis for it to measure the move (as for eq. 7's turns).
+_MIN_SHARE = {"accel": 0.5, "mag": 0.2}
+
+
+def _field_turn(ends: list[tuple[FloatArray, FloatArray]], n: FloatArray) -> tuple[float, str, float] | None:
+    """The angle a move turned, as the calibrated fields saw it between the dwells before and after: each
+    field projected on the plane perpendicular to the move's axis ``n`` (the gyro's own: the servos' pots
+    make the commanded turn differ from the real one). Gravity where it turns enough, else the Earth field;
+    None when neither does."""
+    for k, name in ((0, "accel"), (1, "mag")):
+        u, v = ends[0][k], ends[1][k]
+        pu, pv = u - (u @ n) * n, v - (v @ n) * n
+        share = min(float(np.linalg.norm(pu) / np.linalg.norm(u)), float(np.linalg.norm(pv) / np.linalg.norm(v)))
+        if np.isfinite(share) and share >= _MIN_SHARE[name]:
+            return _angle_deg(pu, pv), name, share
+    return None
+
+
 def _where(i: int, pose: Pose) -> str:
     return f"pose {i} (pan {pose.pan_deg:g}, roll {pose.roll_deg:g}, tilt {pose.tilt_deg:g} deg)"
 
@@ -110,7 +128,7 @@ def verify_unit(slot: SlotVerification, record: CalibrationRecord, lsb: OutputLs
     grav: list[tuple[float, str]] = []
     gyro_rest: list[tuple[float, str]] = []
     dips: list[tuple[float, str]] = []
-    moves: list[tuple[float, str]] = []
+    moves: list[tuple[float, float, str]] = []  # (|error|, field share, where)
     unmeasured: list[str] = []
     missing_moves: list[str] = []
     for i, vp in enumerate(slot.poses):
@@ -123,10 +141,23 @@ def verify_unit(slot: SlotVerification, record: CalibrationRecord, lsb: OutputLs
             else:
                 integral = calibrated("gyro", vp.move.mean[_GYRO]) * vp.move.count / rate_hz
                 turned = float(np.linalg.norm(integral))
+                ends = [(calibrated("accel", p.dwell.mean[_ACCEL]), calibrated("mag", p.dwell.mean[_MAG]))
+                        for p in (slot.poses[i - 1], vp)] if slot.poses[i - 1].dwell.count and vp.dwell.count \
+                    else None
                 if math.isfinite(turned):
                     move_gyro = turned
-                    moves.append((abs(turned - move_angle), f"the move to {where}: the gyro integrates "
-                                  f"{turned:.2f} deg, the gimbal turned {move_angle:.2f} deg"))
+                    seen = _field_turn(ends, integral / turned) if ends is not None and turned > 0 else None
+                    # A field only partly perpendicular to the axis turns on a smaller circle, where its own
+                    # errors (a disturbance at one pose) move the angle 1/share as much: so does the limit.
+                    if seen is None:  # no field turned enough about this axis: the gimbal's kinematics
+                        reference, share = move_angle, 1.0
+                        said = f"the gimbal turned {move_angle:.2f} deg (no field turned)"
+                    else:
+                        reference, share = seen[0], seen[2]
+                        said = (f"the {seen[1]} turned {seen[0]:.2f} deg ({seen[2]:.2f} of it perpendicular; the "
+                                f"gimbal commanded {move_angle:.2f})")
+                    moves.append((abs(turned - reference), share, f"the move to {where}: the gyro integrates "
+                                  f"{turned:.2f} deg, {said}"))
                 else:  # max() would pass over a NaN that is not first: no evidence is a failure
                     missing_moves.append(f"the move to {where} has non-finite gyro means")
         if vp.dwell.count == 0:
@@ -174,8 +205,13 @@ def verify_unit(slot: SlotVerification, record: CalibrationRecord, lsb: OutputLs
             "verify_dip_spread", hi[0] - lo[0], "deg",
             f"dip {lo[0]:.2f} deg at {lo[1]} to {hi[0]:.2f} deg at {hi[1]}"))
     checks.append(worst("verify_gyro_rest", gyro_rest, limits.verify_gyro_rest_max_dps, "deg/s", unmeasured))
-    checks.append(worst("verify_rotation_angle", moves, limits.rotation_angle_max_error_deg, "deg",
-                        missing_moves if len(slot.poses) > 1 else ["a single pose has no move"]))
+    tol = limits.rotation_angle_max_error_deg
+    move_gaps = missing_moves if len(slot.poses) > 1 else ["a single pose has no move"]
+    if move_gaps or not moves:
+        checks.append(worst("verify_rotation_angle", [], tol, "deg", move_gaps))
+    else:
+        error, share, where = max(moves, key=lambda m: m[0] * m[1])
+        checks.append(Window(high=tol / share).check("verify_rotation_angle", error, "deg", f"worst at {where}"))
     return base.model_copy(update={"poses": poses}), checks
 
 

@@ -128,7 +128,8 @@ def test_gyro_cross_check_catches_a_rotation_that_stopped_short(
     good = _gyro_file(tmp_path / "good.csv", *turning_unit(rng, a, 180.0))
     assert main(["fit", "gyro", str(good), "--axis", axis, "--limits", str(product), "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)
-    assert doc["gain"][a] == pytest.approx(GYRO_K[a, a], rel=2e-3)
+    # the turn measured from the field's trace alone (no static poses beside the file): within its stated u
+    assert abs(doc["gain"][a] - GYRO_K[a, a]) <= 2 * doc["gain_std"][a] < 0.02 * GYRO_K[a, a]
     (cross,) = [c for c in doc["checks"] if c["name"] == f"rotation_angle_{axis}"]
     assert cross["passed"] is True and abs(cross["value"]) < 1.0
     assert ("mag" if axis == "z" else "accel") in cross["detail"]
@@ -140,7 +141,8 @@ def test_gyro_cross_check_catches_a_rotation_that_stopped_short(
     doc = json.loads(capsys.readouterr().out)
     (cross,) = [c for c in doc["checks"] if c["name"] == f"rotation_angle_{axis}"]
     assert cross["passed"] is False and cross["value"] == pytest.approx(-30.0, abs=3.0)
-    assert doc["gain"][a] == pytest.approx(GYRO_K[a, a] * 180 / 150, rel=2e-3)  # what eq. 7 alone would file
+    # eq. 7 with the angle the field measured: the gain stays right although the rig turned 30 deg short
+    assert abs(doc["gain"][a] - GYRO_K[a, a]) <= 2 * doc["gain_std"][a]
 
 
 def test_gyro_period_against_the_files_clock(tmp_path: Path, rng: np.random.Generator,

@@ -179,7 +179,8 @@ def test_a_gyro_gain_twice_too_big_fails_the_rotation_angle_only() -> None:
     poses = [Pose(pan_deg=p, roll_deg=r, tilt_deg=t) for p, r, t in DEFAULT_VERIFY_POSES_DEG]
     turns = [t[3] for t in Truth().calibrated(poses)[1:]]
     expected = max(abs(float(np.linalg.norm(s * t) - np.linalg.norm(t))) for t in turns if t is not None)
-    assert checks["verify_rotation_angle"].value == pytest.approx(expected) and expected > 50
+    # against the fields' turn about the gyro's own (skewed) axis: within a few deg of the kinematics' figure
+    assert checks["verify_rotation_angle"].value == pytest.approx(expected, abs=2.0) and expected > 50
     assert "the move to pose 1" in checks["verify_rotation_angle"].detail
     half = _checks(_slot(), _record({"gyro": np.array([1.0, 1.0, 1.002])}))  # 0.2 %: within 1 deg
     assert not _failed(half)
