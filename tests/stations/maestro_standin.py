@@ -1,7 +1,8 @@
 """A Maestro stand-in for driver tests: parses the real bytes (the simulator's parser), answers in order,
 and can answer one Get Position late, the way a busy Maestro or a stalled USB link does.
 
-Servo outputs jump to their targets (no physics): these tests are about bytes, not motion.
+Servo outputs jump to their targets (no physics: these tests are about bytes, not motion), or with
+``ramp_polls`` reach them over that many Get Positions, so a move polls more than once.
 """
 
 from __future__ import annotations
@@ -18,14 +19,20 @@ HOME_QUS = 6000
 class StandInMaestro:
     """``late_query``: index of the Get Position whose answer is held back. The held answer goes out in
     front of the answer to the next query (``release_on_next``, in order as a real Maestro) or when the
-    test calls ``release()``."""
+    test calls ``release()``; with ``late_s`` it goes out that long after its query instead, and every
+    answer asked for meanwhile waits behind it (a stalled link delivers in order, all at once)."""
 
     def __init__(self, late_query: int | None = None, release_on_next: bool = True, extra_bytes: bytes = b"",
-                 device: int = p.DEFAULT_DEVICE) -> None:
+                 device: int = p.DEFAULT_DEVICE, late_s: float | None = None, ramp_polls: int = 0) -> None:
         self.parser = MaestroParser()
         self.positions: dict[int, int] = {}
         self.late_query = late_query
-        self.release_on_next = release_on_next
+        self.release_on_next = release_on_next and late_s is None
+        self.late_s = late_s
+        self.ramp_polls = ramp_polls
+        self._ramps: dict[int, tuple[int, int]] = {}  # channel: (target, Get Positions left until it is reached)
+        self._held_at = 0.0
+        self.late_delivered = threading.Event()  # the late answer went out (``late_s``)
         self.extra_bytes = extra_bytes  # appended to every answer (a device that says more than asked)
         self.device = device
         self.answering = True
@@ -49,8 +56,13 @@ class StandInMaestro:
                 if not self.answering or (device is not None and device != self.device):
                     continue
                 if cmd == p.SET_TARGET:
-                    self.positions[args[0]] = args[1] | (args[2] << 7)
+                    target = args[1] | (args[2] << 7)
+                    if self.ramp_polls:
+                        self._ramps[args[0]] = (target, self.ramp_polls)
+                    else:
+                        self.positions[args[0]] = target
                 elif cmd == p.GO_HOME:
+                    self._ramps.clear()
                     self.positions = {ch: HOME_QUS for ch in self.positions}
                 elif cmd in p.REPLY_BYTES:
                     self._answer(cmd, args)
@@ -58,7 +70,7 @@ class StandInMaestro:
     def _answer(self, cmd: int, args: bytes) -> None:
         self.queries += 1
         if cmd == p.GET_POSITION:
-            pos = self.positions.get(args[0], HOME_QUS)
+            pos = self._step(args[0])
             reply = bytes((pos & 0xFF, pos >> 8))
             index = self.get_positions
             self.get_positions += 1
@@ -69,17 +81,36 @@ class StandInMaestro:
             self.parser.errors = 0
             reply, index = bytes((err & 0xFF, err >> 8)), -1
         reply += self.extra_bytes
+        if self.held and self.late_s is not None:
+            self.held += reply  # stalled: this answer waits behind the late one
+            return
         if self.held and self.release_on_next:
             self._out += self.held  # the answer owed first, then this one
             self.held = b""
         if index == self.late_query:
             self.held = reply
+            self._held_at = time.monotonic()
             self.held_once.set()
         else:
             self._out += reply
 
+    def _step(self, channel: int) -> int:
+        """The output of ``channel`` now: one step further along its ramp to the target, if it has one."""
+        pos = self.positions.get(channel, HOME_QUS)
+        if channel in self._ramps:
+            target, left = self._ramps.pop(channel)
+            pos += (target - pos) // left  # the last step lands on the target
+            if left > 1:
+                self._ramps[channel] = (target, left - 1)
+            self.positions[channel] = pos
+        return pos
+
     def read_available(self) -> bytes:
         with self._lock:
+            if self.held and self.late_s is not None and time.monotonic() - self._held_at >= self.late_s:
+                self._out += self.held
+                self.held = b""
+                self.late_delivered.set()
             data = bytes(self._out)
             self._out.clear()
             if data:
