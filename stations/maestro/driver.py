@@ -2,15 +2,26 @@
 
 A Maestro speaks only when asked, answers its queries in order, and every answer has a fixed length (Get
 Position and Get Errors 2 bytes, Get Moving State 1). Replies carry no tag, so the driver keeps question
-and answer paired by time and length:
+and answer paired by order, length and time:
 
 - stale input is cleared on open and before every query: a Maestro never talks unasked, so bytes waiting
   before a question are not its answer (an earlier process's late reply, or another device);
-- an answer must be complete within ``timeout_s`` and nothing may follow it; a short answer makes the
-  driver *unsynchronised*, it raises, and the next query first waits until the line has been quiet for
-  ``quiet_s`` (discarding the late bytes, however many), then checks its own answer by waiting ``quiet_s``
-  more for anything behind it. So a late byte pair is discarded, never taken as the answer to a later query;
+- an answer must be complete within ``timeout_s``. One that is late is not an error yet: the driver asks
+  the same question again, up to ``retries`` times (so a Maestro that stays silent is reported after
+  ``(retries + 1) * timeout_s``). It counts the bytes the earlier askings still owe: those answers come
+  first, so that many bytes are discarded and the ones after them answer the latest asking. A late answer
+  is neither taken for the answer in time nor left on the line for the next question;
+- nothing may follow an answer; after a retry or a resync the driver waits ``quiet_s`` to be sure. Bytes
+  behind an answer make it doubtful: the driver waits for the line to be quiet (discarding them, however
+  many) and asks again;
+- a question given up after late answers may still get the rest: the next question first waits for them
+  (up to the retry budget, ``(retries + 1) * timeout_s``). After any failed question the next one waits
+  for quiet and checks its own answer for anything behind it. So a late byte pair is discarded, never
+  taken as the answer to a later query;
 - a port that keeps sending without being asked (an IMU streaming text) is refused as not a Maestro.
+
+The error of a question given up says which it was: nothing came at all ("no Maestro answers on this
+port"), or the Maestro answered, but every answer came after its ``timeout_s`` ("answered late N times").
 """
 
 from __future__ import annotations
@@ -32,6 +43,8 @@ QUIET_S = 0.05
 STREAMING_S = 0.5
 #: Get Position answers in quarter-microseconds, 14 bits like the targets.
 MAX_POSITION_QUS = 0x3FFF
+#: How many times a query whose answer is late (or doubtful) is asked again before the driver gives up.
+RETRIES = 4
 #: Pause between looks at the input while waiting for quiet (seconds).
 _POLL_S = 0.002
 
@@ -55,20 +68,29 @@ class NotAMaestroError(DeviceError):
 class MaestroDriver:
     """Compact protocol, or the Pololu protocol when ``device`` is given. Thread-safe: one command and its
     reply at a time. Every read has a timeout; a short or overlong reply raises ``DeviceError`` naming port
-    and command, and the driver resynchronises before its next query.
+    and command once ``retries`` more askings did not get an answer either; the driver resynchronises before
+    its next query.
 
-    ``stale_bytes`` counts bytes discarded because they were not the answer to the query being made."""
+    ``stale_bytes`` counts bytes discarded because they were not the answer to the query being made;
+    ``late_answers`` the askings whose answer came after ``timeout_s`` (discarded, the question asked again)."""
 
     def __init__(self, port: str, *, device: int | None = None, baudrate: int = 115200,
-                 timeout_s: float = 0.2, quiet_s: float = QUIET_S) -> None:
+                 timeout_s: float = 0.2, quiet_s: float = QUIET_S, retries: int = RETRIES) -> None:
         if device is not None and not 0 <= device <= 127:
             raise ConfigError(f"Maestro device number {device} is outside 0..127; give the number set in the Maestro "
                               "Control Center (12 by default), or none for the compact protocol")
+        if retries < 0:
+            raise ConfigError(f"Maestro retries {retries} is negative; give 0 (ask once) or more")
         self.port = port
         self.device = device
         self.timeout_s = timeout_s
         self.quiet_s = quiet_s
+        self.retries = retries
         self.stale_bytes = 0
+        self.late_answers = 0
+        # bytes a given-up question may still get, and until when (monotonic) the next question waits for them
+        self._owed = 0
+        self._owed_until = 0.0
         self._lock = threading.Lock()
         self._serial = open_port(port, baudrate=baudrate, timeout_s=timeout_s, what="Maestro")
         self._synced = False
@@ -140,10 +162,43 @@ class MaestroDriver:
         except PORT_ERRORS as exc:
             raise self._io_error("reading an answer", exc) from exc
 
+    def _settle_owed(self, name: str) -> None:
+        """Wait for the answers a given-up question may still get, so that none arrives while ``name`` waits
+        for its own; past the deadline they count as lost (the resync that follows checks the line)."""
+        if not self._owed:
+            return
+        owed, self._owed = self._owed, 0
+        came = 0
+        while came < owed and time.monotonic() < self._owed_until:
+            got = self._waiting()
+            if got:
+                came += len(got)
+            else:
+                time.sleep(_POLL_S)  # the port has no "wait for n bytes until t" call: look again shortly
+        self.stale_bytes += came
+        if came:
+            log.warning("Maestro on %s: %d byte(s) of late answers to a question given up discarded before %s",
+                        self.port, came, name)
+
+    def _unanswered(self, name: str, n: int, askings: int, heard: int) -> DeviceError:
+        """The error of a question that got no answer in time however often it was asked."""
+        if heard >= n:
+            return DeviceError(
+                f"Maestro on {self.port} gave no {name} answer within {self.timeout_s:g} s of the question, asked "
+                f"{askings} times: the Maestro answered late {heard // n} time(s) (after the timeout, so those "
+                "answers were discarded). Check the USB link (cable, hub, a busy host) or raise timeout_s in the "
+                "station file's [maestro].")
+        what = "no Maestro answers on this port" if not heard else "an incomplete answer"
+        return DeviceError(
+            f"Maestro on {self.port} gave {heard} of {n} reply bytes to {name} within {self.timeout_s:g} s, asked "
+            f"{askings} times: {what}. Check the cable and power, that this is the Maestro's command port, its "
+            "serial mode (USB Dual Port) and device number.")
+
     def _query(self, data: bytes, command: int) -> bytes:
         n = p.REPLY_BYTES[command]
         name = p.COMMAND_NAMES[command]
         with self._lock:
+            self._settle_owed(name)
             if not self._synced:
                 self._resync(f"after a failed query, before {name}")
             stale = self._waiting()  # a Maestro never talks unasked: this cannot be the answer
@@ -151,49 +206,62 @@ class MaestroDriver:
                 self.stale_bytes += len(stale)
                 self._synced = False
                 self._resync(f"{len(stale)} byte(s) waiting before {name}")
-            self._write(data, command)
-            t0 = time.monotonic()
-            reply = self._read(n)
-            if len(reply) < n:
-                self._synced = False  # the rest may still come: the next query waits for quiet first
-                what = "no Maestro answers on this port" if not reply else "an incomplete answer"
-                raise DeviceError(
-                    f"Maestro on {self.port} gave {len(reply)} of {n} reply bytes to {name} within "
-                    f"{self.timeout_s:g} s: {what}. Check the cable and power, that this is the Maestro's command "
-                    "port, its serial mode (USB Dual Port) and device number."
-                )
-            # nothing may follow an answer; right after a resync, wait a little to be sure
-            extra = self._until_quiet(self.quiet_s)[0] if self._verify_next else len(self._waiting())
-            if extra:
-                self.stale_bytes += len(reply) + extra
-                self._synced = False
-                raise DeviceError(
-                    f"Maestro on {self.port} sent more bytes than the {n} of a {name} answer ({n + extra} in "
-                    f"{time.monotonic() - t0:.2g} s), e.g. a late answer to an earlier query with it; both are "
-                    "discarded and the driver resynchronises. If this repeats, another device sends on this port."
-                )
-            self._verify_next = False
-        return reply
+            owed = 0  # bytes still to come of the answers to this question's earlier askings: they come first
+            heard = 0  # bytes that came, but not as an answer in time
+            late = 0  # askings not answered in time
+            too_long: DeviceError | None = None  # the last asking's answer had bytes behind it
+            askings = self.retries + 1
+            for asking in range(1, askings + 1):
+                self._write(data, command)
+                t0 = time.monotonic()
+                got = self._read(owed + n)
+                if len(got) < owed + n:
+                    late += 1
+                    heard += len(got)
+                    owed += n - len(got)
+                    too_long = None
+                    continue
+                reply = got[owed:]
+                # nothing may follow an answer; right after a retry or a resync, wait a little to be sure
+                doubtful = self._verify_next or asking > 1
+                extra = self._until_quiet(self.quiet_s)[0] if doubtful else len(self._waiting())
+                if extra:
+                    self.stale_bytes += len(got) + extra
+                    too_long = DeviceError(
+                        f"Maestro on {self.port} sent more bytes than the {n} of a {name} answer ({n + extra} in "
+                        f"{time.monotonic() - t0:.2g} s, asked {asking} times), e.g. a late answer to an earlier query "
+                        "with it; all were discarded and the driver resynchronises. If this repeats, another device "
+                        "sends on this port.")
+                    self._resync(f"bytes behind a {name} answer")
+                    owed = 0  # the line was quiet: nothing more is coming
+                    continue
+                self.stale_bytes += heard + owed
+                if late:
+                    self.late_answers += late
+                    log.warning("Maestro on %s: %s answered late %d time(s), %d late byte(s) discarded; the answer "
+                                "to asking %d of %d taken", self.port, name, late, heard + owed, asking, askings)
+                self._verify_next = False
+                return reply
+            self._synced = False  # the next query waits for quiet, and checks its answer
+            self.stale_bytes += heard
+            if too_long is not None:
+                raise too_long
+            if heard:
+                # a Maestro answering late may still answer: the next question waits for it before it asks. One
+                # silent all along is more likely gone; waiting would only double the time each query takes to
+                # say so, and the resync's quiet check covers a burst arriving after all
+                self._owed, self._owed_until = owed, time.monotonic() + askings * self.timeout_s
+            raise self._unanswered(name, n, askings, heard)
 
     def _send(self, data: bytes, command: int) -> None:
         with self._lock:
             self._write(data, command)
 
     # -- commands ------------------------------------------------------------------------------------
-    def probe(self, attempts: int = 3) -> None:
-        """Check that a Maestro answers on the port (Get Moving State, which changes nothing), resynchronising
-        between attempts; ``DeviceError`` saying what answers instead, if anything."""
-        last: DeviceError | None = None
-        for _ in range(attempts):
-            try:
-                self.get_moving_state()
-                return
-            except NotAMaestroError:
-                raise
-            except DeviceError as exc:
-                last = exc
-        assert last is not None
-        raise last
+    def probe(self) -> None:
+        """Check that a Maestro answers on the port (Get Moving State, which changes nothing; asked again up to
+        ``retries`` times like every query); ``DeviceError`` saying what answers instead, if anything."""
+        self.get_moving_state()
 
     def set_target(self, channel: int, target_qus: int) -> None:
         self._send(p.set_target(channel, target_qus, self.device), p.SET_TARGET)

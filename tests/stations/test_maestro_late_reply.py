@@ -14,7 +14,6 @@ from stations.sim.world import SimDevice
 from tests.stations.maestro_standin import StandInMaestro
 
 
-@pytest.mark.xfail(strict=True, reason="a late Get Position fails the move as 'no Maestro answers'")
 def test_a_get_position_answered_half_a_second_late_mid_move_costs_no_move(
         served: Callable[[SimDevice], PtyServer], capsys: pytest.CaptureFixture[str],
         caplog: pytest.LogCaptureFixture) -> None:

@@ -25,12 +25,10 @@ def test_a_late_answer_is_never_taken_for_the_next_query(served: Callable[[SimDe
     driver = MaestroDriver(served(maestro).path, timeout_s=0.2)
     driver.set_target(0, 6000)
     driver.set_target(1, 6480)
-    with pytest.raises(DeviceError, match="0 of 2 reply bytes to Get Position"):
-        driver.get_position(1)
-    assert maestro.held_once.is_set()
-    # the held 6480 now arrives in front of channel 0's 6000: neither may be taken as channel 0's position
-    with pytest.raises(DeviceError, match="more bytes than"):
-        driver.get_position(0)
+    # no answer in time: asked again, the held 6480 arrives in front of the new one and is discarded
+    assert driver.get_position(1) == 6480
+    assert maestro.held_once.is_set() and driver.late_answers == 1 and driver.stale_bytes == 2
+    # channel 0 reads its own 6000, not a shifted answer
     assert driver.get_position(0) == 6000 and driver.get_position(1) == 6480
     # and a move completes instead of timing out on shifted answers
     gimbal = Gimbal(GimbalConfig(settle_s=0.0, move_timeout_s=5.0), driver, ScaledClock(1.0))
@@ -90,9 +88,13 @@ def test_after_a_late_answer_new_processes_read_the_right_positions(
     maestro = StandInMaestro(late_query=0, release_on_next=release_on_next)
     port = served(maestro).path
     first = _linecal("gimbal", "status", "--port", port)
-    assert first.returncode == 2, first.stdout + first.stderr
-    assert port in first.stderr and "Get Position" in first.stderr and "Traceback" not in first.stderr
-    if not release_on_next:
+    if release_on_next:  # asked again, the late answer comes with the next one: discarded, the next taken
+        assert first.returncode == 0, first.stdout + first.stderr
+        assert "answered late 1 time(s)" in first.stdout and "pan 2.90 deg" in first.stdout
+    else:  # never answered in this process: the answers after it cannot be told from it
+        assert first.returncode == 2, first.stdout + first.stderr
+        assert port in first.stderr and "Get Position" in first.stderr and "Traceback" not in first.stderr
+        assert "answered late" in first.stderr
         maestro.release()
         assert maestro.delivered.wait(5)
     moved = _linecal("gimbal", "move", "--port", port, "--pan", "90")
