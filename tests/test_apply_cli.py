@@ -54,7 +54,11 @@ def test_the_gyro_rotation_integrates_to_its_angle(demo_unit: DemoUnit, tmp_path
     period_s = float(np.diff(read_columns(src, ("t_s",))[:2, 0])[0])
     bias_dps = np.linspace(rate_dps[0], rate_dps[-1], len(rate_dps))[1:-1]  # eq. 8 from the stationary means
     angle_deg = float(np.sum(rate_dps[1:-1] - bias_dps) * period_s)
-    assert angle_deg == pytest.approx(180.0, rel=1e-3)
+    # the angle the gimbal really turned, as the calibrated accelerometer saw gravity turn (not the 180 deg
+    # commanded: the servos' pots are off by a few tenths)
+    a = read_columns(out, COLUMNS[SensorKind.ACCEL])
+    seen = -float(np.degrees(np.unwrap(np.arctan2(a[:, 2], a[:, 1]))[-1] - np.arctan2(a[0, 2], a[0, 1])))
+    assert angle_deg == pytest.approx(seen, abs=0.05) and angle_deg == pytest.approx(180.0, abs=1.0)
     # the accelerometer columns of a gyro file are calibrated too: the unit lies still in gravity at first
     assert np.linalg.norm(read_columns(out, COLUMNS[SensorKind.ACCEL])[0]) == pytest.approx(ACCEL_FIELD, rel=5e-3)
 
@@ -88,13 +92,13 @@ def _write(record: object, path: Path) -> Path:
 def test_an_unknown_format_version_is_refused(demo_unit: DemoUnit, tmp_path: Path,
                                               capsys: pytest.CaptureFixture[str]) -> None:
     doc = json.loads(demo_unit.record_path.read_text())
-    doc["format_version"] = 4
+    doc["format_version"] = 5
     path = tmp_path / "calibration.json"
     path.write_text(json.dumps(doc))
     out = tmp_path / "o.csv"
     assert _apply(path, demo_unit.unit_dir / ACCEL_MAG_FILE, out) == 2
     err = capsys.readouterr().err
-    assert "format version 4" in err and "upgrade linecal" in err and str(path) in err
+    assert "format version 5" in err and "upgrade linecal" in err and str(path) in err
     assert not out.exists()
 
 

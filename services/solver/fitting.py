@@ -40,8 +40,9 @@ class FitSettings(BaseModel):
     #: The symmetric 3x3 gain (cross-axis, soft iron) by default; a product may choose the report's diagonal.
     accel_model: GainModel = GainModel.FULL
     mag_model: GainModel = GainModel.FULL
-    #: The gyro's 3x3 gain from the three rotations about their measured axes (cross-axis and alignment).
-    gyro_model: GainModel = GainModel.FULL
+    #: The gyro's model; None: the 3x3 gain from the three rotations about their measured axes (cross-axis
+    #: and alignment) where the routine turns all three axes, else the diagonal one of the axes it turns.
+    gyro_model: GainModel | None = None
     #: The rig's accuracy where a unit cannot measure a rotation's angle or axis itself (deg, 1 sd).
     rig_angle_sd_deg: float = Field(default=0.3, ge=0)
     rig_axis_sd_deg: float = Field(default=0.3, ge=0)
@@ -132,7 +133,8 @@ class BatchFitter:
         gyro_jobs: list[tuple[int, GyroJob]] = []
         turns: list[dict[int, MeasuredTurn | str]] = [{} for _ in datasets]
         for i, d in enumerate(datasets):
-            model = rating[i].gyro.model or s.gyro_model
+            model = rating[i].gyro.model or s.gyro_model or (
+                GainModel.FULL if sorted(d.gyro) == [0, 1, 2] else GainModel.DIAGONAL)
             if SensorKind.GYRO in d.problems:
                 results[SensorKind.GYRO][i] = FitFailure(sensor=SensorKind.GYRO, model=model,
                                                          reason=d.problems[SensorKind.GYRO])

@@ -37,10 +37,12 @@ def test_gain_window_around_nominal(factor: float, fails: bool) -> None:
 
 
 def test_sd_ceilings_fail_at_twice_the_limit_and_when_not_estimable() -> None:
-    assert "gain_sd" in _failed(_cal(gain_sd=2 * 6.0e-4 * 1e-3))
-    assert "gain_sd" not in _failed(_cal(gain_sd=0.5 * 6.0e-4 * 1e-3))
-    assert "bias_sd" in _failed(_cal(bias_sd=0.02))
-    assert {"gain_sd", "bias_sd"} <= _failed(_cal(gain_sd=None, bias_sd=None))  # no evidence: not a PASS
+    # the ceilings hold the expanded uncertainty U = 2u: u at the ceiling fails, u at half of it passes
+    assert "gain_U" in _failed(_cal(gain_sd=6.0e-4 * 1e-3))
+    assert "gain_U" not in _failed(_cal(gain_sd=0.5 * 6.0e-4 * 1e-3))
+    assert "bias_U" in _failed(_cal(bias_sd=0.01))
+    assert "bias_U" not in _failed(_cal(bias_sd=0.005))
+    assert {"gain_U", "bias_U"} <= _failed(_cal(gain_sd=None, bias_sd=None))  # no evidence: not a PASS
 
 
 def test_gyro_residual_is_no_check() -> None:

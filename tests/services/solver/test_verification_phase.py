@@ -126,7 +126,7 @@ def test_the_fitted_report_has_the_parameters_and_the_records_wait_for_the_verif
     for u in fitted.units:
         assert u.parameters is not None
         K = np.array(u.parameters.accel.gain)
-        assert K.shape == (3, 3) and np.allclose(K, TRUE_K["accel"], rtol=2e-3, atol=1e-9)
+        assert K.shape == (3, 3) and np.allclose(K, TRUE_K["accel"], rtol=2e-3, atol=2e-7)  # the full model: off-diagonal noise
         assert np.allclose(u.parameters.gyro.bias, TRUE_B["gyro"], atol=0.02)
         assert u.parameters.mag.output_unit and u.parameters.gyro.output_unit == "deg/s"
     status = line.solver.status()

@@ -124,7 +124,7 @@ def test_a_restarted_solver_fetches_the_run_with_its_verification_and_files_it(
         assert not [c for c in record.checks if c.failed]
         assert pub.wait_report(RUN, 30) is not None and pub.retention.listing() == []  # released: filed
         # the fit itself, against the truth the data were made from
-        assert np.allclose(record.accel.model_dump()["gain"], np.diag(TRUE_K["accel"]), rtol=2e-3)
+        assert np.allclose(np.diag(record.accel.model_dump()["gain"]), np.diag(TRUE_K["accel"]), rtol=2e-3)
     finally:
         sub.undeclare()
         if solver is not None:
