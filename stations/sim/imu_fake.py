@@ -114,6 +114,12 @@ class FakeImu:
         #: The register as stored (after any corruption); None: empty.
         self.register: Register | None = None
 
+    @property
+    def first_seq(self) -> int:
+        """The sequence number of the unit's first sample, made at ``start_s``: sample ``seq`` is made
+        ``(seq - first_seq) / true_rate_hz`` seconds after the unit's start."""
+        return self._seq0
+
     def _count_until(self, t_s: float) -> int:
         """Samples made from the start up to simulated time ``t_s``."""
         return max(math.floor((t_s - self.start_s) * self.true_rate_hz + 1e-9) + 1, 0)

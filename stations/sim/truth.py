@@ -10,6 +10,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
 from shared.sensor_model import FloatArray
@@ -55,6 +56,14 @@ class UnitTruth(_Model):
     rate_error_ppm: float = 0.0
     #: How the unit sits in its slot, on top of the gimbal's ``mounting_deg`` (fixed-axis x, y, z degrees).
     mounting_error_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def gyro_bias_dps(self, t_s: npt.ArrayLike) -> FloatArray:
+        """The gyro bias ``t_s`` seconds after the unit's start without its random walk (which is drawn
+        sample by sample and is in no truth): ``bias + drift t + warmup (1 - exp(-t / tau))``, (n, 3)."""
+        t = np.asarray(t_s, dtype=float).reshape(-1, 1)
+        warm = 1.0 - np.exp(-t / self.gyro_warmup_tau_s)
+        return np.asarray(self.gyro.b + t * np.asarray(self.gyro_drift_dps_per_s)
+                          + warm * np.asarray(self.gyro_warmup_dps), dtype=float)
 
 
 class Environment(_Model):

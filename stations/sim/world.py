@@ -80,6 +80,9 @@ class SimConfig(BaseModel):
     #: Servo models by gimbal axis, replacing the defaults (HS-785HB 2:1 on pan and roll, HS-645MG on tilt).
     servos: dict[Literal["pan", "roll", "tilt"], ServoModel] = {}
     pot_nonlinearity_deg: float = Field(default=0.19, ge=0)
+    #: Potentiometer curves by gimbal axis, replacing the random ones of ``pot_nonlinearity_deg``: a rig
+    #: whose angle errors are set, e.g. rotations that miss their target by a chosen angle.
+    pot_curves: dict[Literal["pan", "roll", "tilt"], PotCurve] = {}
     #: True parameters per slot; a slot not listed gets a random unit from ``seed`` and ``spread``.
     units: dict[int, UnitTruth] = {}
     #: Insert a garbage line or frame every N samples (0: never), to exercise the adapters.
@@ -129,6 +132,7 @@ class SimWorld:
                 self._lags.append(f)
         rng = np.random.default_rng([config.seed, 1 << 20])  # the gimbal's own draws, apart from the units'
         pots = {n: PotCurve.random(rng, config.pot_nonlinearity_deg) for n in AXIS_NAMES}
+        pots |= {str(k): v for k, v in config.pot_curves.items()}  # drawn all the same: the other draws stay
         servos = {str(k): v for k, v in config.servos.items()}
         self.physics = GimbalPhysics(self.clock, gimbal, config.physics_hz, servos, pots, config.keep_s,
                                      tuple(stalls), tuple(wobbles))
