@@ -59,14 +59,17 @@ log = logging.getLogger("linecal.demo")
 
 
 def sim_station_config(name: str, line: str, endpoint: str, slots: int, time_scale: float, seed: int,
-                       faults: Sequence[Fault] = ()) -> StationConfig:
-    """A simulated gimbal with ``slots`` IMUs, alternating line and framed adapters, and the given faults."""
+                       faults: Sequence[Fault] = (), simulator: SimConfig | None = None) -> StationConfig:
+    """A simulated gimbal with ``slots`` IMUs, alternating line and framed adapters, and the given faults;
+    ``simulator`` sets the rest of its ``[simulator]`` section (default: ``SimConfig``'s)."""
+    sim = (simulator or SimConfig()).model_copy(update={"time_scale": time_scale, "seed": seed,
+                                                        "faults": list(faults)})
     return StationConfig(
         station=name, line=line, bus=BusConfig(connect=[endpoint]),
         maestro=MaestroConfig(port=f"linecalsim://{name}/maestro", timeout_s=1.0),
         slots=[SlotConfig(slot=i, port=f"linecalsim://{name}/imu{i}",
                           adapter=LineFormat() if i % 2 == 0 else FrameFormat()) for i in range(slots)],
-        simulator=SimConfig(time_scale=time_scale, seed=seed, faults=list(faults)),
+        simulator=sim,
         product_file=builtin_path("sim-imu"),
     )
 
@@ -131,9 +134,12 @@ class InProcessLine:
             mag_field=self.fit.mag_field))
         return self.results
 
-    def add_station(self, name: str, slots: int, time_scale: float, seed: int, faults: Sequence[Fault] = ()) -> Station:
-        """A simulated station on the line; in serve mode it then waits, idle, for start commands."""
-        st = build_station(sim_station_config(name, self.line, self.endpoint, slots, time_scale, seed, faults))
+    def add_station(self, name: str, slots: int, time_scale: float, seed: int, faults: Sequence[Fault] = (),
+                    simulator: SimConfig | None = None) -> Station:
+        """A simulated station on the line; in serve mode it then waits, idle, for start commands.
+        ``simulator``: the station's simulator settings other than the time scale, seed and faults."""
+        st = build_station(sim_station_config(name, self.line, self.endpoint, slots, time_scale, seed, faults,
+                                              simulator))
         self.stations[name] = st
         if self.serve:
             try:
