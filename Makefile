@@ -12,7 +12,7 @@ BIN := $(VENV)/bin
 LATEST ?= .venv-latest
 PIP := pip install --quiet --disable-pip-version-check
 
-.PHONY: demo test test-browser test-faults test-latest lint lock bench clean
+.PHONY: demo test test-browser test-faults test-honesty test-latest lint lock bench clean
 
 $(VENV)/.installed: pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -23,7 +23,7 @@ demo: $(VENV)/.installed
 	$(BIN)/linecal demo
 
 test: $(VENV)/.installed
-	$(BIN)/python -m pytest -q -m "not browser and not faults"
+	$(BIN)/python -m pytest -q -m "not browser and not faults and not honesty"
 
 # The console in a real browser: Playwright drives Debian's chromium (/usr/bin/chromium, apt-get install chromium).
 test-browser: $(VENV)/.installed
@@ -33,6 +33,12 @@ test-browser: $(VENV)/.installed
 test-faults: $(VENV)/.installed
 	$(BIN)/python -m pytest -q -m faults tests/faults
 	$(BIN)/python -m tests.faults.table
+
+# Honest uncertainty: every record against the simulator's truth on 80 units drawn through the in-process
+# line (about a minute); the table of the session is printed whether the tests passed or not.
+test-honesty: $(VENV)/.installed
+	$(BIN)/python -m pytest -q -m honesty tests/honesty; status=$$?; \
+	  $(BIN)/python -m tests.honesty.table --last; exit $$status
 
 # What a virtual environment holds, as constraints.txt pins it (linecal itself and pip's own tools left out).
 freeze = $(1)/bin/pip list --disable-pip-version-check --format=freeze \
@@ -51,7 +57,7 @@ test-latest:
 	$(MAKE) $(LATEST)/.installed
 	$(call freeze,$(LATEST)) | diff <(grep -v '^#' constraints.txt) - | grep '^[<>]' \
 	  || echo "the newest releases in range are the pinned ones"
-	$(LATEST)/bin/python -m pytest -q -m "not browser and not faults"
+	$(LATEST)/bin/python -m pytest -q -m "not browser and not faults and not honesty"
 
 # Pins the newest releases in range into constraints.txt; then `make test test-latest lint`, and commit it alone.
 lock:

@@ -26,6 +26,7 @@ import subprocess
 import sys
 import threading
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -111,9 +112,10 @@ def not_kinder(sim: SimConfig) -> None:
         raise ValueError(f"the simulator is kinder than its defaults in {', '.join(kinder)}")
 
 
-#: The main sample: the demo's 8 gimbals x 2 units (seed 1, ``linecal demo``'s) and three more seeds.
+#: The main sample, 64 units on 32 gimbals: the demo's 8 gimbals x 2 units (seed 1, ``linecal demo``'s) and
+#: two more seeds of 12 gimbals (two slots each: every gimbal draws its own potentiometers).
 DEMO = Block("demo", seed=1)
-SAMPLE = (DEMO, Block("seed-2", seed=2), Block("seed-3", seed=3), Block("seed-4", seed=4))
+SAMPLE = (DEMO, Block("seed-2", seed=2, stations=12), Block("seed-3", seed=3, stations=12))
 #: Independent units from an imperfect rig: every rotation misses 180 deg by 0.3 deg.
 RIG = Block("rig-0.3", seed=77, rotation_miss_deg=0.3)
 
@@ -288,47 +290,33 @@ def load_block(out: Path) -> list[UnitSample]:
 
 def collect(blocks: Sequence[Block], root: Path, jobs: int | None = None, timeout_s: float = 900.0,
             reuse: bool = False) -> list[UnitSample]:
-    """Run every block (``jobs`` processes at a time, default 2) into ``root/<block name>`` and load them.
-    ``reuse``: a block whose ``world.json`` is there already, made for the same block, is not run again."""
+    """Run every block into ``root/<block name>`` (``jobs`` processes at a time, default 2, the largest
+    blocks first so that the processes end together) and load them. ``reuse``: a block whose
+    ``world.json`` is there already, made for the same block, is not run again."""
     jobs = jobs or min(2, os.cpu_count() or 1)
-    todo = []
-    for b in blocks:
-        out = root / b.name
-        if reuse and (out / WORLD_FILE).is_file() and json.loads((out / WORLD_FILE).read_text()).get(
-                "block") == asdict(b):
-            continue
-        todo.append(b)
-    running: list[tuple[Block, subprocess.Popen[bytes], Path]] = []
 
-    def reap(proc_entry: tuple[Block, subprocess.Popen[bytes], Path]) -> None:
-        b, proc, log = proc_entry
-        try:
-            code = proc.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-            raise RuntimeError(f"block {b.name} took longer than {timeout_s:g} s; its log: {log}") from None
+    def made(b: Block) -> bool:
+        path = root / b.name / WORLD_FILE
+        return path.is_file() and json.loads(path.read_text()).get("block") == asdict(b)
+
+    def run(b: Block) -> None:
+        out = root / b.name
+        out.mkdir(parents=True, exist_ok=True)
+        log = root / f"{b.name}.log"
+        with log.open("wb") as f:
+            try:
+                code = subprocess.run([sys.executable, "-m", "tests.honesty.world", json.dumps(asdict(b)), str(out)],
+                                      cwd=ROOT, stdout=f, stderr=subprocess.STDOUT, timeout=timeout_s).returncode
+            except subprocess.TimeoutExpired:
+                raise RuntimeError(f"block {b.name} took longer than {timeout_s:g} s; its log: {log}") from None
         if code != 0:
             tail = log.read_text(errors="replace")[-3000:]
             raise RuntimeError(f"block {b.name} failed (exit {code}); the end of its log {log}:\n{tail}")
 
-    try:
-        for b in todo:
-            while len(running) >= jobs:
-                reap(running.pop(0))
-            out = root / b.name
-            out.mkdir(parents=True, exist_ok=True)
-            log = root / f"{b.name}.log"
-            with log.open("wb") as f:
-                proc = subprocess.Popen([sys.executable, "-m", "tests.honesty.world", json.dumps(asdict(b)), str(out)],
-                                        cwd=ROOT, stdout=f, stderr=subprocess.STDOUT)
-            running.append((b, proc, log))
-        while running:
-            reap(running.pop(0))
-    finally:
-        for _, proc, _ in running:
-            proc.kill()
-            proc.wait()
+    todo = sorted((b for b in blocks if not (reuse and made(b))), key=lambda b: -b.units)
+    with ThreadPoolExecutor(max_workers=jobs) as pool:
+        for done in [pool.submit(run, b) for b in todo]:
+            done.result()
     return [s for b in blocks for s in load_block(root / b.name)]
 
 
