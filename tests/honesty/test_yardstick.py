@@ -74,8 +74,8 @@ def test_the_vector_error_is_zero_for_the_truth_and_the_left_out_terms_for_a_dia
     assert 0.98 * worst <= got <= worst * (1 + 1e-9)
 
 
-def _cal(kind: SensorKind, gain: list[float], gain_sd: list[float], bias: list[float], bias_sd: list[float],
-         budget: list[BudgetTerm]) -> SensorCalibration:
+def _cal(kind: SensorKind, gain: list[float], gain_sd: list[float | None], bias: list[float],
+         bias_sd: list[float | None], budget: list[BudgetTerm]) -> SensorCalibration:
     q = FitQuality(n_samples=45, rms=0.0, max_abs_residual=0.0, gain_std=gain_sd, bias_std=bias_sd,
                    solver_status="Solve_Succeeded", iterations=1, residual_unit="", uncertainty_budget=budget)
     return SensorCalibration(sensor=kind, model=GainModel.DIAGONAL, gain=gain, bias=bias, bias_raw=[0.0] * 3,  # type: ignore[arg-type]
