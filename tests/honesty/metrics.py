@@ -85,6 +85,9 @@ def without_term(name: str) -> UncertaintyOf:
         if term is None:
             return g, b
         tg, tb = term
+        if tg.shape != g.shape or tb.shape != b.shape:
+            raise ValueError(f"the {cal.sensor.value} budget term {name!r} has the shapes {tg.shape} and {tb.shape}, "
+                             f"its gain_std and bias_std {g.shape} and {b.shape}: a term is in the parameters' shape")
         return np.sqrt(np.maximum(g**2 - tg**2, 0.0)), np.sqrt(np.maximum(b**2 - tb**2, 0.0))
 
     return of
@@ -210,9 +213,9 @@ class ClassStats:
         if self.no_u:
             out.append(f"{self.no_u} of {self.n} parameters state no u")
         if not within[0] <= self.within_2u <= within[1]:
-            out.append(f"within 2u {self.within_2u:.3f} not in [{within[0]}, {within[1]}]")
+            out.append(f"within 2u {self.within_2u:.4f} not in [{within[0]}, {within[1]}]")
         if not sd[0] <= self.sd_z <= sd[1]:
-            out.append(f"sd(error/u) {self.sd_z:.3g} not in [{sd[0]}, {sd[1]}]")
+            out.append(f"sd(error/u) {self.sd_z:.4g} not in [{sd[0]}, {sd[1]}]")
         return out
 
 
