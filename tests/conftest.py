@@ -11,6 +11,11 @@ import zenoh
 from shared.bus import BusConfig, open_session
 
 
+def pytest_addoption(parser: pytest.Parser) -> None:
+    parser.addoption("--honesty-dir", default=None,
+                     help="keep the honesty suite's simulated units in this directory and reuse them")
+
+
 def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))

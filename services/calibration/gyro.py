@@ -71,9 +71,10 @@ class GyroRotation:
     angle_sd_deg: float = 0.0
     angle_source: str = "as given, taken as exact"
     #: The axis the rotation turned about, in the sensor frame (unit vector), where it was measured, and
-    #: its direction's standard uncertainty (rad); None: the sensor axis itself, to ``axis_sd_rad``.
+    #: its direction's covariance (3x3, rad^2); None: the sensor axis itself, to ``axis_sd_rad`` every way.
     axis_vector: FloatArray | None = None
     axis_sd_rad: float = 0.0
+    axis_cov: FloatArray | None = None
 
 
 @dataclass(frozen=True)
@@ -319,9 +320,17 @@ def _inputs(a: _Axis) -> RotationInputs:
     rot = a.rotation
     return RotationInputs(
         axis=a.axis, S=a.integral, S_noise_sd=a.integral_sd, r_deg=rot.angle_deg, r_sd_deg=rot.angle_sd_deg,
-        r_source=rot.angle_source, n=_axis_vector(a), n_sd_rad=rot.axis_sd_rad,
+        r_source=rot.angle_source, n=_axis_vector(a), n_cov=_axis_cov(a),
         duration_s=(len(a.raw) - 2) * rot.period_s, rows=len(a.raw) - 2, period_s=rot.period_s,
+        still_s=tuple(n * rot.period_s for n in (rot.still_counts or (0, 0))),  # type: ignore[arg-type]
         quantised=np.asarray(a.noise < 0.5) & _integer_counts(a.raw))
+
+
+def _axis_cov(a: _Axis) -> FloatArray:
+    if a.rotation.axis_cov is not None:
+        return np.asarray(a.rotation.axis_cov, dtype=float)
+    n = _axis_vector(a)
+    return np.asarray(a.rotation.axis_sd_rad**2 * (np.eye(3) - np.outer(n, n)), dtype=float)
 
 
 def _integer_counts(raw: FloatArray) -> bool:

@@ -12,9 +12,10 @@ is ``b = K ubar`` (``ubar`` the raw mean of every still window), so ``db = dK ub
   rig's stated accuracy;
 - ``axis``: the direction ``n_a`` (full model), measured or taken from the rig's accuracy likewise;
 - ``period``: eq. 7's ``T`` (one clock for every rotation: ``S`` and ``K`` scale together);
-- ``drift``: eq. 8 draws the bias as a straight line between the still means; a bias that curves (a
-  warm-up) of second derivative ``gamma`` leaves ``gamma L^3 / 12`` in the integral of a rotation ``L``
-  long, ``gamma`` from a parabola through the bias's still means over the run;
+- ``drift``: eq. 8 draws the bias as a straight line between the still windows' means; a bias that curves
+  (a warm-up) of second derivative ``gamma`` leaves ``gamma`` times ``chord_gap`` in the integral of a
+  rotation (the parabola's integral over the rotation less the line's), ``gamma`` from a parabola through
+  the bias's still means over the run;
 - ``quantisation``: where the rate noise is under half a count the ADC step is not dithered: ``1/sqrt(12)``
   count per sample in ``S`` and in each still mean.
 """
@@ -40,18 +41,18 @@ class RotationInputs:
     r_sd_deg: float
     r_source: str
     n: FloatArray  # (3,) unit axis
-    n_sd_rad: float
+    n_cov: FloatArray  # (3, 3) its direction's covariance, rad^2
     duration_s: float
+    still_s: tuple[float, float]  # the still windows' lengths before and after
     quantised: np.ndarray  # (3,) bool: noise below half a count, per gyro axis
     rows: int
     period_s: float
 
 
-def _perpendiculars(n: FloatArray) -> tuple[FloatArray, FloatArray]:
-    helper = np.eye(3)[int(np.argmin(np.abs(n)))]
-    p1 = np.cross(n, helper)
-    p1 /= np.linalg.norm(p1)
-    return p1, np.cross(n, p1)
+def _directions(cov: FloatArray) -> list[FloatArray]:
+    """Independent one-sd tilts of an axis from its direction's covariance (its eigenvectors, scaled)."""
+    lam, V = np.linalg.eigh((cov + cov.T) / 2)
+    return [V[:, k] * np.sqrt(lam[k]) for k in range(3) if lam[k] > 0]
 
 
 def gyro_budget(K: FloatArray, rotations: list[RotationInputs], ubar: FloatArray, ubar_sem: FloatArray,
@@ -97,24 +98,36 @@ def gyro_budget(K: FloatArray, rotations: list[RotationInputs], ubar: FloatArray
     sources = "; ".join(f"{'xyz'[r.axis]} {r.r_deg:.3f} deg +- {r.r_sd_deg:.3f} ({r.r_source})" for r in mine)
     terms.append(term("angle", f"the angle each rotation turned: {sources}", angle))
     if full:
-        axis = [(col(r.axis, p * r.r_deg * r.n_sd_rad), z) for r in mine for p in _perpendiculars(r.n)]
-        terms.append(term("axis", "the direction each rotation turned about: "
-                          + "; ".join(f"{'xyz'[r.axis]} +- {np.degrees(r.n_sd_rad):.3f} deg" for r in mine), axis))
+        axis = [(col(r.axis, d * r.r_deg), z) for r in mine for d in _directions(r.n_cov)]
+        terms.append(term("axis", "the direction each rotation turned about: " + "; ".join(
+            f"{'xyz'[r.axis]} +- {np.degrees(np.sqrt(max(np.trace(r.n_cov), 0) / 2)):.3f} deg" for r in mine), axis))
     dK_T = -K * period_rel_sd
     terms.append(Term.from_perturbations("period", f"eq. 7's sample period, {period_rel_sd:.2g} relative",
                                          [dK_T], [dK_T @ ubar]))
     if curvature is None:
         terms.append(Term.zero("drift", "not estimated: too few still means over the run to see the bias curve"))
     else:
-        drift = [(z, col(r.axis, np.eye(3)[k] * abs(curvature[k]) * r.duration_s**3 / 12)) for r in mine
+        drift = [(z, col(r.axis, np.eye(3)[k] * abs(curvature[k]) * chord_gap(r))) for r in mine
                  for k in range(3) if full or k == r.axis]
-        terms.append(term("drift", "the bias's curvature over each rotation, which eq. 8's straight line leaves in "
-                                   "the integral (gamma L^3 / 12)", drift))
+        terms.append(term("drift", "the bias's curvature over each rotation, which eq. 8's straight line between "
+                                   "the still windows' middles leaves in the integral", drift))
     q = [(z, col(r.axis, np.eye(3)[k] * r.period_s * np.sqrt(r.rows / 12 + 2 * (r.rows / 2) ** 2 / 12)))
          for r in mine for k in range(3) if r.quantised[k] and (full or k == r.axis)]
     terms.append(term("quantisation", "the ADC step where the rate noise is under half a count (zero where the "
                                       "noise dithers it)", q))
     return terms
+
+
+def chord_gap(r: RotationInputs) -> float:
+    """What a unit curvature of the bias (``q = s^2 / 2``, ``s`` from the start of the window before) leaves
+    in a rotation's integral (s^3): ``int q`` over the rotation less eq. 8's interpolation between the two
+    windows' means, which stands at ``L/2`` times their sum over the rotation's samples."""
+    w0, w1 = r.still_s
+    L = r.duration_s
+    inner = ((w0 + L) ** 3 - w0**3) / 6
+    before = w0**2 / 6
+    after = ((w0 + L + w1) ** 3 - (w0 + L) ** 3) / (6 * w1) if w1 > 0 else (w0 + L) ** 2 / 2
+    return abs(inner - L / 2 * (before + after))
 
 
 def bias_curvature(times_s: FloatArray, means: FloatArray, sems: FloatArray) -> FloatArray | None:

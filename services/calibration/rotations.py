@@ -40,8 +40,9 @@ def _from_trace(g: GyroDataset, rig: RigAccuracy) -> MeasuredTurn | str:
         return got
     if not np.isfinite(got.sd_deg):
         return f"the {got.sensor} trace's ellipse fit gives no uncertainty"
+    n = np.eye(3)[g.axis]
     return MeasuredTurn(got.angle_deg, got.sd_deg, 0.0, f"{got.sensor} trace (no calibration)", got.perpendicular,
-                        np.eye(3)[g.axis], float(np.radians(rig.axis_sd_deg)))
+                        n, np.radians(rig.axis_sd_deg) ** 2 * (np.eye(3) - np.outer(n, n)))
 
 
 def measure(g: GyroDataset, accel: FieldCalibration | None, mag: FieldCalibration | None,
@@ -84,7 +85,7 @@ def eq7_rotations(gyro: Mapping[int, GyroDataset], accel: FieldCalibration | Non
             source = (f"measured by the {got.sensor} ({got.angle_deg:.3f} deg, commanded {g.angle_deg:.3f})")
             rotations[axis] = GyroRotation(g.raw, got.angle_deg, g.period_s, angle_sd_deg=got.sd_deg,
                                            angle_source=source, axis_vector=got.axis_vector,
-                                           axis_sd_rad=got.axis_sd_rad, **common)  # type: ignore[arg-type]
+                                           axis_cov=got.axis_cov, **common)  # type: ignore[arg-type]
         else:
             source = f"commanded, to the rig's {rig.angle_sd_deg:g} deg: not measured ({got})"
             rotations[axis] = GyroRotation(g.raw, g.angle_deg, g.period_s, angle_sd_deg=rig.angle_sd_deg,

@@ -73,9 +73,9 @@ class MeasuredTurn:
     #: Share of the field perpendicular to the rotation axis (1: ideal).
     share: float
     #: The rotation axis in the calibrated sensor frame (unit; its component along the named axis > 0) and
-    #: the standard uncertainty of its direction (rad, per perpendicular direction).
+    #: the covariance of its direction (3x3, rad^2: perpendicular to it).
     axis_vector: FloatArray
-    axis_sd_rad: float
+    axis_cov: FloatArray
 
     @property
     def sd_deg(self) -> float:
@@ -93,15 +93,18 @@ def _turned_deg(c: FloatArray, n: FloatArray) -> float:
     return float(-np.degrees(phi[-1] - phi[0]))
 
 
-def _normal(c: FloatArray, axis: int) -> tuple[FloatArray, float]:
-    """The rotation axis as the normal of the plane through the calibrated rows, and its direction's sd."""
+def _normal(c: FloatArray, axis: int) -> tuple[FloatArray, FloatArray]:
+    """The rotation axis as the normal of the plane through the calibrated rows, and its direction's
+    covariance (3x3): the rows' scatter off the plane over their spread along each in-plane direction (a
+    half turn spreads less across its chord than along it, so the axis is less sure in that direction)."""
     centred = c - c.mean(axis=0)
     _, sing, vt = np.linalg.svd(centred, full_matrices=False)
     n = vt[2] * (1.0 if vt[2][axis] >= 0 else -1.0)
     dof = max(len(c) - 3, 1)
     out_sd = float(sing[2] / np.sqrt(dof))  # per-row scatter off the plane
-    in_plane = float(min(sing[0], sing[1]))  # the narrower in-plane spread bounds the tilt's precision
-    return n, out_sd / in_plane if in_plane > 0 else float("inf")
+    cov = sum((out_sd / s) ** 2 * np.outer(v, v) if s > 0 else np.full((3, 3), np.inf)
+              for s, v in zip(sing[:2], vt[:2], strict=True))
+    return n, np.asarray(cov, dtype=float)
 
 
 def _along(ends: FloatArray, axis: int) -> FloatArray:
@@ -161,7 +164,7 @@ def measure_turn(rows: FloatArray, axis: int, sensor: str, cal: FieldCalibration
     if share < MIN_SHARE[sensor]:
         return (f"the {sensor} field is {share:.2f} perpendicular to the rotation axis (needs {MIN_SHARE[sensor]}): "
                 "the rotation hardly turns it")
-    n_trace, n_sd = _normal(c, axis)
+    n_trace, n_cov = _normal(c, axis)
     ref_ends = None if reference is None else reference.ends @ reference.cal.K.T - reference.cal.b
     n = n_trace if ref_ends is None else _along(ref_ends, axis)
     angle = _turned_deg(c, n)
@@ -190,7 +193,7 @@ def measure_turn(rows: FloatArray, axis: int, sensor: str, cal: FieldCalibration
         noise_deg = float("nan")
 
     # (b) the calibrations' uncertainty (the turning sensor's, and the reference's for the axis)
-    cal_var, axis_var = 0.0, 0.0
+    cal_var, axis_var = 0.0, np.zeros((3, 3))
     parts: list[tuple[FieldCalibration, Callable[[FloatArray], FloatArray]]] = []
 
     def own(t: FloatArray) -> FloatArray:
@@ -218,12 +221,11 @@ def measure_turn(rows: FloatArray, axis: int, sensor: str, cal: FieldCalibration
         G = _jacobian(f, theta, step)
         var = G @ cov @ G.T
         cal_var += max(var[0, 0], 0.0)
-        # the axis direction's spread: the trace of its 3x3 covariance spreads over the two perpendiculars
-        if (which is cal) == (reference is None):
-            axis_var += max(float(np.trace(var[1:, 1:])), 0.0) / 2
+        if (which is cal) == (reference is None):  # the calibration that gives the axis moves it
+            axis_var = axis_var + var[1:, 1:]
     if reference is not None and ref_ends is not None:
-        # the reference's noise moves the axis by its calibrated noise over the field's size (two ends)
-        n_sd = float(np.linalg.norm(reference.cal.K @ np.asarray(reference.sem, dtype=float)[0])
+        # the reference's noise tilts the axis by its calibrated noise over the field's size (two ends)
+        tilt = float(np.linalg.norm(reference.cal.K @ np.asarray(reference.sem, dtype=float)[0])
                      / np.linalg.norm(ref_ends[0]) / np.sqrt(2))
-    return MeasuredTurn(angle, noise_deg, float(np.sqrt(cal_var)), sensor, share, n,
-                        float(np.sqrt(n_sd**2 + axis_var)))
+        n_cov = tilt**2 * (np.eye(3) - np.outer(n, n))
+    return MeasuredTurn(angle, noise_deg, float(np.sqrt(cal_var)), sensor, share, n, n_cov + axis_var)

@@ -97,6 +97,8 @@ class FakeImu:
         self._noise = {"accel": accel, "gyro": gyro, "mag": mag}
         self._walk_rng = walk
         self._walk = np.zeros(3)
+        #: The random walk of the gyro bias at every sample made so far (the truth file cannot hold it).
+        self._walk_log: list[np.ndarray] = []
         # sensor -> tilt platform: the gimbal's mounting, then how the unit really sits in its slot
         self._Mt = (mounting_matrix(*mounting_deg) @ mounting_matrix(*truth.mounting_error_deg)).T
         self._Kinv = {k: np.linalg.inv(getattr(truth, k).K) for k in ("accel", "gyro", "mag")}
@@ -161,6 +163,7 @@ class FakeImu:
         steps = self._walk_rng.standard_normal((n, 3)) * (tr.gyro_random_walk_dps * math.sqrt(self._period_s))
         walk = np.cumsum(np.vstack([self._walk, steps]), axis=0)[1:]  # sequential: chunks add up the same
         self._walk = walk[-1]
+        self._walk_log.append(walk)
         drift = [tau * tr.gyro_drift_dps_per_s[i] + tr.gyro_warmup_dps[i] * (1.0 - np.exp(-tau / tr.gyro_warmup_tau_s))
                  + walk[:, i] for i in range(3)]
         out = np.empty((n, 9), dtype=np.int64)
@@ -178,6 +181,15 @@ class FakeImu:
         if self._modes:
             self._calibrate(k, out)
         return self._seq0 + k, out
+
+    def random_walk_dps(self, first: int, end: int) -> FloatArray:
+        """The gyro bias's random walk (deg/s, (n, 3)) at the unit's samples ``first`` to ``end - 1`` (counted
+        from its first sample), as it was drawn: with ``UnitTruth.gyro_bias_dps`` the whole true bias."""
+        with self._lock:
+            made = np.vstack(self._walk_log) if self._walk_log else np.zeros((0, 3))
+        if not 0 <= first <= end <= len(made):
+            raise ValueError(f"samples {first}..{end} of the unit were not made (it made {len(made)})")
+        return np.asarray(made[first:end], dtype=float)
 
     def _calibrate(self, k: np.ndarray, out: np.ndarray) -> None:
         """Samples in a calibrated mode through ``c = K u - b``, then to counts of the output scale (in place)."""

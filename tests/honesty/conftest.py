@@ -1,14 +1,13 @@
 """The honesty suite's sample, drawn once per test session: the demo's 16 units and two more seeds (64
 units) and 16 independent units of an imperfect rig, each block its own in-process line (``world.py``).
 
-``LINECAL_HONESTY_DIR=DIR`` keeps the blocks in ``DIR`` and reuses those already there (made for the same
+``pytest --honesty-dir DIR`` keeps the blocks in ``DIR`` and reuses those already there (made for the same
 block): quicker when only the tests change, stale once the fits do; without it they live in pytest's
 temporary directory and are drawn afresh. The table of the last session is kept in pytest's cache
 (``python -m tests.honesty.table --last``)."""
 
 from __future__ import annotations
 
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,7 +38,7 @@ class World:
 
 @pytest.fixture(scope="session")
 def world(tmp_path_factory: pytest.TempPathFactory, pytestconfig: pytest.Config) -> World:
-    keep = os.environ.get("LINECAL_HONESTY_DIR")
+    keep = pytestconfig.getoption("honesty_dir")
     root = Path(keep) if keep else tmp_path_factory.mktemp("honesty")
     root.mkdir(parents=True, exist_ok=True)
     start = time.monotonic()

@@ -27,7 +27,7 @@ import sys
 import threading
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -115,7 +115,9 @@ def not_kinder(sim: SimConfig) -> None:
 #: The main sample, 64 units on 32 gimbals: the demo's 8 gimbals x 2 units (seed 1, ``linecal demo``'s) and
 #: two more seeds of 12 gimbals (two slots each: every gimbal draws its own potentiometers).
 DEMO = Block("demo", seed=1)
-SAMPLE = (DEMO, Block("seed-2", seed=2, stations=12), Block("seed-3", seed=3, stations=12))
+SAMPLE = (DEMO, Block("seed-2", seed=2, stations=12), Block("seed-3", seed=3, stations=12),
+          Block("seed-4", seed=4, stations=12), Block("seed-5", seed=5, stations=12),
+          Block("seed-6", seed=6, stations=12), Block("seed-7", seed=7, stations=12))
 #: Independent units from an imperfect rig: every rotation misses 180 deg by 0.3 deg.
 RIG = Block("rig-0.3", seed=77, rotation_miss_deg=0.3)
 
@@ -126,6 +128,8 @@ class StillWindow:
     kind: str  # still_before, still_after
     first_seq: int
     end_seq: int  # one past the last sample
+    #: The gyro bias's random walk averaged over the window (deg/s), as the simulated unit drew it.
+    walk_dps: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 @dataclass(frozen=True)
@@ -148,8 +152,8 @@ class UnitSample:
     @property
     def gyro_bias_measurand(self) -> FloatArray:
         """What the record's gyro bias measures (deg/s): the true bias averaged over each still window of
-        the rotations, then over the windows, as the record averages the windows' raw means. The drift's
-        deterministic part is known; its random walk is part of the error."""
+        the rotations, then over the windows, as the record averages the windows' raw means: the drift's
+        deterministic part and its random walk as the simulated unit drew it."""
         return gyro_bias_measurand(self.truth, self.first_seq, self.true_rate_hz, self.still_windows)
 
 
@@ -160,7 +164,7 @@ def gyro_bias_measurand(truth: UnitTruth, first_seq: int, true_rate_hz: float,
     means = []
     for w in windows:
         t = (np.arange(w.first_seq, w.end_seq) - first_seq) / true_rate_hz  # sample k is made k / rate after start
-        means.append(truth.gyro_bias_dps(t).mean(axis=0))
+        means.append(truth.gyro_bias_dps(t).mean(axis=0) + np.asarray(w.walk_dps))
     return np.asarray(np.mean(means, axis=0), dtype=float)
 
 
@@ -247,7 +251,9 @@ def run_block(block: Block, out: Path, report_timeout_s: float = 300.0) -> Path:
             run_id = outcomes[name].run_id
             for slot, serial in sorted(line.stations[name].serials.items()):
                 imu = world.imus[slot]
-                windows = segments.still_windows(name, run_id, slot)
+                windows = [replace(w, walk_dps=tuple(imu.random_walk_dps(w.first_seq - imu.first_seq,
+                                                                          w.end_seq - imu.first_seq).mean(axis=0)))
+                           for w in segments.still_windows(name, run_id, slot)]
                 units.append({
                     "serial": serial, "station": name, "slot": slot, "run_id": run_id,
                     "record": f"{serial}/{run_id}/calibration.json",

@@ -151,24 +151,27 @@ def test_the_axis_term_is_the_gain_change_of_the_axis_tilted_by_its_uncertainty(
 
 
 def test_the_drift_term_is_what_a_curving_bias_leaves_in_the_integral() -> None:
-    # the bias follows a parabola over the run: eq. 8's chord over each rotation misses gamma L^3 / 12
+    # the bias follows a parabola over the run: eq. 8's chord through the still windows' means misses it
     gamma = 2.0  # raw counts / s^2
     t = np.linspace(0, 60, 30)
     track = (t, np.outer(0.5 * gamma * t**2, np.ones(3)), np.full((30, 3), 1e-3))
     curvature = bias_curvature(*track)
     assert curvature is not None
     np.testing.assert_allclose(curvature, gamma, rtol=1e-3)
-    rng = np.random.default_rng(17)
-    rots = _rotations(rng)
+    rots = _rotations(np.random.default_rng(17))
     (base,) = GyroFitter().fit([GyroJob(rots, model=GainModel.DIAGONAL, bias_track=track)])
     assert isinstance(base, SensorCalibration)
     n = len(rots[0].raw) - 2
-    L = n * T
+    W = 512 * T  # each still window, the means of ``_rotations``
     curved = {}
     for a, r in rots.items():
         raw = r.raw.copy()
-        s = np.arange(n + 2) * L / (n + 1)
-        raw[:, a] += 0.5 * gamma * (s - L / 2) ** 2  # a parabola the chord between the ends misses
+        s = W + (np.arange(n) + 0.5) * T  # the rotation's samples, from the start of the window before
+        raw[1:-1, a] += 0.5 * gamma * s**2
+        # each still mean: the parabola averaged over its window
+        raw[0, a] += 0.5 * gamma * W**2 / 3
+        end = W + n * T
+        raw[-1, a] += 0.5 * gamma * ((end + W) ** 3 - end**3) / (3 * W)
         curved[a] = GyroRotation(**{**r.__dict__, "raw": raw})
     (c,) = GyroFitter().fit([GyroJob(curved, model=GainModel.DIAGONAL)])
     assert isinstance(c, SensorCalibration)
