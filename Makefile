@@ -12,7 +12,11 @@ BIN := $(VENV)/bin
 LATEST ?= .venv-latest
 PIP := pip install --quiet --disable-pip-version-check
 
-.PHONY: demo test test-browser test-faults test-latest lint lock bench clean
+.PHONY: demo test test-quick test-browser test-faults test-latest lint lock bench clean
+
+# The suite on two xdist workers; the tests that drive a line in real time (the process tier) share one worker,
+# one after another (--dist loadgroup), so that they do not stretch each other's segments.
+XDIST := -n 2 --dist loadgroup
 
 $(VENV)/.installed: pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -23,7 +27,11 @@ demo: $(VENV)/.installed
 	$(BIN)/linecal demo
 
 test: $(VENV)/.installed
-	$(BIN)/python -m pytest -q -m "not browser and not faults"
+	$(BIN)/python -m pytest -q $(XDIST) -m "not browser and not faults"
+
+# The unit tier alone: no bus, no other process (under a minute).
+test-quick: $(VENV)/.installed
+	$(BIN)/python -m pytest -q $(XDIST) -m unit
 
 # The console in a real browser: Playwright drives Debian's chromium (/usr/bin/chromium, apt-get install chromium).
 test-browser: $(VENV)/.installed
@@ -51,7 +59,7 @@ test-latest:
 	$(MAKE) $(LATEST)/.installed
 	$(call freeze,$(LATEST)) | diff <(grep -v '^#' constraints.txt) - | grep '^[<>]' \
 	  || echo "the newest releases in range are the pinned ones"
-	$(LATEST)/bin/python -m pytest -q -m "not browser and not faults"
+	$(LATEST)/bin/python -m pytest -q $(XDIST) -m "not browser and not faults"
 
 # Pins the newest releases in range into constraints.txt; then `make test test-latest lint`, and commit it alone.
 lock:

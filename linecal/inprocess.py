@@ -25,7 +25,7 @@ import json
 import logging
 import queue
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from contextlib import suppress
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,7 +35,7 @@ import zenoh
 
 from linecal.netutil import free_loopback_endpoint
 from services.results.service import ResultsConfig, ResultsService
-from services.solver.fitting import FitSettings
+from services.solver.fitting import BatchFitter, FitSettings
 from services.solver.service import SolverConfig, SolverService
 from shared.atomic import write_text_atomic
 from shared.bus import BusConfig, open_session
@@ -90,11 +90,14 @@ class LineMonitor:
 
 class InProcessLine:
     """Router, results service, solver and simulated stations in this process (see the module's text).
-    ``serve``: the stations wait for start commands on the bus instead of ``run_all``."""
+    ``serve``: the stations wait for start commands on the bus instead of ``run_all``; ``endpoint``: the
+    router's (default: a free loopback port); ``fitter_for``: makes the solver's fitter for the line's fit
+    settings, on solvers built before (default: the solver builds its own)."""
 
     def __init__(self, out: Path, line: str = "demo", fit: FitSettings | None = None, plots: bool = True,
                  results: bool = True, batch_window_s: float = 0.5, grace_s: float = 3.0,
-                 serve: bool = False) -> None:
+                 serve: bool = False, endpoint: str | None = None,
+                 fitter_for: Callable[[FitSettings], BatchFitter] | None = None) -> None:
         self.line = line
         self.serve = serve
         #: Serve mode: each station's command handler (its ``outcomes`` queue holds the finished runs).
@@ -102,7 +105,7 @@ class InProcessLine:
         self._stop = threading.Event()
         self._loops: list[threading.Thread] = []
         self._client: zenoh.Session | None = None
-        self.endpoint = free_loopback_endpoint()
+        self.endpoint = endpoint or free_loopback_endpoint()
         self.keys = LineKeys(line)
         self._sessions: list[zenoh.Session] = []
         self.router = open_session(BusConfig(mode="router", listen=[self.endpoint]))
@@ -113,7 +116,8 @@ class InProcessLine:
         if results:
             self.start_results()
         self.solver = SolverService(self.session(), SolverConfig(
-            line=line, fit=self.fit, batch_window_s=batch_window_s, grace_s=grace_s))
+            line=line, fit=self.fit, batch_window_s=batch_window_s, grace_s=grace_s),
+            fitter_for(self.fit) if fitter_for is not None else None)
         self.monitor = LineMonitor()
         mon = self.session()
         self._subs = [mon.declare_subscriber(self.keys.all_stations("state"), self.monitor.on_state),

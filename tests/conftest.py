@@ -1,26 +1,119 @@
-"""Shared fixtures: a real Zenoh router on a free loopback port, and sessions connected to it."""
+"""Shared fixtures: a real Zenoh router on a free loopback port, sessions connected to it, and one set of solvers
+for the whole session; and the tiers every test is sorted into (``make test-quick`` runs the unit tier)."""
 
 from __future__ import annotations
 
+import os
 import socket
+import threading
 from collections.abc import Callable, Iterator
+from types import ModuleType
+from typing import Any
 
 import pytest
 import zenoh
 
+from services.calibration.field import FieldFitter
+from services.calibration.gyro import GyroFitter
+from services.solver.fitting import BatchFitter, FitSettings, UnitFit
 from shared.bus import BusConfig, open_session
+from shared.limits import Limits
+from shared.unit_dataset import UnitDataset
+
+# -- tiers ----------------------------------------------------------------------------------------------------
+#: The tiers, cheapest first; a test is in the highest one it reaches.
+TIERS = ("unit", "bus", "process", "browser", "faults")
+#: A test that requests one of these fixtures (directly or through another fixture) talks over a real bus.
+BUS_FIXTURES = frozenset({"router", "client", "make_line"})
+#: A test module that uses one of these names starts real sessions (bus) or other processes (process) itself.
+_MODULE_NAMES = {"process": ("subprocess", "Proc"), "bus": ("open_session", "InProcessLine", "build_station")}
+#: Tests of these tiers run on one xdist worker, one after the other: each drives a line in real time, and two
+#: of them side by side on two cores stretch each other's segments.
+REALTIME_GROUP = "realtime"
+_REALTIME_TIERS = frozenset({"process"})
+
+
+def _module_tier(module: ModuleType | None) -> str:
+    names = vars(module) if module is not None else {}
+    for tier, used in _MODULE_NAMES.items():
+        if any(n in names for n in used):
+            return tier
+    return "unit"
+
+
+def tier_of(item: pytest.Item) -> str:
+    """The tier of a test: its explicit ``browser`` or ``faults`` marker, else what its fixtures and its module
+    use."""
+    for tier in ("faults", "browser"):
+        if item.get_closest_marker(tier) is not None:
+            return tier
+    fixtures = set(getattr(item, "fixturenames", ()))
+    by_module = _module_tier(getattr(item, "module", None))
+    by_fixture = "bus" if fixtures & BUS_FIXTURES else "unit"
+    return max(by_module, by_fixture, key=TIERS.index)
+
+
+def _shares_module_fixture(item: pytest.Item) -> bool:
+    """The test uses a fixture made once per module (Monte-Carlo figures, a served line): the module's tests
+    stay on one xdist worker, or each worker would make it again."""
+    info = getattr(item, "_fixtureinfo", None)
+    defs = info.name2fixturedefs.values() if info is not None else ()
+    return any(d[-1].scope in ("module", "package") for d in defs if d)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        tier = tier_of(item)
+        if item.get_closest_marker(tier) is None:
+            item.add_marker(getattr(pytest.mark, tier))
+        if item.get_closest_marker("xdist_group") is not None:
+            continue
+        if tier in _REALTIME_TIERS:
+            item.add_marker(pytest.mark.xdist_group(REALTIME_GROUP))
+        elif _shares_module_fixture(item):
+            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::")[0]))
+
+
+# -- ports ----------------------------------------------------------------------------------------------------
+#: Ports handed out below the kernel's ephemeral range (32768 and up), so that no outgoing connection of another
+#: test takes one between its test binding it and the router listening on it; each xdist worker has its band.
+_PORT_BASE = 20000
+_PORT_BAND = 1500
+_port_lock = threading.Lock()
+_port_next = 0
+
+
+def _worker_index() -> int:
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "gw0")
+    digits = worker.removeprefix("gw")
+    return int(digits) if digits.isdigit() else 0
 
 
 def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+    """A loopback port free now, from this worker's own band: two workers never hand out the same one."""
+    global _port_next
+    low = _PORT_BASE + (_worker_index() % 8) * _PORT_BAND
+    with _port_lock:
+        for _ in range(_PORT_BAND):
+            port = low + _port_next
+            _port_next = (_port_next + 1) % _PORT_BAND
+            with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+                try:
+                    s.bind(("127.0.0.1", port))
+                except OSError:
+                    continue
+                return port
+    raise RuntimeError(f"no free loopback port in {low}..{low + _PORT_BAND - 1}")
+
+
+def free_endpoint() -> str:
+    return f"tcp/127.0.0.1:{free_port()}"
 
 
 @pytest.fixture
 def router() -> Iterator[str]:
     """A router session listening on ``tcp/127.0.0.1:<free port>``; yields its endpoint."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = free_endpoint()
     session = open_session(BusConfig(mode="router", listen=[endpoint]))
     yield endpoint
     session.close()
@@ -39,3 +132,45 @@ def client(router: str) -> Iterator[Callable[[], zenoh.Session]]:
     yield make
     for s in sessions:
         s.close()
+
+
+# -- solvers --------------------------------------------------------------------------------------------------
+class SharedFits:
+    """One field and one gyro fitter for every test of the session: each NLP shape is built once. Fits are
+    taken one at a time (a CasADi solver keeps the stats of its last call), as two solvers of one test may
+    fit at once."""
+
+    def __init__(self) -> None:
+        self.field = FieldFitter()
+        self.gyro = GyroFitter()
+        self.lock = threading.Lock()
+
+    def batch(self, settings: FitSettings) -> BatchFitter:
+        """A batch fitter with ``settings`` on the shared solvers."""
+        return _SharedBatchFitter(settings, self)
+
+
+class _SharedBatchFitter(BatchFitter):
+    def __init__(self, settings: FitSettings, shared: SharedFits) -> None:
+        super().__init__(settings)
+        self.field, self.gyro = shared.field, shared.gyro
+        self._shared_lock = shared.lock
+
+    def warm(self, n_poses: int, batch: int) -> None:
+        with self._shared_lock:
+            super().warm(n_poses, batch)
+
+    def fit(self, datasets: list[UnitDataset], limits: list[Limits] | None = None) -> list[UnitFit]:
+        with self._shared_lock:
+            return super().fit(datasets, limits)
+
+
+@pytest.fixture(scope="session")
+def shared_fits() -> SharedFits:
+    return SharedFits()
+
+
+@pytest.fixture
+def fitter_for(shared_fits: SharedFits) -> Callable[[FitSettings], Any]:
+    """``fitter_for(settings)``: a batch fitter on the session's solvers, for a solver service under test."""
+    return shared_fits.batch

@@ -151,7 +151,7 @@ def _diag(cal: SensorCalibration | FitFailure) -> list[float | None] | None:
 
 
 class SolverService:
-    def __init__(self, session: zenoh.Session, config: SolverConfig) -> None:
+    def __init__(self, session: zenoh.Session, config: SolverConfig, fitter: BatchFitter | None = None) -> None:
         self.config = config
         self.worker = config.worker
         self.keys = LineKeys(config.line)
@@ -160,7 +160,8 @@ class SolverService:
         self.fatal_reason = ""
         self._fatal_hooks: list[Callable[[], None]] = []
         self._closing = threading.Event()
-        self.fitter = BatchFitter(config.fit)
+        # a fitter given is one whose solvers are built already (tests share one across the session)
+        self.fitter = fitter if fitter is not None else BatchFitter(config.fit)
         self.default_product = load_product(config.product_file) if config.product_file else None
         t0 = time.monotonic()
         self.fitter.warm(config.warm_poses, 1)

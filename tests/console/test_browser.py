@@ -23,6 +23,7 @@ from linecal.console.server import Console
 from linecal.inprocess import InProcessLine
 from shared.bus import BusConfig
 from shared.wire.commands import AbortCommand, StartCommand
+from tests.conftest import free_endpoint
 
 pytestmark = pytest.mark.browser
 
@@ -40,7 +41,7 @@ LONG_MS = 120_000  # a run and its fit on a busy machine
 @pytest.fixture(scope="module")
 def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[InProcessLine, str]]:
     out = tmp_path_factory.mktemp("console-line") / "results"
-    line = InProcessLine(out, serve=True, plots=True)
+    line = InProcessLine(out, serve=True, plots=True, endpoint=free_endpoint())
     console: Console | None = None
     try:
         # the console first: a station publishes its idle state once, when it starts taking commands

@@ -14,6 +14,7 @@ import pytest
 import zenoh
 
 from linecal.inprocess import InProcessLine
+from services.solver.fitting import BatchFitter, FitSettings
 from services.solver.ownership import owner
 from services.solver.service import SolverConfig, SolverService
 from shared.wire.keys import LineKeys
@@ -24,13 +25,14 @@ from tests.line.helpers import records
 
 
 @pytest.fixture
-def solvers() -> Iterator[Callable[[InProcessLine, str], SolverService]]:
+def solvers(
+        fitter_for: Callable[[FitSettings], BatchFitter]) -> Iterator[Callable[[InProcessLine, str], SolverService]]:
     """More solvers on a line (each on its own session), closed at the end."""
     made: list[SolverService] = []
 
     def make(line: InProcessLine, worker: str) -> SolverService:
         s = SolverService(line.session(), SolverConfig(line=line.line, worker=worker, fit=line.fit,
-                                                       batch_window_s=0.2, grace_s=3.0))
+                                                       batch_window_s=0.2, grace_s=3.0), fitter_for(line.fit))
         made.append(s)
         return s
 

@@ -4,21 +4,25 @@ results service."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
 from linecal.inprocess import InProcessLine
-from services.solver.fitting import FitSettings
+from services.solver.fitting import BatchFitter, FitSettings
 from shared.records import SensorCalibration
 from shared.site import Site
+from tests.conftest import free_endpoint
 from tests.line.helpers import acked, records, reports
 
 
-def test_the_solver_fits_to_the_sites_gravity_and_the_record_names_it(tmp_path: Path) -> None:
+def test_the_solver_fits_to_the_sites_gravity_and_the_record_names_it(
+        tmp_path: Path, fitter_for: Callable[[FitSettings], BatchFitter]) -> None:
     site = Site(latitude_deg=60.0, altitude_m=100.0)
     g = site.gravity_mps2()  # 9.8188: the simulated units live in 9.81 m/s^2, so their gains read g / 9.81
-    line = InProcessLine(tmp_path / "results", fit=FitSettings(site=site), plots=False)
+    line = InProcessLine(tmp_path / "results", fit=FitSettings(site=site), plots=False, endpoint=free_endpoint(),
+                         fitter_for=fitter_for)
     try:
         line.add_station("g1", slots=1, time_scale=25.0, seed=5)
         line.run_all()

@@ -11,14 +11,13 @@ from __future__ import annotations
 
 import pytest
 
-from services.calibration.field import FieldFitter
-from services.calibration.gyro import GyroFitter
+from tests.conftest import SharedFits
 from tests.services.calibration.montecarlo import CASES, SEED, Case, Fitters, KindFigures, figures, run_case
 
 
 @pytest.fixture(scope="module")
-def fitters() -> Fitters:
-    return Fitters(FieldFitter(), GyroFitter())
+def fitters(shared_fits: SharedFits) -> Fitters:
+    return Fitters(shared_fits.field, shared_fits.gyro)
 
 
 @pytest.fixture(scope="module", params=CASES, ids=[c.slug for c in CASES])

@@ -19,6 +19,7 @@ import zenoh
 from services.calibration.crosscheck import predicted_gravity
 from services.results.service import ResultsConfig, ResultsService
 from services.solver.assembler import RunAssembler, RunReady
+from services.solver.fitting import BatchFitter, FitSettings
 from services.solver.service import SolverConfig, SolverService
 from shared.kinematics import mounting_matrix, sensor_to_world
 from shared.records import CalibrationRecord, Verdict, load_record
@@ -102,11 +103,12 @@ class Line:
 
 
 @pytest.fixture
-def line(client: Callable[[], zenoh.Session], tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[Line]:
+def line(client: Callable[[], zenoh.Session], tmp_path: Path, request: pytest.FixtureRequest,
+         fitter_for: Callable[[FitSettings], BatchFitter]) -> Iterator[Line]:
     timeout_s = getattr(request, "param", 600.0)
     results = ResultsService(client(), ResultsConfig(line=LINE, out=tmp_path / "out", plots=False))
     solver = SolverService(client(), SolverConfig(line=LINE, warm_poses=45, batch_window_s=0.0,
-                                                  verify_timeout_s=timeout_s))
+                                                  verify_timeout_s=timeout_s), fitter_for(FitSettings()))
     reports: queue.Queue[RunReport] = queue.Queue()
     watcher = client()
     sub = watcher.declare_subscriber(KEYS.solver_reports,

@@ -12,6 +12,7 @@ import numpy as np
 import zenoh
 
 from services.results.service import ResultsConfig, ResultsService
+from services.solver.fitting import BatchFitter, FitSettings
 from services.solver.service import SolverConfig, SolverService
 from shared.kinematics import sensor_to_world
 from shared.records import Verdict, load_record
@@ -95,7 +96,7 @@ def _run_messages(pub: StationPublisher) -> None:
 
 
 def test_a_restarted_solver_fetches_the_run_with_its_verification_and_files_it(
-        client: Callable[[], zenoh.Session], tmp_path: Path) -> None:
+        client: Callable[[], zenoh.Session], tmp_path: Path, fitter_for: Callable[[FitSettings], BatchFitter]) -> None:
     keys = LineKeys(LINE)
     pub = StationPublisher(client(), LINE, STATION)
     reports: queue.Queue[RunReport] = queue.Queue()
@@ -107,7 +108,8 @@ def test_a_restarted_solver_fetches_the_run_with_its_verification_and_files_it(
     try:
         _run_messages(pub)  # no solver on the line: the run waits in the station's retention
         assert [r.run_id for r in pub.retention.listing()] == [RUN]
-        solver = SolverService(client(), SolverConfig(line=LINE, warm_poses=45, batch_window_s=0.0))
+        solver = SolverService(client(), SolverConfig(line=LINE, warm_poses=45, batch_window_s=0.0),
+                               fitter_for(FitSettings()))
         got: dict[str, RunReport] = {}
         while "filed" not in got and "failed" not in got:
             r = reports.get(timeout=60)
