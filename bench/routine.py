@@ -38,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+from linecal.routine_check import routine_report, servo_timing
 from services.calibration.design import Nominal
 from services.solver.assembler import RunAssembler, RunReady
 from services.solver.fitting import BatchFitter, FitSettings, UnitFit
@@ -47,7 +48,6 @@ from shared.records import SensorCalibration
 from shared.wire.messages import GimbalState, RunAborted, RunCompleted, RunStarted, Segment
 from shared.wire.samples import SampleBlockHeader
 from stations.agent import StationAgent
-from stations.cli import _servo_timing, routine_report
 from stations.clock import VirtualClock
 from stations.config import MaestroConfig, SlotConfig, StationConfig
 from stations.gimbal import GimbalConfig
@@ -154,7 +154,7 @@ def run_batch(routine: Routine, slots: int, seed: int, time_scale: float = 1000.
     limits = load_product(builtin_path("sim-imu")).limits()
     ready = publisher.ready[0]
     fits = BatchFitter(FitSettings()).fit(ready.datasets, [limits] * len(ready.datasets))
-    return Batch(cycle_s, fits, truth, config.gimbal, config.simulator.rate_hz, _servo_timing(config))
+    return Batch(cycle_s, fits, truth, config.gimbal, config.simulator.rate_hz, servo_timing(config))
 
 
 def errors(fit: UnitFit, truth: UnitTruth) -> dict[tuple[str, str, str], float]:

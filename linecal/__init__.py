@@ -1,8 +1,5 @@
 """linecal: production-line IMU calibration on motorised gimbals."""
 
-from importlib.metadata import PackageNotFoundError, version
+from shared.version import __version__
 
-try:
-    __version__ = version("linecal")
-except PackageNotFoundError:  # running from a source tree that was not installed
-    __version__ = "0.0.0+unknown"
+__all__ = ["__version__"]

@@ -22,6 +22,7 @@ EXIT_NO_ANSWER = 3
 _COMMAND_MODULES = (
     "services.calibration.cli",
     "stations.cli",
+    "linecal.routine_cli",
     "services.cli",
     "linecal.apply_cli",
     "linecal.demo_cli",

@@ -185,18 +185,16 @@ def _run_demo(args: argparse.Namespace) -> int:
 def _serve_console(args: argparse.Namespace) -> int:
     """The in-process line in serve mode with the console on, until Ctrl-C (or SIGTERM)."""
     import logging
-    import signal
 
     from linecal.console.config import ConsoleConfig
     from linecal.console.server import Console
     from linecal.inprocess import InProcessLine
     from shared.bus import BusConfig
+    from shared.signals import stop_on_signals
     from stations.sim.faults import fault_named
 
     logging.getLogger().setLevel(logging.INFO if args.verbose else logging.WARNING)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     line = InProcessLine(args.out.resolve(), plots=not args.no_plots, serve=True)
     console: Console | None = None
     try:

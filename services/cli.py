@@ -5,13 +5,12 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import math
 import re
-import signal
 import sys
-import threading
 from pathlib import Path
 from typing import Any
+
+from shared.signals import stop_on_signals
 
 log = logging.getLogger("linecal")
 
@@ -101,19 +100,6 @@ def register(sub: Any) -> None:
     ve.set_defaults(handler=_results_verify)
 
 
-def _stop_on_signals() -> threading.Event:
-    """An event set by SIGINT or SIGTERM, installed before a service starts: a stop that comes while it is
-    still starting (building solvers takes seconds) ends it cleanly instead of killing it."""
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    return stop
-
-
-def _wait_for_signal() -> None:
-    _stop_on_signals().wait()
-
-
 def _run_router(args: argparse.Namespace) -> int:
     import zenoh
 
@@ -133,7 +119,7 @@ def _run_router(args: argparse.Namespace) -> int:
         session = open_session(BusConfig(mode="router", listen=args.listen or ["tcp/0.0.0.0:7447"]))
     log.info("router ready (zid %s), listening on %s", session.zid(), ", ".join(args.listen or ["config"]))
     try:
-        _wait_for_signal()
+        stop_on_signals().wait()
     finally:
         session.close()
     return 0
@@ -161,7 +147,7 @@ def _serve(cfg: Any, make: Any, who: str) -> int:
     """Run a service on its own session until SIGINT or SIGTERM."""
     from shared.bus import open_session, watch_bus
 
-    stop = _stop_on_signals()
+    stop = stop_on_signals()
     session = open_session(cfg.bus)
     try:
         watch = watch_bus(session, who)
@@ -187,6 +173,7 @@ def _serve(cfg: Any, make: Any, who: str) -> int:
 
 def _run_solver(args: argparse.Namespace) -> int:
     from services.solver.service import SolverConfig, SolverService
+    from services.solver.status import solver_status
     from shared.fileconfig import load_toml
 
     cfg = SolverConfig() if args.config is None else load_toml(args.config, SolverConfig, ("spool", "product_file"))
@@ -194,26 +181,10 @@ def _run_solver(args: argparse.Namespace) -> int:
     if args.state_dir is not None:
         cfg = cfg.model_copy(update={"spool": args.state_dir / "solver-spool"})
     if args.status:
-        return _solver_status(cfg)
+        for answer in solver_status(cfg.bus, cfg.line):
+            print(json.dumps(answer, indent=2))
+        return 0
     return _serve(cfg, SolverService, "solver")
-
-
-def _solver_status(cfg: Any) -> int:
-    from shared.wire.commands import NoAnswerError
-    from shared.wire.keys import LineKeys
-    from stations.cli import open_client
-
-    session = open_client(cfg.bus)
-    try:
-        answers = [r.ok.payload.to_bytes() for r in session.get(LineKeys(cfg.line).solver_status, timeout=5.0)
-                   if r.ok is not None]
-    finally:
-        session.close()
-    if not answers:
-        raise NoAnswerError(f"no solver of line {cfg.line!r} answered on {cfg.bus.connect}; is it running?")
-    for answer in answers:
-        print(json.dumps(json.loads(answer), indent=2))
-    return 0
 
 
 def _run_results(args: argparse.Namespace) -> int:
@@ -246,11 +217,8 @@ def _results_list(args: argparse.Namespace) -> int:
 
     if args.serial is not None:
         check_serial(args.serial, "--serial")
-    store = ResultStore(args.out, create=False)
-    try:
+    with ResultStore(args.out, create=False) as store:
         rows = store.list(args.serial)
-    finally:
-        store.close()
     if rows:
         lines = _table(["unit", "verdict", "station", "line", "ended", "run", "path"],
                        [[r.unit_serial, r.verdict, r.station, r.line, r.ended_at, r.run_id, r.path] for r in rows])
@@ -263,11 +231,8 @@ def _results_verify(args: argparse.Namespace) -> int:
     """One line per file that differs from what was filed; exit 1 if any, else a summary and exit 0."""
     from services.results.store import ResultStore
 
-    store = ResultStore(args.out, create=False)
-    try:
+    with ResultStore(args.out, create=False) as store:
         report = store.verify()
-    finally:
-        store.close()
     for p in report.problems:
         what = "no digests kept (filed before they were)" if p.kind == "unrecorded" else "since filing"
         print(f"{p.kind}: {p.path} ({what})")
@@ -278,64 +243,12 @@ def _results_verify(args: argparse.Namespace) -> int:
     return 0
 
 
-def with_sd(value: float | None, sd: float | None) -> str:
-    """A number with its standard deviation, to the sd's second significant digit: ``5.9912e-04 ± 1.2e-07``."""
-    if value is None:
-        return "n/a"
-    if sd is None or not math.isfinite(sd) or sd <= 0:
-        return f"{value:.6g} (sd n/a)"
-    digits = 2 if value == 0 else max(1, math.floor(math.log10(abs(value))) - math.floor(math.log10(sd)) + 2)
-    return f"{value:.{min(digits, 12)}g} ± {sd:.2g}"
-
-
-def _vector(values: Any, sds: Any) -> str:
-    if values and isinstance(values[0], list):  # a 3x3 gain
-        return "[" + "; ".join(_vector(v, s) for v, s in zip(values, sds, strict=True)) + "]"
-    return "[" + ", ".join(with_sd(v, s) for v, s in zip(values, sds, strict=True)) + "]"
-
-
-def _fetch_latest(serial: str, connect: list[str], line: str | None) -> tuple[Any, str]:
-    """The unit's latest record from the results service(s) on the bus, and where it is stored."""
-    from pydantic import ValidationError
-
-    from shared.bus import BusConfig
-    from shared.errors import DataError
-    from shared.records import load_record
-    from shared.wire.commands import NoAnswerError
-    from shared.wire.keys import ROOT, LineKeys
-    from stations.cli import open_client
-
-    key = LineKeys(line).results_latest(serial) if line else f"{ROOT}/*/results/latest/{serial}"
-    session = open_client(BusConfig(connect=connect))
-    found: list[tuple[Any, str, str]] = []
-    errors: list[str] = []
-    try:
-        for reply in session.get(key, timeout=5.0):
-            if reply.ok is not None:
-                try:
-                    record = load_record(reply.ok.payload.to_bytes())
-                except ValidationError as exc:
-                    raise DataError(f"the results service sent an unreadable record of {serial!r}: "
-                                    f"{exc.errors(include_url=False)[0]['msg']}") from exc
-                att = reply.ok.attachment
-                found.append((record, att.to_string() if att is not None else "", str(reply.ok.key_expr)))
-            elif reply.err is not None:
-                errors.append(reply.err.payload.to_string())
-    finally:
-        session.close()
-    if found:
-        record, path, _ = max(found, key=lambda f: f[0].ended_at)
-        return record, path
-    where = f"line {line!r}" if line else "any line"
-    if errors:
-        raise DataError("; ".join(sorted(set(errors))))
-    raise NoAnswerError(f"no results service of {where} answered on {', '.join(connect)}; is it running"
-                   + ("" if line else "?") + (", and is the line name right (--line)?" if line else ""))
-
-
 def _results_show(args: argparse.Namespace) -> int:
+    from services.results.lookup import find_record
+    from services.results.record_text import record_lines
+    from services.results.remote import fetch_latest
     from shared.errors import ConfigError, DataError
-    from shared.records import CalibrationRecord, SensorCalibration
+    from shared.records import CalibrationRecord
     from shared.serials import check_serial
 
     check_serial(args.serial, "serial")
@@ -345,9 +258,9 @@ def _results_show(args: argparse.Namespace) -> int:
         if args.at is not None:
             raise ConfigError("--at looks in the results directory: give --out DIR instead of --connect (the "
                               "results service answers the latest calibration only)")
-        record, path = _fetch_latest(args.serial, args.connect, args.line)
+        record, path = fetch_latest(args.serial, args.connect, args.line)
     elif args.out:
-        found_path = _stored_record(args.out, args.serial, args.at)
+        found_path = find_record(args.out, args.serial, args.at)
         record, path = found_path[0], str(found_path[1])
     else:
         raise ConfigError("say where to look: --out DIR (the results directory) or --connect ENDPOINT")
@@ -359,65 +272,9 @@ def _results_show(args: argparse.Namespace) -> int:
     if args.json:
         print(record.model_dump_json(indent=2))
         return 0
-    print(f"unit {record.unit_serial}: {record.verdict.value}  (station {record.station}, line {record.line}, "
-          f"run {record.run_id}, ended {record.ended_at})")
-    if path:
-        print(f"record: {path}")
-    failed = record.failed_checks()
-    if failed:
-        print(f"failed checks: {', '.join(failed)}")
-    for c in record.checks:  # unit-level checks: timing, sample period, poses against the gimbal
-        line = _check_line(c, "unit.")
-        if line:
-            print(f"  {'unit':<11}{line}")
-    for cal in (record.accel, record.mag, record.gyro):
-        if isinstance(cal, SensorCalibration):
-            q = cal.quality
-            print(f"  {cal.sensor.value:<6}{cal.verdict.value:<5} gain {_vector(cal.gain, q.gain_std)} "
-                  f"{cal.output_unit} per count")
-            print(f"  {'':<11}bias {_vector(cal.bias, q.bias_std)} {cal.output_unit};  residual rms "
-                  f"{q.rms:.3g}, max {q.max_abs_residual:.3g} {q.residual_unit} ({q.n_samples} "
-                  f"{'samples' if cal.sensor.value == 'gyro' else 'poses'})")
-            for c in cal.checks:
-                line = _check_line(c)
-                if line:
-                    print(f"  {'':<11}{line}")
-        else:
-            print(f"  {cal.sensor.value:<6}ERROR {cal.reason}")
-    if record.verification is not None:
-        for text in _verification_lines(record.verification):
-            print(text)
+    for text in record_lines(record, path):
+        print(text)
     return 0
-
-
-def _verification_lines(v: Any) -> list[str]:
-    """The verification phase: how it was read, and per pose the calibrated figures its checks judge."""
-    how = (f"read from the unit after the write ({v.writer})" if v.output == "unit" and v.writer else
-           "read from the unit after the write" if v.output == "unit" else "applied on the line to raw counts")
-    lines = [f"  verification: {how}, {len(v.poses)} pose(s)" + (f"; {v.reason}" if v.reason else "")]
-    if v.poses:
-        lines.append(f"  {'':<4}{'pose (pan, roll, tilt) deg':<28}{'|a| err %':>10}{'|m| err %':>10}"
-                     f"{'gravity deg':>12}{'dip deg':>9}{'move deg':>10}{'gyro deg':>10}")
-    for p in v.poses:
-        pose = ", ".join(f"{x:g}" for x in p.pose_deg)
-        move = "" if p.move_angle_deg is None else f"{p.move_angle_deg:.2f}"
-        gyro = "" if p.move_gyro_deg is None else f"{p.move_gyro_deg:.2f}"
-        lines.append(f"  {'':<4}{pose:<28}{100 * p.accel_magnitude_error_rel:>10.3f}"
-                     f"{100 * p.mag_magnitude_error_rel:>10.3f}{p.gravity_angle_deg:>12.2f}{p.dip_deg:>9.2f}"
-                     f"{move:>10}{gyro:>10}".rstrip())
-    return lines
-
-
-def _check_line(c: Any, prefix: str = "") -> str:
-    """A failed check with its value, window and unit, or an unmade one with why; "" for a passed one."""
-    value = "n/a" if c.value is None else f"{c.value:.6g}"
-    window = f"{'' if c.low is None else f'{c.low:g}'}..{'' if c.high is None else f'{c.high:g}'}"
-    if c.passed is False:
-        why = f" ({c.detail})" if c.value is None and c.detail else ""  # not measured: say why
-        return f"failed {prefix}{c.name}: {value} outside {window} {c.unit}".rstrip() + why
-    if c.passed is None:
-        return f"not checked {prefix}{c.name}: {c.detail or 'no data'}"
-    return ""
 
 
 def _parse_at(text: str) -> Any:
@@ -435,45 +292,14 @@ def _parse_at(text: str) -> Any:
     return t if t.tzinfo is not None else t.replace(tzinfo=UTC)
 
 
-def _stored_record(out: Path, serial: str, at: Any = None, run: str | None = None) -> tuple[Any, Path]:
-    """A unit's record from the results directory: one run, the one in force at ``at``, or the latest."""
-    from services.results.store import ResultStore
-    from shared.errors import DataError
-
-    store = ResultStore(out, create=False)
-    try:
-        if run is not None:
-            found = store.run_file(serial, run)
-        elif at is not None:
-            found = store.at_file(serial, at)
-        else:
-            found = store.latest_file(serial)
-        runs = store.runs(serial) if found is None else []
-    finally:
-        store.close()
-    if found is not None:
-        return found
-    if not runs:
-        raise DataError(f"no calibration of unit {serial!r} is stored in {out}; `linecal results list --out {out}` "
-                        "lists the units there")
-    if run is not None:
-        raise DataError(f"unit {serial!r} has no run {run!r} in {out}; its runs: "
-                        + ", ".join(r.run_id for r in runs))
-    raise DataError(f"unit {serial!r} had no calibration yet at {at.isoformat()}: its first ended at "
-                    f"{runs[0].ended_at} (`linecal results history {serial} --out {out}`)")
-
-
 def _results_history(args: argparse.Namespace) -> int:
     from services.results.store import ResultStore
     from shared.errors import DataError
     from shared.serials import check_serial
 
     check_serial(args.serial, "serial")
-    store = ResultStore(args.out, create=False)
-    try:
+    with ResultStore(args.out, create=False) as store:
         entries = store.history(args.serial)
-    finally:
-        store.close()
     if not entries:
         raise DataError(f"no calibration of unit {args.serial!r} is stored in {args.out}; `linecal results list "
                         f"--out {args.out}` lists the units there")
@@ -485,13 +311,14 @@ def _results_history(args: argparse.Namespace) -> int:
 
 
 def _results_export(args: argparse.Namespace) -> int:
-    from linecal import __version__
     from services.results.export import ExportFormat, export, export_name
+    from services.results.lookup import find_record
     from shared.calibration import check_usable
     from shared.serials import check_serial
+    from shared.version import __version__
 
     check_serial(args.serial, "serial")
-    record, path = _stored_record(args.out, args.serial, args.at)
+    record, path = find_record(args.out, args.serial, args.at)
     check_usable(record, args.allow_fail)
     fmt = ExportFormat(args.format)
     text = export(record, fmt, __version__)
@@ -518,12 +345,13 @@ def _write_file(to: Path, name: str, text: str) -> Path:
 
 
 def _results_report(args: argparse.Namespace) -> int:
-    from services.results.report import unit_report_from_dir
+    from services.results.lookup import find_record
+    from services.results.unit_folder import UnitFolder
     from shared.serials import check_serial
 
     check_serial(args.serial, "serial")
-    record, path = _stored_record(args.out, args.serial, args.at, args.run)
-    html = unit_report_from_dir(path.parent, embed=True)
+    record, path = find_record(args.out, args.serial, args.at, args.run)
+    html = UnitFolder(path.parent).page(embed=True)
     dest = _write_file(args.to or Path(), f"{record.unit_serial}-{record.run_id}.html", html)
     print(f"report of unit {record.unit_serial}, run {record.run_id} ({record.verdict.value}) written to "
           f"{dest.absolute()}")

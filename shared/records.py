@@ -11,15 +11,12 @@ import math
 from enum import StrEnum
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, SerializerFunctionWrapHandler, field_validator, model_serializer
+from pydantic import SerializerFunctionWrapHandler, field_validator, model_serializer
 
 from shared.errors import DataError
+from shared.frozen import Frozen
 from shared.sensor_model import GainModel, SensorKind
 from shared.site import SiteValues
-
-
-class Frozen(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
 
 
 class Verdict(StrEnum):

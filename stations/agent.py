@@ -43,9 +43,9 @@ from typing import Literal
 
 import numpy as np
 
-from linecal import __version__
 from shared.errors import ConfigError, DeviceError, LinecalError
 from shared.product import Writer, load_product
+from shared.version import __version__
 from shared.wire.messages import (
     GimbalState,
     Pose,

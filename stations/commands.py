@@ -20,8 +20,8 @@ from typing import Protocol
 
 import zenoh
 
+from shared.batch import start_serials
 from shared.errors import DataError, LinecalError
-from shared.serials import check_serial, shown
 from shared.wire.commands import (
     AbortCommand,
     CommandReply,
@@ -45,7 +45,7 @@ MANUAL_QUEUE = 4
 
 
 class BatchFileLike(Protocol):
-    """What ``next_batch`` needs of the operator's batch file (``stations.cli.BatchFile``)."""
+    """What ``next_batch`` needs of the operator's batch file (``stations.batch_file.BatchFile``)."""
 
     path: Path
 
@@ -60,37 +60,6 @@ class QueuedBatch:
     serials: dict[int, str] | None
     run_id: str
     source: str
-
-
-def start_serials(serials: dict[str, str], slots: list[int], station: str) -> dict[int, str]:
-    """The units of a start command, slot -> serial: slots of the station, each once; ``""`` an empty
-    slot; serials by the rule of ``shared.serials``, each once; at least one unit. ``DataError`` says what
-    is wrong."""
-    out: dict[int, str] = {}
-    seen: set[int] = set()
-    for key, serial in serials.items():
-        if not (key.isascii() and key.isdigit()):
-            raise DataError(f"start: slot {shown(key)} is not a slot number; expected the slots of station "
-                            f"{station} ({', '.join(map(str, slots))}) as keys, e.g. {{\"0\": \"IMU-0042\"}}")
-        slot = int(key)
-        if slot not in slots:
-            raise DataError(f"start: slot {slot} is not a slot of station {station} (its slots: "
-                            f"{', '.join(map(str, slots))})")
-        if slot in seen:
-            raise DataError(f"start: slot {slot} is given twice ({shown(key)}); give each slot once")
-        seen.add(slot)
-        if serial == "":
-            continue  # an empty slot
-        check_serial(serial, f"start: serial of slot {slot}")
-        for other, known in out.items():
-            if known == serial:
-                raise DataError(f"start: unit serial {serial!r} is given for slots {other} and {slot}; a unit can "
-                                "be in one slot only")
-        out[slot] = serial
-    if not out:
-        raise DataError(f"start names no unit: give at least one slot of station {station} "
-                        f"({', '.join(map(str, slots))}) a serial")
-    return out
 
 
 class StationCommands:

@@ -14,7 +14,6 @@ import csv
 import hmac
 import io
 import json
-import re
 from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import asdict
 from datetime import date
@@ -38,14 +37,15 @@ from starlette.routing import Mount, Route
 from starlette.staticfiles import StaticFiles
 from starlette.types import ASGIApp, Receive, Scope, Send
 
-from linecal import __version__
 from linecal.console.config import ConsoleConfig
 from linecal.console.live import LineView
 from services.results.export import ExportFormat, export, export_name
-from services.results.store import RECORD_FILE, IndexRow, ResultStore
+from services.results.store import IndexRow, ResultStore
+from services.results.unit_folder import FILE_NAME, UnitFolder
+from shared.batch import Entry, batch_problems
 from shared.errors import ConfigError, DataError, LinecalError
-from shared.records import load_record
 from shared.serials import SERIAL_RULE, is_valid_serial, shown
+from shared.version import __version__
 from shared.wire.keys import check_chunk
 
 STATIC = Path(__file__).parent / "static"
@@ -53,7 +53,6 @@ COOKIE = "linecal_console"
 #: Header every state-changing request must carry (see the module's docstring).
 ACTION_HEADER = "x-linecal-console"
 #: A file name the file routes serve: one plain name, no directory part, not hidden.
-_FILE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,127}")
 VERDICTS = ("PASS", "FAIL", "ERROR", "UNRATED")
 #: How often an event stream looks for a change (s), and sends a comment so proxies keep it open.
 SSE_POLL_S = 0.2
@@ -135,28 +134,20 @@ class Auth:
 
 
 def validate_batch(serials: list[str], store: ResultStore | None) -> dict[str, Any]:
-    """Per slot: ``ok`` (a valid serial or an empty slot), ``error`` (why not), ``retest`` (a PASS of this
-    serial is on file). The batch is ``ok`` when every slot is and at least one holds a unit."""
-    seen: dict[str, int] = {}
+    """Per slot: ``ok`` (a valid serial or an empty slot), ``error`` (why not, by the batch rule of
+    ``shared.batch``), ``retest`` (a PASS of this serial is on file). The batch is ``ok`` when every slot is and
+    at least one holds a unit."""
+    batch = batch_problems([Entry(str(i), raw.strip()) for i, raw in enumerate(serials)], None)
     slots: list[dict[str, Any]] = []
     for i, raw in enumerate(serials):
         serial = raw.strip()
-        entry: dict[str, Any] = {"slot": i, "serial": serial, "empty": serial == "", "ok": True, "error": "",
-                                 "retest": False}
-        if serial == "":
-            slots.append(entry)
-            continue
-        if not is_valid_serial(serial):
-            entry.update(ok=False, error=f"{shown(serial)} is not a valid serial: {SERIAL_RULE}")
-        elif serial in seen:
-            entry.update(ok=False, error=f"{serial} is already in slot {seen[serial]}; each unit goes in one slot")
-        else:
-            seen[serial] = i
-            if store is not None:
-                entry["retest"] = any(r.verdict == "PASS" for r in store.list(serial))
-        slots.append(entry)
-    ok = all(s["ok"] for s in slots) and bool(seen)
-    problem = "" if ok or not all(s["ok"] for s in slots) else "no serial given: scan at least one unit"
+        error = batch.problems.get(i, "")
+        retest = bool(serial and not error and store is not None
+                      and any(r.verdict == "PASS" for r in store.list(serial)))
+        slots.append({"slot": i, "serial": serial, "empty": serial == "", "ok": not error, "error": error,
+                      "retest": retest})
+    ok = not batch.problems and bool(batch.serials)
+    problem = "" if ok or batch.problems else "no serial given: scan at least one unit"
     return {"ok": ok, "slots": slots, "error": problem}
 
 
@@ -336,12 +327,12 @@ def create_app(cfg: ConsoleConfig, view: LineView, send_command: CommandSender,
         st = store.get()
         history = []
         for row in st.list(serial)[::-1]:
-            unit_dir = st.out / row.path
+            folder = UnitFolder.of(st.out, row.unit_serial, row.run_id)
             try:
-                record = load_record((unit_dir / RECORD_FILE).read_text(encoding="utf-8"))
+                record = folder.record()
+                files = folder.files()
             except OSError as exc:
                 raise DataError(f"the index names {row.path} but its record cannot be read: {exc.strerror}") from exc
-            files = sorted(p.name for p in unit_dir.iterdir() if p.is_file() and _FILE_NAME.fullmatch(p.name))
             history.append({"row": asdict(row), "record": record.model_dump(mode="json"),
                             "failed_checks": record.failed_checks(), "files": files})
         if not history:
@@ -350,14 +341,15 @@ def create_app(cfg: ConsoleConfig, view: LineView, send_command: CommandSender,
 
     async def unit_file(request: Request) -> Response:
         serial, run_id, name = (request.path_params[k] for k in ("serial", "run_id", "name"))
-        if not (_FILE_NAME.fullmatch(name) and is_valid_serial(serial) and _FILE_NAME.fullmatch(run_id)):
+        if not (FILE_NAME.fullmatch(name) and is_valid_serial(serial) and FILE_NAME.fullmatch(run_id)):
             return PlainTextResponse("404: no such file", status_code=404)
         try:
             out = store.get().out
+            folder = UnitFolder.of(out, serial, run_id)
         except DataError as exc:
             return PlainTextResponse(f"503: {exc}", status_code=503)
-        path = (out / serial / run_id / name).resolve()
-        if path.parent.parent.parent != out or not path.is_file():  # nothing outside a unit's directory
+        path = folder.file(name)  # nothing outside a unit's folder
+        if path is None:
             return PlainTextResponse("404: no such file", status_code=404)
         headers = {"Content-Disposition": f'attachment; filename="{serial}-{run_id}-{name}"'} \
             if request.query_params.get("download") else None
@@ -371,14 +363,13 @@ def create_app(cfg: ConsoleConfig, view: LineView, send_command: CommandSender,
         except ValueError:
             return PlainTextResponse(f"400: format must be one of {', '.join(f.value for f in ExportFormat)}",
                                      status_code=400)
-        if not (is_valid_serial(serial) and _FILE_NAME.fullmatch(run_id)):
+        if not (is_valid_serial(serial) and FILE_NAME.fullmatch(run_id)):
             return PlainTextResponse("404: no such calibration", status_code=404)
         try:
-            out = store.get().out
-            path = out / serial / run_id / RECORD_FILE
-            if not path.is_file():
+            folder = UnitFolder.of(store.get().out, serial, run_id)
+            if not folder.exists():
                 return PlainTextResponse("404: no such calibration", status_code=404)
-            record = load_record(path.read_text(encoding="utf-8"))
+            record = folder.record()
         except (DataError, OSError, ValueError) as exc:
             return PlainTextResponse(f"503: {exc}", status_code=503)
         name = export_name(record, fmt)

@@ -1,4 +1,4 @@
-"""Plots of one unit's calibration in the style of the report's figures 5-9 (PNG, matplotlib Agg).
+"""Plots of one unit's calibration in the style of the paper's figures 5-9 (PNG, matplotlib Agg).
 
 - accelerometer and magnetometer (figs. 5, 6): calibrated x, y, z per pose; measured vs known magnitude
 - each gyro axis (figs. 7-9): calibrated rate, integrated angle against the target, interpolated bias
@@ -123,17 +123,6 @@ def gyro_plot(cal: SensorCalibration, raw: np.ndarray, axis: int, period_s: floa
     bottom.grid(alpha=0.3)
     fig.tight_layout()
     return _png(fig)
-
-
-def unit_plots(record: CalibrationRecord, files: dict[str, str], accel_field: float,
-               mag_field: float) -> dict[str, bytes]:
-    """The files the plot worker adds to a unit's directory (name -> bytes): the PNG plots of every sensor
-    that has numbers, and the one-page ``report.html`` that shows them with the record's numbers."""
-    from services.results.report import REPORT_FILE, unit_report
-
-    out = png_plots(record, files, accel_field, mag_field)
-    out[REPORT_FILE] = unit_report(record, out).encode("utf-8")
-    return out
 
 
 def png_plots(record: CalibrationRecord, files: dict[str, str], accel_field: float,

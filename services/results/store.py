@@ -23,19 +23,22 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Literal
 
-from shared.atomic import write_bytes_atomic
+from services.results.unit_folder import (
+    PLOT_FILE_MODE,
+    PLOTS_PENDING,
+    RECORD_FILE,
+    UNIT_DIR_MODE,
+    UnitFolder,
+    fsync_dir,
+)
 from shared.errors import DataError, LinecalError
 from shared.records import CalibrationRecord, load_record
 from shared.serials import check_run_id, check_serial
 
-RECORD_FILE = "calibration.json"
+__all__ = ["INDEX_FILE", "PLOTS_PENDING", "PLOT_FILE_MODE", "RECORD_FILE", "UNIT_DIR_MODE", "ResultStore",
+           "draw_plots"]
+
 INDEX_FILE = "index.sqlite"
-#: In a unit directory while its plots are still to be drawn (written with the record, removed after them).
-PLOTS_PENDING = ".plots-pending"
-#: Mode of a unit directory once in place: readable by every user of the line server (mkdtemp makes 0700).
-UNIT_DIR_MODE = 0o755
-#: Mode of a plot, like the other files of a unit directory.
-PLOT_FILE_MODE = 0o644
 #: Errors of the disk that may pass without anyone touching the service (space freed): the store goes on.
 _TRANSIENT_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EINTR, errno.EAGAIN, errno.EIO})
 
@@ -187,12 +190,7 @@ class ResultStore:
         return sorted(found)
 
     def unit_dir(self, serial: str, run_id: str) -> Path:
-        check_serial(serial)
-        check_run_id(run_id)
-        path = (self.out / serial / run_id).resolve()
-        if self.out not in path.parents:
-            raise DataError(f"unit serial {serial!r} / run {run_id!r} would leave the results directory")
-        return path
+        return UnitFolder.of(self.out, serial, run_id).path
 
     def store(self, record: CalibrationRecord, files: dict[str, bytes], plots_pending: bool = False
               ) -> tuple[bool, Path]:
@@ -238,7 +236,7 @@ class ResultStore:
                     raise write_error(f"writing unit {record.unit_serial} run {record.run_id}", exc) from exc
                 raise
             try:
-                _fsync_dir(final.parent)
+                fsync_dir(final.parent)
             except OSError as exc:
                 raise write_error(f"writing unit {record.unit_serial} run {record.run_id}", exc) from exc
             # a failure from here on leaves the directory in place and unindexed: the retry indexes it
@@ -387,6 +385,12 @@ class ResultStore:
                 self.closed = True
                 self._db.close()
 
+    def __enter__(self) -> ResultStore:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
 
 _FILES_TABLE = """CREATE TABLE IF NOT EXISTS files (
     unit_serial TEXT NOT NULL, run_id TEXT NOT NULL, name TEXT NOT NULL, sha256 TEXT NOT NULL,
@@ -399,25 +403,12 @@ def _insert_digests(db: sqlite3.Connection, serial: str, run_id: str, digests: d
                    [(serial, run_id, name, digest) for name, digest in sorted(digests.items())])
 
 
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def draw_plots(unit_dir: Path, accel_field: float, mag_field: float) -> int:
     """Draw a stored unit's plots from its own files, write each atomically, then remove the pending mark.
     Runs in a plot worker process; returns the number of plots."""
-    from services.results.plots import unit_plots
-
-    record = load_record((unit_dir / RECORD_FILE).read_text(encoding="utf-8"))
-    files = {p.name: p.read_text(encoding="utf-8") for p in unit_dir.glob("*.csv")}
-    pngs = unit_plots(record, files, accel_field, mag_field)
-    for name, data in pngs.items():
-        write_bytes_atomic(unit_dir / name, data)
-        os.chmod(unit_dir / name, PLOT_FILE_MODE)  # the atomic write's temporary file was made 0600
+    folder = UnitFolder(unit_dir)
+    record = folder.record()
+    pngs = folder.draw(accel_field, mag_field)
     # the plots are filed too: their digests join the unit's (this worker has its own index connection)
     index = unit_dir.parent.parent / INDEX_FILE
     if index.is_file():
@@ -429,6 +420,5 @@ def draw_plots(unit_dir: Path, accel_field: float, mag_field: float) -> int:
                                 {name: sha256_hex(data) for name, data in pngs.items()})
         finally:
             db.close()
-    (unit_dir / PLOTS_PENDING).unlink(missing_ok=True)
-    _fsync_dir(unit_dir)
+    folder.drawn()
     return len(pngs)

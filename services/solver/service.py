@@ -39,7 +39,6 @@ from typing import Literal
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from linecal import __version__
 from services.calibration.verification import VERIFICATION_FILE, verification_csv, verify_unit
 from services.solver.assembler import Outcome, RunFailed, RunReady
 from services.solver.delivery import Delivery
@@ -53,6 +52,7 @@ from shared.fileconfig import describe_validation_error
 from shared.limits import Limits, Window
 from shared.product import Product, load_product
 from shared.records import CalibrationRecord, FitFailure, SensorCalibration, Verdict
+from shared.version import __version__
 from shared.wire.keys import LineKeys, solver_of
 from shared.wire.messages import ENCODING_JSON, RunVerified, SlotVerification
 from shared.wire.results import (

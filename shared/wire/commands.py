@@ -37,18 +37,15 @@ from __future__ import annotations
 from typing import Annotated, Literal
 
 import zenoh
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
+from pydantic import Field, TypeAdapter, ValidationError
 
 from shared.errors import BusError
+from shared.frozen import Frozen
 from shared.wire.keys import LineKeys
 from shared.wire.messages import ENCODING_JSON, Pose
 
 
-class _Frozen(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-
-class StartCommand(_Frozen):
+class StartCommand(Frozen):
     """Run the routine once for the units given; a slot missing or given ``""`` is empty."""
 
     command: Literal["start"] = "start"
@@ -56,20 +53,20 @@ class StartCommand(_Frozen):
     serials: dict[str, str]
 
 
-class AbortCommand(_Frozen):
+class AbortCommand(Frozen):
     """Abort the batch that runs (or is about to run); its run ends ``run_aborted`` with the reason."""
 
     command: Literal["abort"] = "abort"
     reason: str = Field(default="operator", max_length=500)
 
 
-class HomeCommand(_Frozen):
+class HomeCommand(Frozen):
     """Send the Maestro's Go Home (every channel to its home position), only when no batch runs."""
 
     command: Literal["home"] = "home"
 
 
-class JogCommand(_Frozen):
+class JogCommand(Frozen):
     """Move the idle gimbal to these absolute angles (deg)."""
 
     command: Literal["jog"] = "jog"
@@ -86,7 +83,7 @@ COMMAND: TypeAdapter[StartCommand | AbortCommand | HomeCommand | JogCommand] = T
 COMMAND_NAMES = ("start", "abort", "home", "jog")
 
 
-class CommandReply(_Frozen):
+class CommandReply(Frozen):
     accepted: bool
     reason: str = ""
     #: ``start``: the id of the accepted run; ``abort``: the run being aborted; else "".

@@ -5,23 +5,18 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict
-
+from shared.frozen import Frozen
 from shared.records import CalibrationRecord, Verdict
 
 
-class _Frozen(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-
-class StoreRequest(_Frozen):
+class StoreRequest(Frozen):
     """One unit's record and the report's dataset files (name -> CSV text)."""
 
     record: CalibrationRecord
     files: dict[str, str]
 
 
-class StoreAck(_Frozen):
+class StoreAck(Frozen):
     unit_serial: str
     run_id: str
     #: ``stored``: written now; ``duplicate``: this run was stored before (not written twice);
@@ -37,7 +32,7 @@ class StoreAck(_Frozen):
 UnitStatus = Literal["pending", "filed", "rejected", "failed"]
 
 
-class SensorParameters(_Frozen):
+class SensorParameters(Frozen):
     """One sensor's eq. 1 parameters as a unit stores them: ``c = K u - b``."""
 
     gain: list[list[float]]  # K, 3x3 (a diagonal model's gains on the diagonal)
@@ -45,7 +40,7 @@ class SensorParameters(_Frozen):
     output_unit: str
 
 
-class UnitParameters(_Frozen):
+class UnitParameters(Frozen):
     """What a writer stores in a unit: the three sensors' parameters."""
 
     accel: SensorParameters
@@ -53,7 +48,7 @@ class UnitParameters(_Frozen):
     gyro: SensorParameters
 
 
-class UnitReport(_Frozen):
+class UnitReport(Frozen):
     unit_serial: str
     slot: int
     verdict: Verdict
@@ -73,7 +68,7 @@ class UnitReport(_Frozen):
     parameters: UnitParameters | None = None
 
 
-class RunReport(_Frozen):
+class RunReport(Frozen):
     """Published by the solver for every run it owns. ``fitted`` is intermediate: the records are handed to
     the results service. The final word is ``filed`` (every unit acknowledged stored or duplicate) or
     ``failed`` (the run could not be fitted, or a unit failed or was rejected: ``reason`` and each unit's
@@ -95,7 +90,7 @@ class RunReport(_Frozen):
         return self.status != "fitted"
 
 
-class RetainedRun(_Frozen):
+class RetainedRun(Frozen):
     run_id: str
     #: The station published the run's end (``run_completed`` or ``run_aborted``): nothing more will come.
     complete: bool
@@ -103,14 +98,14 @@ class RetainedRun(_Frozen):
     size_bytes: int
 
 
-class RetainedRuns(_Frozen):
+class RetainedRuns(Frozen):
     """A station's answer on ``station/<sid>/runs``: the runs it keeps until their final report, oldest first."""
 
     station: str
     runs: list[RetainedRun] = []
 
 
-class RetentionNotice(_Frozen):
+class RetentionNotice(Frozen):
     """Published on ``station/<sid>/retention`` when the station drops a run it kept: nobody can fetch it
     again, so a solver that has not filed it cannot any more."""
 

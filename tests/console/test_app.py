@@ -133,7 +133,7 @@ def test_validation_endpoint(make_client: Callable[..., TestClient]) -> None:
     bad = check("IMU 1", "a/b", ".hidden", "X" * 65, "X" * 64)
     assert bad["ok"] is False
     assert [s["ok"] for s in bad["slots"]] == [False, False, False, False, True]  # type: ignore[index]
-    assert "not a valid serial" in bad["slots"][0]["error"]  # type: ignore[index]
+    assert "not a valid unit serial" in bad["slots"][0]["error"]  # type: ignore[index]
     dup = check("NEW-1", "NEW-2", "NEW-1")
     assert dup["ok"] is False and [s["ok"] for s in dup["slots"]] == [True, True, False]  # type: ignore[index]
     assert "already in slot 0" in dup["slots"][2]["error"]  # type: ignore[index]

@@ -184,7 +184,7 @@ def test_an_invalid_serial_is_shown_inline_and_nothing_moves(page: Any, served: 
     expect(c.locator('[data-role="alive"]')).to_have_text("ALIVE", timeout=30_000)
     scan(page, "gimbal-03", "BAD SERIAL/1", "OK-1")
     msg = c.locator('[data-role="slot-msg"][data-slot="0"]')
-    expect(msg).to_contain_text("is not a valid serial", timeout=30_000)
+    expect(msg).to_contain_text("is not a valid unit serial", timeout=30_000)
     expect(c.locator('input[data-slot="0"]')).to_have_attribute("aria-invalid", "true")
     expect(c.locator('[data-role="start"]')).to_be_disabled()
     c.locator('[data-role="start"]').click(force=True)  # a click on the disabled button sends nothing
@@ -294,5 +294,6 @@ def test_start_follows_the_fields_as_typed(page: Any, served: tuple[InProcessLin
     expect(c.locator('[data-role="slot-msg"][data-slot="1"]')).to_have_text("")
     page.keyboard.type("1 x")  # "TY-0001 x": not a serial
     expect(start).to_be_disabled(timeout=30_000)
-    expect(c.locator('[data-role="slot-msg"][data-slot="1"]')).to_contain_text("not a valid serial", timeout=30_000)
+    expect(c.locator('[data-role="slot-msg"][data-slot="1"]')).to_contain_text("not a valid unit serial",
+                                                                               timeout=30_000)
     assert line.commands["gimbal-03"].outcomes.empty()

@@ -10,7 +10,7 @@ import pytest
 
 from linecal.cli import main
 from services.calibration.verification import verify_unit
-from services.results.report import unit_report
+from services.results.page import unit_page
 from services.results.store import ResultStore
 from shared.limits import CheckLimits
 from shared.records import CalibrationRecord, Verdict
@@ -62,7 +62,7 @@ def test_show_says_why_a_unit_was_not_verified(tmp_path: Path, capsys: pytest.Ca
 
 
 def test_the_unit_report_lists_the_verify_checks() -> None:
-    html = unit_report(_verified(), {})
+    html = unit_page(_verified(), {})
     for name in ("verify_accel_magnitude", "verify_mag_magnitude", "verify_gravity_angle", "verify_dip_spread",
                  "verify_gyro_rest", "verify_rotation_angle"):
         assert f"unit.{name}" in html

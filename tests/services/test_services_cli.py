@@ -10,7 +10,7 @@ import pytest
 import zenoh
 
 from linecal.cli import main
-from services.cli import with_sd
+from services.results.record_text import with_sd
 from services.results.service import ResultsConfig, ResultsService
 from services.results.store import ResultStore
 from shared.records import LimitCheck, Verdict

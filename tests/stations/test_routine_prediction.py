@@ -13,11 +13,12 @@ import numpy as np
 import pytest
 
 from linecal.cli import main
+from linecal.routine_check import routine_report
+from linecal.routine_cli import parse_site
 from services.calibration.design import Noise, Nominal, StaticPose, field_prediction
 from shared.kinematics import sensor_to_world
 from shared.product import builtin_path, builtin_product
 from shared.site import Site
-from stations.cli import parse_site, routine_report
 from stations.gimbal import GimbalConfig
 from stations.routine import (
     GridStep,

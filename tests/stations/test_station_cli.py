@@ -3,7 +3,6 @@ serials files that may be wrong, stopping while waiting for a batch, one-line er
 
 from __future__ import annotations
 
-import re
 import signal
 import subprocess
 import sys
@@ -12,27 +11,7 @@ from pathlib import Path
 import pytest
 
 from linecal.cli import main
-from shared.errors import DataError
-from stations.cli import parse_batch, parse_serial_args
 from tests.deploy.procs import DEPLOY, Proc, relocated
-
-
-def test_serial_arguments_follow_the_rule_and_the_station_slots() -> None:
-    assert parse_serial_args(["0=IMU-0042", "1=IMU-0043"], [0, 1]) == {0: "IMU-0042", 1: "IMU-0043"}
-    for bad, says in ((["0=../../x"], "'../../x'"), (["0=IMU 0044"], "'IMU 0044'"), (["5=IMU-1"], "slot 5"),
-                      (["0=A", "0=B"], "twice"), (["0=A", "1=A"], "'A' is given for slots 0 and 1"),
-                      (["IMU-1"], "SLOT=SERIAL"), (["0="], "SLOT=SERIAL"), (["0=abc\n"], "'abc\\n'")):
-        with pytest.raises(DataError, match=re.escape(says)):
-            parse_serial_args(bad, [0, 1])
-
-
-def test_a_batch_file_with_an_empty_slot_means_no_unit_there() -> None:
-    batch = parse_batch("# scanned 10:42\n0=IMU-0042\n\n1=\n", [0, 1], "next-batch")
-    assert batch.serials == {0: "IMU-0042"} and batch.empty == [1]
-    for text, says in (("0=IMU-1\n0=IMU-2\n", "line 2: slot 0 twice"), ("0=../x\n", "line 1"),
-                       ("2=IMU-1\n", "slot 2 is not a slot"), ("garbage\n", "line 1"), ("", "no unit")):
-        with pytest.raises(DataError, match=says):
-            parse_batch(text, [0, 1], "next-batch")
 
 
 def test_a_bad_serial_is_refused_before_anything_connects(tmp_path: Path) -> None:
@@ -62,7 +41,7 @@ def test_bad_batch_files_are_kept_and_a_signal_ends_the_wait(tmp_path: Path, rou
         station.wait_for(r"next-batch rejected.*'IMU 0043'")
         assert not batch.exists() and (tmp_path / "next-batch.rejected").read_text() == "0=IMU-0042\n1=IMU 0043\n"
         batch.write_text("0=IMU-0042\n0=IMU-0043\n")
-        station.wait_for(r"next-batch rejected.*slot 0 twice")
+        station.wait_for(r"next-batch rejected.*slot 0 is given twice")
         assert station.p.poll() is None  # still waiting for a good file
         station.p.send_signal(sig)
         assert station.p.wait(timeout=10) == code, "\n".join(station.lines)
@@ -144,7 +123,7 @@ def test_routine_check_groups_a_problem_says_it_first_and_exits_2(tmp_path: Path
 
 
 def test_group_problems_keeps_different_problems_apart() -> None:
-    from stations.cli import group_problems
+    from linecal.routine_check import group_problems
 
     assert group_problems(["step 0 (grid): A", "step 0 (grid): A", "step 2: B", "coverage"]) == [
         "A (at 2 poses: step 0 (grid))", "step 2: B", "coverage"]

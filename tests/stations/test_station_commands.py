@@ -66,7 +66,7 @@ def test_linecal_command_exit_codes(router: str, station: Callable[..., tuple[St
     assert main(_command(router, "c1", "start", "0")) == 2
     assert "expected SLOT=SERIAL" in capsys.readouterr().err
     assert main(_command(router, "c1", "start", "0=A", "0=B")) == 2
-    assert "slot 0 twice" in capsys.readouterr().err
+    assert "slot 0 is given twice" in capsys.readouterr().err
     assert main(["command", "--line", LINE, "--station", "c1", "home"]) == 2
     assert "--connect" in capsys.readouterr().err
     assert st.agent.run_id is None

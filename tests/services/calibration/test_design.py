@@ -24,12 +24,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from linecal.routine_check import routine_report
 from services.calibration.design import Nominal
 from services.calibration.field import FieldFitter, FieldJob
 from services.calibration.gyro import GyroFitter, GyroJob, GyroRotation
 from shared.records import SensorCalibration
 from shared.sensor_model import FloatArray, SensorKind
-from stations.cli import routine_report
 from stations.gimbal import GimbalConfig
 from stations.routine import GridStep, PosesStep, RotationStep, Routine, SensorNoise, load_routine, plan_routine
 

@@ -12,8 +12,9 @@ from typing import Any
 import pytest
 
 from services.results import plots
-from services.results.report import REPORT_FILE, unit_report, unit_report_from_dir
+from services.results.page import PAGE_FILE, unit_page
 from services.results.store import RECORD_FILE, ResultStore, draw_plots
+from services.results.unit_folder import UnitFolder
 from shared.records import CalibrationRecord, FitFailure, LimitCheck, SensorCalibration, Verdict
 from shared.sensor_model import GainModel, SensorKind
 from tests.services.results.units import store_request
@@ -69,7 +70,7 @@ def _rows(html: str) -> dict[str, list[str]]:
 
 def test_the_page_gives_every_check_with_its_window_and_result() -> None:
     rec, _ = _record()
-    html = unit_report(rec, {})
+    html = unit_page(rec, {})
     assert re.search(r"<h1>Unit IMU-7: <span class=\"FAIL\">FAIL</span> \(failed: gyro.rotation_angle_x\)</h1>", html)
     rows = _rows(html)
     assert rows["accel.max_abs_residual"][1:6] == ["0.03", "", "0.15", "m/s^2", "pass"]
@@ -90,7 +91,7 @@ def test_a_refused_sensor_and_a_full_gain_are_shown() -> None:
     full = gyro.model_copy(update={"model": GainModel.FULL, "gain": [[0.0153, 2e-5, 0.0], [2e-5, 0.0151, 0.0],
                                                                      [0.0, 0.0, 0.0149]],
                                    "quality": gyro.quality.model_copy(update={"gain_std": [[1e-6] * 3] * 3})})
-    rows = _rows(unit_report(rec.model_copy(update={"mag": failure, "gyro": full}), {}))
+    rows = _rows(unit_page(rec.model_copy(update={"mag": failure, "gyro": full}), {}))
     assert rows["magnetometer"][2:4] == ["ERROR", "no numbers: all poses in one plane (z)"]
     assert rows["gyroscope"][4].startswith("[0.0153 ± 1e-06, 2e-05 ± 1e-06, 0 ± 1e-06]")
 
@@ -98,9 +99,9 @@ def test_a_refused_sensor_and_a_full_gain_are_shown() -> None:
 def test_plots_are_linked_beside_the_page_or_embedded() -> None:
     rec, _ = _record()
     png = b"\x89PNG fake"
-    linked = unit_report(rec, {"accel.png": png, "gyroX.png": png})
+    linked = unit_page(rec, {"accel.png": png, "gyroX.png": png})
     assert re.findall(r'<img src="([^"]+)"', linked) == ["accel.png", "gyroX.png"]
-    embedded = unit_report(rec, {"mag.png": png}, embed=True)
+    embedded = unit_page(rec, {"mag.png": png}, embed=True)
     (src,) = re.findall(r'<img src="data:image/png;base64,([^"]+)"', embedded)
     assert base64.b64decode(src) == png
 
@@ -110,7 +111,7 @@ def test_the_plot_worker_files_the_page_with_the_plots(tmp_path: Path) -> None:
     store = ResultStore(tmp_path)
     _, unit = store.store(rec, {k: v.encode() for k, v in files.items()}, plots_pending=True)
     assert draw_plots(unit, 9.81, 1.0) == 6
-    html = (unit / REPORT_FILE).read_text()
+    html = (unit / PAGE_FILE).read_text()
     linked = re.findall(r'<img src="([^"]+)"', html)
     assert linked == ["accel.png", "mag.png", "gyroX.png", "gyroY.png", "gyroZ.png"]
     assert all((unit / name).is_file() for name in linked)
@@ -124,9 +125,9 @@ def test_the_report_of_a_unit_filed_without_plots_draws_them(tmp_path: Path) -> 
     _, unit = store.store(rec, {k: v.encode() for k, v in files.items()})
     store.close()
     assert not list(unit.glob("*.png")) and (unit / RECORD_FILE).is_file()
-    html = unit_report_from_dir(unit)
+    html = UnitFolder(unit).page()
     assert len(re.findall(r'<img src="data:image/png;base64,', html)) == 5
-    assert not list(unit.glob("*.png")) and not (unit / REPORT_FILE).exists()  # nothing added to the filed unit
+    assert not list(unit.glob("*.png")) and not (unit / PAGE_FILE).exists()  # nothing added to the filed unit
 
 
 @pytest.fixture

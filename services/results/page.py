@@ -1,22 +1,22 @@
-"""A unit's one-page HTML report: verdict, gains and biases with their sds, every check with its limits,
-and the plots (the report's figures 5-9).
+"""A unit's one-page HTML summary, ``report.html``: verdict, gains and biases with their sds, every check with
+its limits, and the plots (the paper's figures 5-9).
 
-The plot worker writes it as ``report.html`` beside the plots it draws (``unit_plots``), linking them by
-name, so it is filed with them (written atomically, its digest kept, redrawn if a stop interrupted it).
-``linecal results report`` writes the same page elsewhere with the plots embedded, so it stands alone.
+The plot worker writes it beside the plots it draws (``UnitFolder.draw``), linking them by name, so it is
+filed with them (written atomically, its digest kept, redrawn if a stop interrupted it). ``linecal results
+report`` writes the same page elsewhere with the plots embedded (``UnitFolder.page``), so it stands alone.
 """
 
 from __future__ import annotations
 
 import base64
 from html import escape
-from pathlib import Path
 
-from services.cli import with_sd
-from shared.records import CalibrationRecord, FitFailure, LimitCheck, SensorCalibration, load_record
+from services.results.record_text import with_sd
+from shared.records import CalibrationRecord, FitFailure, LimitCheck, SensorCalibration
 from shared.sensor_model import GainModel, SensorKind
 
-REPORT_FILE = "report.html"
+#: The page's file name in a unit's folder (the name operators know it by).
+PAGE_FILE = "report.html"
 #: The plots in the order the page shows them, with their captions.
 PLOTS = (("accel.png", "accelerometer (fig. 5)"), ("mag.png", "magnetometer (fig. 6)"),
          ("gyroX.png", "gyroscope x (fig. 7)"), ("gyroY.png", "gyroscope y (fig. 8)"),
@@ -110,7 +110,7 @@ def _img(name: str, images: dict[str, bytes], embed: bool) -> str:
     return escape(name)
 
 
-def unit_report(record: CalibrationRecord, images: dict[str, bytes], embed: bool = False) -> str:
+def unit_page(record: CalibrationRecord, images: dict[str, bytes], embed: bool = False) -> str:
     """The page. ``images``: the unit's plots by file name (those missing are left out); ``embed`` puts
     them in the page as data URLs, else it links them by name (the page sits beside them)."""
     r = record
@@ -149,16 +149,3 @@ def unit_report(record: CalibrationRecord, images: dict[str, bytes], embed: bool
     ]
     return "\n".join(parts)
 
-
-def unit_report_from_dir(unit_dir: Path, embed: bool = True, accel_field: float = 9.81,
-                         mag_field: float = 1.0) -> str:
-    """The page of a stored unit from its own files; plots not on disk (drawn with plots off) are drawn
-    from its datasets with the given fields."""
-    record = load_record((unit_dir / "calibration.json").read_text(encoding="utf-8"))
-    images = {name: (unit_dir / name).read_bytes() for name, _ in PLOTS if (unit_dir / name).is_file()}
-    if not images:
-        from services.results.plots import png_plots
-
-        files = {p.name: p.read_text(encoding="utf-8") for p in unit_dir.glob("*.csv")}
-        images = png_plots(record, files, accel_field, mag_field)
-    return unit_report(record, images, embed)

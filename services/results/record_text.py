@@ -1,0 +1,89 @@
+"""A stored calibration as text, as ``linecal results show`` prints it and the unit's page writes its numbers:
+each figure with its standard deviation, the failed and unmade checks, the verification pose by pose."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from shared.records import CalibrationRecord, LimitCheck, SensorCalibration, Verification
+
+
+def with_sd(value: float | None, sd: float | None) -> str:
+    """A number with its standard deviation, to the sd's second significant digit: ``5.9912e-04 ± 1.2e-07``."""
+    if value is None:
+        return "n/a"
+    if sd is None or not math.isfinite(sd) or sd <= 0:
+        return f"{value:.6g} (sd n/a)"
+    digits = 2 if value == 0 else max(1, math.floor(math.log10(abs(value))) - math.floor(math.log10(sd)) + 2)
+    return f"{value:.{min(digits, 12)}g} ± {sd:.2g}"
+
+
+def _vector(values: Any, sds: Any) -> str:
+    if values and isinstance(values[0], list):  # a 3x3 gain
+        return "[" + "; ".join(_vector(v, s) for v, s in zip(values, sds, strict=True)) + "]"
+    return "[" + ", ".join(with_sd(v, s) for v, s in zip(values, sds, strict=True)) + "]"
+
+
+def _verification_lines(v: Verification) -> list[str]:
+    """The verification phase: how it was read, and per pose the calibrated figures its checks judge."""
+    how = (f"read from the unit after the write ({v.writer})" if v.output == "unit" and v.writer else
+           "read from the unit after the write" if v.output == "unit" else "applied on the line to raw counts")
+    lines = [f"  verification: {how}, {len(v.poses)} pose(s)" + (f"; {v.reason}" if v.reason else "")]
+    if v.poses:
+        lines.append(f"  {'':<4}{'pose (pan, roll, tilt) deg':<28}{'|a| err %':>10}{'|m| err %':>10}"
+                     f"{'gravity deg':>12}{'dip deg':>9}{'move deg':>10}{'gyro deg':>10}")
+    for p in v.poses:
+        pose = ", ".join(f"{x:g}" for x in p.pose_deg)
+        move = "" if p.move_angle_deg is None else f"{p.move_angle_deg:.2f}"
+        gyro = "" if p.move_gyro_deg is None else f"{p.move_gyro_deg:.2f}"
+        lines.append(f"  {'':<4}{pose:<28}{100 * p.accel_magnitude_error_rel:>10.3f}"
+                     f"{100 * p.mag_magnitude_error_rel:>10.3f}{p.gravity_angle_deg:>12.2f}{p.dip_deg:>9.2f}"
+                     f"{move:>10}{gyro:>10}".rstrip())
+    return lines
+
+
+def _check_line(c: LimitCheck, prefix: str = "") -> str:
+    """A failed check with its value, window and unit, or an unmade one with why; "" for a passed one."""
+    value = "n/a" if c.value is None else f"{c.value:.6g}"
+    window = f"{'' if c.low is None else f'{c.low:g}'}..{'' if c.high is None else f'{c.high:g}'}"
+    if c.passed is False:
+        why = f" ({c.detail})" if c.value is None and c.detail else ""  # not measured: say why
+        return f"failed {prefix}{c.name}: {value} outside {window} {c.unit}".rstrip() + why
+    if c.passed is None:
+        return f"not checked {prefix}{c.name}: {c.detail or 'no data'}"
+    return ""
+
+
+def record_lines(record: CalibrationRecord, path: str = "") -> list[str]:
+    """``linecal results show``'s text of a record (``path``: where it is stored, if known): the verdict, the
+    failed checks, each sensor's gain and bias with their sds and residuals, and the verification."""
+    lines: list[str] = []
+    lines.append(f"unit {record.unit_serial}: {record.verdict.value}  (station {record.station}, line "
+                 f"{record.line}, run {record.run_id}, ended {record.ended_at})")
+    if path:
+        lines.append(f"record: {path}")
+    failed = record.failed_checks()
+    if failed:
+        lines.append(f"failed checks: {', '.join(failed)}")
+    for c in record.checks:  # unit-level checks: timing, sample period, poses against the gimbal
+        line = _check_line(c, "unit.")
+        if line:
+            lines.append(f"  {'unit':<11}{line}")
+    for cal in (record.accel, record.mag, record.gyro):
+        if isinstance(cal, SensorCalibration):
+            q = cal.quality
+            lines.append(f"  {cal.sensor.value:<6}{cal.verdict.value:<5} gain {_vector(cal.gain, q.gain_std)} "
+                         f"{cal.output_unit} per count")
+            lines.append(f"  {'':<11}bias {_vector(cal.bias, q.bias_std)} {cal.output_unit};  residual rms "
+                         f"{q.rms:.3g}, max {q.max_abs_residual:.3g} {q.residual_unit} ({q.n_samples} "
+                         f"{'samples' if cal.sensor.value == 'gyro' else 'poses'})")
+            for c in cal.checks:
+                line = _check_line(c)
+                if line:
+                    lines.append(f"  {'':<11}{line}")
+        else:
+            lines.append(f"  {cal.sensor.value:<6}ERROR {cal.reason}")
+    if record.verification is not None:
+        lines += _verification_lines(record.verification)
+    return lines
