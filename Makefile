@@ -12,7 +12,11 @@ BIN := $(VENV)/bin
 LATEST ?= .venv-latest
 PIP := pip install --quiet --disable-pip-version-check
 
-.PHONY: demo test test-browser test-faults test-honesty test-latest lint lock bench clean
+.PHONY: demo test test-quick test-browser test-faults test-honesty test-latest lint lock bench clean
+
+# The suite on two xdist workers; the tests that drive a line in real time (the process tier) share one worker,
+# one after another (--dist loadgroup), so that they do not stretch each other's segments.
+XDIST := -n 2 --dist loadgroup
 
 $(VENV)/.installed: pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -23,7 +27,11 @@ demo: $(VENV)/.installed
 	$(BIN)/linecal demo
 
 test: $(VENV)/.installed
-	$(BIN)/python -m pytest -q -m "not browser and not faults and not honesty"
+	$(BIN)/python -m pytest -q $(XDIST) -m "not browser and not faults and not honesty"
+
+# The unit tier alone: no bus, no other process (under a minute).
+test-quick: $(VENV)/.installed
+	$(BIN)/python -m pytest -q $(XDIST) -m "unit and not honesty"
 
 # The console in a real browser: Playwright drives Debian's chromium (/usr/bin/chromium, apt-get install chromium).
 test-browser: $(VENV)/.installed
@@ -34,8 +42,8 @@ test-faults: $(VENV)/.installed
 	$(BIN)/python -m pytest -q -m faults tests/faults
 	$(BIN)/python -m tests.faults.table
 
-# Honest uncertainty: every record against the simulator's truth on 80 units drawn through the in-process
-# line (about a minute); the table of the session is printed whether the tests passed or not.
+# Honest uncertainty: every record against the simulator's truth on 176 units drawn through the in-process
+# line (about two minutes); the table of the session is printed whether the tests passed or not.
 test-honesty: $(VENV)/.installed
 	$(BIN)/python -m pytest -q -m honesty tests/honesty; status=$$?; \
 	  $(BIN)/python -m tests.honesty.table --last; exit $$status
@@ -57,7 +65,7 @@ test-latest:
 	$(MAKE) $(LATEST)/.installed
 	$(call freeze,$(LATEST)) | diff <(grep -v '^#' constraints.txt) - | grep '^[<>]' \
 	  || echo "the newest releases in range are the pinned ones"
-	$(LATEST)/bin/python -m pytest -q -m "not browser and not faults and not honesty"
+	$(LATEST)/bin/python -m pytest -q $(XDIST) -m "not browser and not faults and not honesty"
 
 # Pins the newest releases in range into constraints.txt; then `make test test-latest lint`, and commit it alone.
 lock:

@@ -39,7 +39,6 @@ from typing import Literal
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from linecal import __version__
 from services.calibration.verification import VERIFICATION_FILE, verification_csv, verify_unit
 from services.solver.assembler import Outcome, RunFailed, RunReady
 from services.solver.delivery import Delivery
@@ -53,6 +52,7 @@ from shared.fileconfig import describe_validation_error
 from shared.limits import Limits, Window
 from shared.product import Product, load_product
 from shared.records import CalibrationRecord, FitFailure, SensorCalibration, Verdict
+from shared.version import __version__
 from shared.wire.keys import LineKeys, solver_of
 from shared.wire.messages import ENCODING_JSON, RunVerified, SlotVerification
 from shared.wire.results import (
@@ -151,7 +151,7 @@ def _diag(cal: SensorCalibration | FitFailure) -> list[float | None] | None:
 
 
 class SolverService:
-    def __init__(self, session: zenoh.Session, config: SolverConfig) -> None:
+    def __init__(self, session: zenoh.Session, config: SolverConfig, fitter: BatchFitter | None = None) -> None:
         self.config = config
         self.worker = config.worker
         self.keys = LineKeys(config.line)
@@ -160,7 +160,8 @@ class SolverService:
         self.fatal_reason = ""
         self._fatal_hooks: list[Callable[[], None]] = []
         self._closing = threading.Event()
-        self.fitter = BatchFitter(config.fit)
+        # a fitter given is one whose solvers are built already (tests share one across the session)
+        self.fitter = fitter if fitter is not None else BatchFitter(config.fit)
         self.default_product = load_product(config.product_file) if config.product_file else None
         t0 = time.monotonic()
         self.fitter.warm(config.warm_poses, 1)

@@ -23,6 +23,7 @@ from linecal.console.server import Console
 from linecal.inprocess import InProcessLine
 from shared.bus import BusConfig
 from shared.wire.commands import AbortCommand, StartCommand
+from tests.conftest import free_endpoint
 
 pytestmark = pytest.mark.browser
 
@@ -40,7 +41,7 @@ LONG_MS = 120_000  # a run and its fit on a busy machine
 @pytest.fixture(scope="module")
 def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[InProcessLine, str]]:
     out = tmp_path_factory.mktemp("console-line") / "results"
-    line = InProcessLine(out, serve=True, plots=True)
+    line = InProcessLine(out, serve=True, plots=True, endpoint=free_endpoint())
     console: Console | None = None
     try:
         # the console first: a station publishes its idle state once, when it starts taking commands
@@ -183,7 +184,7 @@ def test_an_invalid_serial_is_shown_inline_and_nothing_moves(page: Any, served: 
     expect(c.locator('[data-role="alive"]')).to_have_text("ALIVE", timeout=30_000)
     scan(page, "gimbal-03", "BAD SERIAL/1", "OK-1")
     msg = c.locator('[data-role="slot-msg"][data-slot="0"]')
-    expect(msg).to_contain_text("is not a valid serial", timeout=30_000)
+    expect(msg).to_contain_text("is not a valid unit serial", timeout=30_000)
     expect(c.locator('input[data-slot="0"]')).to_have_attribute("aria-invalid", "true")
     expect(c.locator('[data-role="start"]')).to_be_disabled()
     c.locator('[data-role="start"]').click(force=True)  # a click on the disabled button sends nothing
@@ -293,5 +294,6 @@ def test_start_follows_the_fields_as_typed(page: Any, served: tuple[InProcessLin
     expect(c.locator('[data-role="slot-msg"][data-slot="1"]')).to_have_text("")
     page.keyboard.type("1 x")  # "TY-0001 x": not a serial
     expect(start).to_be_disabled(timeout=30_000)
-    expect(c.locator('[data-role="slot-msg"][data-slot="1"]')).to_contain_text("not a valid serial", timeout=30_000)
+    expect(c.locator('[data-role="slot-msg"][data-slot="1"]')).to_contain_text("not a valid unit serial",
+                                                                               timeout=30_000)
     assert line.commands["gimbal-03"].outcomes.empty()
