@@ -35,8 +35,19 @@ def routine_report(routine: Any, gimbal: Any, noise: Any, site: Any, product: An
     cycle time and units per hour, every parameter's predicted sd (calibration.json's units), the worst
     parameter against the product's limits and what the site leaves poorly excited. ``nominal`` (a
     ``design.Nominal``) replaces the product's nominal gains (and a zero bias)."""
-    from services.calibration.design import Noise, Nominal, Rotation, StaticPose, predict, worst_parameter
+    from services.calibration.design import (
+        Noise,
+        Nominal,
+        Prediction,
+        Rotation,
+        SensorPrediction,
+        StaticPose,
+        predict,
+        worst_parameter,
+    )
+    from services.calibration.ideal import routine_budget
     from shared.kinematics import mounting_matrix, sensor_to_world
+    from shared.site import NORMAL_GRAVITY_SD_MPS2
     from stations.routine import check_routine, plan_routine, rotation_axis_world, rotation_sign
 
     check = check_routine(routine, gimbal, servos)
@@ -57,8 +68,10 @@ def routine_report(routine: Any, gimbal: Any, noise: Any, site: Any, product: An
         if angle == 0:
             continue
         still = max(1, round(st.still_s * noise.rate_hz))
+        start = st.start_pose()
         rotations.append(Rotation("xyz".index(st.axis), angle, max(1, round(r.move_s * noise.rate_hz)), still, still,
-                                  rotation_axis_world(st), r.label))
+                                  rotation_axis_world(st), r.label,
+                                  sensor_to_world(start.pan_deg, start.roll_deg, start.tilt_deg, M)))
     gravity = site.gravity_mps2() if site is not None else 9.81
     inclination, azimuth, field_doc = 70.0, 0.0, None
     if site is not None:
@@ -69,9 +82,19 @@ def routine_report(routine: Any, gimbal: Any, noise: Any, site: Any, product: An
         field_doc = mf.model_dump()
     if nominal is None:
         nominal = Nominal.from_limits(product.limits() if product is not None else None, gravity)
-    pred = predict(poses, rotations, Noise(noise.accel_mps2, noise.mag, noise.gyro_dps, noise.rate_hz), gravity,
-                   inclination, azimuth, nominal=nominal)
-    worst = worst_parameter(pred, product.limits()) if product is not None else None
+    sensor_noise = Noise(noise.accel_mps2, noise.mag, noise.gyro_dps, noise.rate_hz)
+    pred = predict(poses, rotations, sensor_noise, gravity, inclination, azimuth, nominal=nominal)
+    # the whole budget, as the line fits (the full models, the measured turns): what the records will state
+    gravity_sd = NORMAL_GRAVITY_SD_MPS2 if site is not None else 0.0
+    budget = routine_budget(poses, rotations, sensor_noise, gravity, gravity_sd, inclination, azimuth, nominal)
+    def combined(kind: str) -> SensorPrediction:
+        g, b = getattr(budget, kind).total
+        return SensorPrediction((float(g[0]), float(g[1]), float(g[2])), (float(b[0]), float(b[1]), float(b[2])),
+                                getattr(nominal, kind))
+
+    honest = Prediction(accel=combined("accel"), mag=combined("mag"), gyro=combined("gyro"),
+                        excitation=pred.excitation, span=pred.span, turn=pred.turn)
+    worst = worst_parameter(honest, product.limits()) if product is not None else None
     sd = {k: {part: [_finite(v) for v in vals] for part, vals in d.items()} for k, d in pred.as_json().items()}
     return {
         "routine": routine.name, "routine_hash": routine.digest(), **check.model_dump(),
@@ -79,9 +102,19 @@ def routine_report(routine: Any, gimbal: Any, noise: Any, site: Any, product: An
         "verify_poses": len(routine.verify.poses_deg) if routine.verify is not None else 0,
         "verify_s": round(plan.verify_s, 1),
         "units_per_hour": round(3600.0 * slots / plan.cycle_s, 1) if plan.cycle_s > 0 else None,
+        # white noise alone, the diagonal models (as the report's routine would give)
         "predicted_sd": sd,
         "predicted_sd_rel": {k: [_finite(v) for v in p.gain_rel()] for k, p in
                              (("accel", pred.accel), ("mag", pred.mag), ("gyro", pred.gyro))},
+        # the combined standard uncertainty u of every parameter, and its budget term by term (gains relative)
+        "predicted_u": {k: {"gain_rel": [_finite(v) for v in p.gain_rel()], "bias": [_finite(v) for v in p.bias]}
+                        for k, p in (("accel", honest.accel), ("mag", honest.mag), ("gyro", honest.gyro))},
+        "predicted_budget": {k: {name: {"gain_rel": [_finite(g / n) for g, n in zip(t[0], getattr(nominal, k),
+                                                                                     strict=True)],
+                                        "bias": [_finite(v) for v in t[1]]}
+                                 for name, t in getattr(budget, k).terms.items()}
+                             for k in ("accel", "mag", "gyro")},
+        "refused": {k: getattr(budget, k).refused for k in ("accel", "mag", "gyro") if getattr(budget, k).refused},
         "noise": noise.model_dump(),
         "site": None if site is None else {**site.model_dump(mode="json"), "gravity_mps2": round(gravity, 6),
                                            "magnetic_field": field_doc},

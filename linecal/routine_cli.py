@@ -79,13 +79,14 @@ def _print_reports(reports: list[dict[str, Any]]) -> None:
     units = {"accel": ("m/s^2", "m/s^2 per count"), "mag": ("field", "field per count"),
              "gyro": ("deg/s", "deg/s per count")}
     for kind in ("accel", "mag", "gyro"):
-        rows.append((f"{kind} gain sd (relative, x y z)",
-                     [" ".join(_fmt(v, 2) for v in r["predicted_sd_rel"][kind]) for r in reports]))
-        rows.append((f"{kind} bias sd ({units[kind][0]}, x y z)",
-                     [" ".join(_fmt(v, 2) for v in r["predicted_sd"][kind]["bias"]) for r in reports]))
+        rows.append((f"{kind} gain u (relative, x y z)",
+                     [" ".join(_fmt(v, 2) for v in r["predicted_u"][kind]["gain_rel"]) for r in reports]))
+        rows.append((f"{kind} bias u ({units[kind][0]}, x y z)",
+                     [" ".join(_fmt(v, 2) for v in r["predicted_u"][kind]["bias"]) for r in reports]))
+        rows.append((f"{kind} gain u's largest term", [_largest_term(r["predicted_budget"][kind]) for r in reports]))
     if any(r["worst"] for r in reports):
         rows.append(("worst against the product", [
-            f"{w['parameter']} sd {w['ratio']:.2f}x its limit" if (w := r["worst"]) else "-" for r in reports]))
+            f"{w['parameter']} u {w['ratio']:.2f}x its U ceiling" if (w := r["worst"]) else "-" for r in reports]))
     width = max(len(n) for n, _ in rows)
     cols = [max(len(r["routine"]), *(len(v[i]) for _, v in rows)) for i, r in enumerate(reports)]
     print(" " * width + "  " + "  ".join(r["routine"].ljust(c) for r, c in zip(reports, cols, strict=True)))
@@ -95,10 +96,21 @@ def _print_reports(reports: list[dict[str, Any]]) -> None:
         where = (f"site {r['site']['latitude_deg']:g} deg, {r['gravity_mps2']:.4f} m/s^2, inclination "
                  f"{r['inclination_deg']:.1f} deg" if r["site"] else
                  f"no site: {r['gravity_mps2']:g} m/s^2, inclination {r['inclination_deg']:g} deg")
-        print(f"{r['routine']}: {where}; diagonal accelerometer and magnetometer model; gyro bias sd is white noise "
-              "only (its drift is not predicted)")
+        print(f"{r['routine']}: {where}; the line's models (full 3x3) and budget (u, k = 1; a product's ceilings "
+              "hold U = 2u); the unit's own misfit and bias drift are not predicted")
+        for sensor, why in r["refused"].items():
+            print(f"  refused: {sensor}: {why}")
         for note in r["excitation"]:
             print(f"  poorly excited: {note}")
+
+
+def _largest_term(terms: dict[str, dict[str, list[float | None]]]) -> str:
+    """The budget term with the largest relative gain uncertainty, and its size."""
+    sized = [(max((v for v in t["gain_rel"] if v is not None), default=0.0), name) for name, t in terms.items()]
+    if not sized:
+        return "-"
+    size, name = max(sized)
+    return f"{name} {size:.2g}"
 
 
 def _run_routine_check(args: argparse.Namespace) -> int:

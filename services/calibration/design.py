@@ -71,6 +71,9 @@ class Rotation:
     still_after: int
     axis_world: FloatArray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
     label: str = ""
+    #: The sensor's orientation (sensor -> world) as the rotation starts, for the predicted budget
+    #: (``ideal.py``: the fields the accelerometer and magnetometer see turn from there).
+    R_start: FloatArray | None = None
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from services.calibration.design import Noise, Nominal, Rotation, StaticPose, directions, field_world
 from services.calibration.field import FieldFitter, FieldJob
 from services.calibration.gyro import GyroFitter, GyroJob
 from services.calibration.rotations import RigAccuracy, eq7_rotations
@@ -154,3 +155,22 @@ def predict_budget(directions_up: FloatArray, directions_earth: FloatArray, samp
     else:
         out["gyro"] = PredictedSensor({}, refused="the routine has no gyro rotation")
     return IdealPrediction(out["accel"], out["mag"], out["gyro"])
+
+
+def routine_budget(poses: Sequence[StaticPose], rotations: Sequence[Rotation], noise: Noise, gravity_mps2: float,
+                   gravity_sd_mps2: float, inclination_deg: float, azimuth_deg: float, nominal: Nominal,
+                   field_model: GainModel = GainModel.FULL, mag_field: float = 1.0) -> IdealPrediction:
+    """The budget a nominal unit would be given on a routine (``design.predict``'s poses and rotations; each
+    rotation with its starting orientation), as the line fits it (the full model by default)."""
+    up = np.array([0.0, 0.0, 1.0])
+    earth = field_world(inclination_deg, azimuth_deg)
+    unit = IdealUnit(
+        accel_gain=np.asarray(nominal.accel, dtype=float), mag_gain=np.asarray(nominal.mag, dtype=float),
+        gyro_gain=np.asarray(nominal.gyro, dtype=float), accel_bias=np.asarray(nominal.accel_bias, dtype=float),
+        mag_bias=np.asarray(nominal.mag_bias, dtype=float), accel_noise=noise.accel_mps2, mag_noise=noise.mag,
+        gyro_noise=noise.gyro_dps, gravity=gravity_mps2, gravity_sd=gravity_sd_mps2, mag_field=mag_field,
+        rate_hz=noise.rate_hz)
+    ideal_rotations = [IdealRotation(r.axis, r.angle_deg, r.samples, min(r.still_before, r.still_after), r.R_start)
+                       for r in rotations if r.R_start is not None]
+    return predict_budget(directions(poses, up), directions(poses, earth), [p.samples for p in poses],
+                          ideal_rotations, unit, up, earth, field_model=field_model)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import base64
 from html import escape
 
-from services.results.record_text import with_sd
+from services.results.record_text import budget_line, with_U
 from shared.records import CalibrationRecord, FitFailure, LimitCheck, SensorCalibration
 from shared.sensor_model import GainModel, SensorKind
 
@@ -68,17 +68,17 @@ def _sensor_rows(cal: SensorCalibration | FitFailure) -> list[str]:
         if cal.model is GainModel.FULL:
             row = cal.gain[a]
             sds = q.gain_std[a]
-            gain = "[" + ", ".join(with_sd(float(v), s) for v, s in zip(row, sds, strict=True)) + "]"  # type: ignore
+            gain = "[" + ", ".join(with_U(float(v), s) for v, s in zip(row, sds, strict=True)) + "]"  # type: ignore
         else:
             g = cal.gain[a]
-            gain = with_sd(None if g is None else float(g), q.gain_std[a])  # type: ignore[arg-type]
+            gain = with_U(None if g is None else float(g), q.gain_std[a])  # type: ignore[arg-type]
         head = (f"<td rowspan=3>{name}</td><td rowspan=3>{cal.model.value}</td>"
                 f'<td rowspan=3 class="{cal.verdict.value}">{cal.verdict.value}</td>') if a == 0 else ""
         tail = (f"<td rowspan=3>rms {q.rms:.3g}, max {q.max_abs_residual:.3g} {escape(q.residual_unit)}<br>"
                 f"{q.n_samples} {'samples' if cal.sensor is SensorKind.GYRO else 'poses'}, "
-                f"{escape(q.solver_status)} in {q.iterations} it.</td>") if a == 0 else ""
+                f"{escape(q.solver_status)} in {q.iterations} it.<br>{escape(budget_line(cal))}</td>") if a == 0 else ""
         out.append(f"<tr>{head}<td>{axis}</td><td class=num>{escape(gain)}</td>"
-                   f"<td class=num>{escape(with_sd(cal.bias[a], q.bias_std[a]))}</td>"
+                   f"<td class=num>{escape(with_U(cal.bias[a], q.bias_std[a]))}</td>"
                    f"<td class=num>{cal.bias_raw[a]:.6g}</td>{tail}</tr>")
     return out
 
@@ -136,8 +136,8 @@ def unit_page(record: CalibrationRecord, images: dict[str, bytes], embed: bool =
         f"({escape(r.routine_hash)}), product {product}<br>station software {escape(r.software_version)}, solver "
         f"{escape(r.solver_version)}, record {escape(r.format)} version {r.format_version}</p>",
         "<h2>Calibration: c = K u - b (eq. 1)</h2>",
-        "<table><tr><th>sensor</th><th>model</th><th>verdict</th><th>axis</th><th>gain K (row) ± sd</th>"
-        "<th>bias b ± sd</th><th>bias in counts B</th><th>fit</th></tr>",
+        "<table><tr><th>sensor</th><th>model</th><th>verdict</th><th>axis</th><th>gain K (row) ± U (k = 2)</th>"
+        "<th>bias b ± U (k = 2)</th><th>bias in counts B</th><th>fit</th></tr>",
         *(row for c in cals for row in _sensor_rows(c)), "</table>",
         f"<p>gains in {gain_units}; biases in the sensor's unit</p>" if units else "",
         *_verification(r),

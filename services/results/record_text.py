@@ -1,12 +1,13 @@
 """A stored calibration as text, as ``linecal results show`` prints it and the unit's page writes its numbers:
-each figure with its standard deviation, the failed and unmade checks, the verification pose by pose."""
+each figure with its expanded uncertainty ``U = 2u`` (k = 2, as a calibration certificate states it), the
+budget's largest terms, the failed and unmade checks, the verification pose by pose."""
 
 from __future__ import annotations
 
 import math
 from typing import Any
 
-from shared.records import CalibrationRecord, LimitCheck, SensorCalibration, Verification
+from shared.records import COVERAGE_FACTOR, BudgetTerm, CalibrationRecord, LimitCheck, SensorCalibration, Verification
 
 
 def with_sd(value: float | None, sd: float | None) -> str:
@@ -19,10 +20,43 @@ def with_sd(value: float | None, sd: float | None) -> str:
     return f"{value:.{min(digits, 12)}g} ± {sd:.2g}"
 
 
+def expanded(u: Any) -> Any:
+    """A standard uncertainty (a number, a list, or a 3x3 list) as the expanded one, ``U = k u``."""
+    if isinstance(u, list):
+        return [expanded(v) for v in u]
+    return None if u is None else COVERAGE_FACTOR * u
+
+
+def with_U(value: float | None, u: float | None) -> str:
+    """A number with its expanded uncertainty ``U = 2u``, to U's second significant digit."""
+    return with_sd(value, expanded(u))
+
+
 def _vector(values: Any, sds: Any) -> str:
+    """Numbers (or a 3x3 gain) each with the spread given beside it."""
     if values and isinstance(values[0], list):  # a 3x3 gain
         return "[" + "; ".join(_vector(v, s) for v, s in zip(values, sds, strict=True)) + "]"
     return "[" + ", ".join(with_sd(v, s) for v, s in zip(values, sds, strict=True)) + "]"
+
+
+def _diagonal_rel(term: BudgetTerm, gains: list[float | None]) -> float:
+    """A term's largest standard uncertainty of a diagonal gain, relative to that gain."""
+    sd = [row[i] if isinstance(row, list) else row for i, row in enumerate(term.gain)]
+    rel = [abs(u / g) for u, g in zip(sd, gains, strict=True) if u is not None and g]
+    return max(rel, default=0.0)
+
+
+def budget_line(cal: SensorCalibration) -> str:
+    """The budget's terms, largest first, each by its largest standard uncertainty of a diagonal gain
+    (relative to that gain) and of a bias: where the uncertainty comes from, in one line."""
+    terms: list[BudgetTerm] = cal.quality.uncertainty_budget
+    if not terms:
+        return ""
+    gains = cal.gain_diagonal()
+    ranked = sorted(terms, key=lambda t: -_diagonal_rel(t, gains))
+    parts = [f"{t.name} {_diagonal_rel(t, gains):.2g} / {max((b for b in t.bias if b is not None), default=0.0):.2g}"
+             for t in ranked if _diagonal_rel(t, gains) > 0 or any(t.bias)]
+    return "budget (u: gain relative / bias " + cal.output_unit.split(" (")[0] + "): " + ", ".join(parts)
 
 
 def _verification_lines(v: Verification) -> list[str]:
@@ -73,11 +107,16 @@ def record_lines(record: CalibrationRecord, path: str = "") -> list[str]:
     for cal in (record.accel, record.mag, record.gyro):
         if isinstance(cal, SensorCalibration):
             q = cal.quality
-            lines.append(f"  {cal.sensor.value:<6}{cal.verdict.value:<5} gain {_vector(cal.gain, q.gain_std)} "
-                         f"{cal.output_unit} per count")
-            lines.append(f"  {'':<11}bias {_vector(cal.bias, q.bias_std)} {cal.output_unit};  residual rms "
+            gain = _vector(cal.gain, expanded(q.gain_std))
+            lines.append(f"  {cal.sensor.value:<6}{cal.verdict.value:<5} gain {gain} {cal.output_unit} per count "
+                         f"(± U, k = {COVERAGE_FACTOR:g})")
+            bias = _vector(cal.bias, expanded(q.bias_std))
+            lines.append(f"  {'':<11}bias {bias} {cal.output_unit};  residual rms "
                          f"{q.rms:.3g}, max {q.max_abs_residual:.3g} {q.residual_unit} ({q.n_samples} "
                          f"{'samples' if cal.sensor.value == 'gyro' else 'poses'})")
+            budget = budget_line(cal)
+            if budget:
+                lines.append(f"  {'':<11}{budget}")
             for c in cal.checks:
                 line = _check_line(c)
                 if line:

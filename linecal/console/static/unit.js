@@ -32,18 +32,27 @@ function sensorSection(name, cal) {
   }
   const q = cal.quality;
   const gain = diag(cal.gain);
-  const gsd = diag(q.gain_std);
+  // the expanded uncertainty U = 2u (k = 2), as a calibration certificate states it
+  const U = (u) => (u === null || u === undefined ? null : 2 * u);
+  const gsd = diag(q.gain_std).map(U);
+  const bsd = q.bias_std.map(U);
   const unit = cal.output_unit;
+  const budget = (q.uncertainty_budget || []).map((t) => {
+    const rel = Math.max(0, ...diag(t.gain).map((u, i) => (u === null || !gain[i] ? 0 : Math.abs(u / gain[i]))));
+    return { name: t.name, rel, detail: t.detail };
+  }).filter((t) => t.rel > 0).sort((a, b) => b.rel - a.rel);
   return h("section", { "data-sensor": name },
     h("h3", {}, `${name} (${cal.model} model) `, verdictBadge(cal.verdict)),
     h("table", {},
       // short headers, their units on a line of their own: the columns stay as narrow as their numbers
-      h("tr", {}, ["axis", "gain K", "sd", "bias b", "sd", "bias B"].map((t) => h("th", {}, t))),
+      h("tr", {}, ["axis", "gain K", "± U", "bias b", "± U", "bias B"].map((t) => h("th", {}, t))),
       h("tr", { class: "units", "data-role": "units" },
         ["", `${unit}/count`, `${unit}/count`, unit, unit, "counts"].map((t) => h("th", {}, t))),
       AXES.map((a, i) => h("tr", {}, h("td", {}, a), h("td", { class: "num" }, fmt(gain[i], 6)),
         h("td", { class: "num" }, fmt(gsd[i], 3)), h("td", { class: "num" }, fmt(cal.bias[i], 6)),
-        h("td", { class: "num" }, fmt(q.bias_std[i], 3)), h("td", { class: "num" }, fmt(cal.bias_raw[i], 6))))),
+        h("td", { class: "num" }, fmt(bsd[i], 3)), h("td", { class: "num" }, fmt(cal.bias_raw[i], 6))))),
+    budget.length ? h("p", { "data-role": "budget" }, "U = 2u (k = 2); u of the gains by source: ",
+      budget.map((t) => `${t.name} ${fmt(t.rel, 2)}`).join(", ")) : null,
     h("p", {}, `residual rms ${fmt(q.rms)} ${q.residual_unit}, max ${fmt(q.max_abs_residual)} ${q.residual_unit}; `
       + `${q.n_samples} samples; solver ${q.solver_status} in ${q.iterations} iterations`),
     checksTable(`${name} checks`, cal.checks));
