@@ -2,8 +2,8 @@
 ``[simulator]``). Each is a physical misbehaviour of the hardware, never a branch in the agent:
 
 - ``servo-short``: an obstruction stops the servo ``short_deg`` before its target on every move of
-  ``gimbal_axis`` spanning at least ``min_span_deg`` (by default the pan axis's 180 deg z rotation turns
-  150 deg), while the Maestro's pulse reaches the target and reports it;
+  ``gimbal_axis`` spanning at least ``min_span_deg`` (by default the roll axis: its 180 deg x and z
+  rotations turn 150 deg), while the Maestro's pulse reaches the target and reports it;
 - ``moved-pose``: a loose axis at one pose of the grid: every time the gimbal is sent to ``pose`` (or
   the first ``visits`` times), the platform swings by ``amplitude_deg`` about ``gimbal_axis`` and back,
   ``after_s`` after the pulses arrive (inside the dwell that follows the settle time) for ``duration_s``;
@@ -12,8 +12,8 @@
 - ``mounted-rotated``: the unit in ``slot`` sits rotated by ``rotation_deg`` (fixed-axis x, y, z; 90 deg
   about z by default) in its slot, while the station configuration says it is mounted as usual;
 - ``lag``: the agent stalls: simulated time jumps by ``lag_s`` inside the agent's next sleep after a
-  move of ``gimbal_axis`` spanning at least ``min_span_deg`` starts (by default during the z rotation's
-  move), as when a real agent's thread is starved while the hardware goes on. Needs the in-process
+  move of ``gimbal_axis`` spanning at least ``min_span_deg`` starts (by default a roll move: the x and z
+  rotations'), as when a real agent's thread is starved while the hardware goes on. Needs the in-process
   virtual clock;
 - ``cal-write-corrupt``: the unit in ``slot`` acknowledges a calibration write (``$CAL,W``) but its register
   stores one value wrong: the float32 image of value ``index`` (0-35 in the write's order; 0: the
@@ -38,7 +38,8 @@ class _Fault(BaseModel):
 
 class ServoShort(_Fault):
     name: Literal["servo-short"] = "servo-short"
-    gimbal_axis: GimbalAxis = "pan"
+    #: The roll axis: the shipped routines' x and z rotations turn it (their pan is a pose, never a rotation).
+    gimbal_axis: GimbalAxis = "roll"
     short_deg: float = Field(default=30.0, gt=0)
     min_span_deg: float = Field(default=120.0, gt=0)
 
@@ -69,7 +70,7 @@ class MountedRotated(_Fault):
 class Lag(_Fault):
     name: Literal["lag"] = "lag"
     lag_s: float = Field(default=5.0, gt=0)
-    gimbal_axis: GimbalAxis = "pan"
+    gimbal_axis: GimbalAxis = "roll"
     min_span_deg: float = Field(default=120.0, gt=0)
 
 

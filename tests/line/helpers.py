@@ -37,18 +37,23 @@ def records(out: Path) -> list[CalibrationRecord]:
 
 
 def assert_matches_truth(line: InProcessLine, record: CalibrationRecord, rtol: float = 2e-3,
-                         gyro_rtol: float = 3e-3) -> None:
-    """Gains within ``rtol`` of the simulator's truth; the gyro's within ``gyro_rtol``, as the simulated
-    servos really turn 180 +- up to 0.38 deg (pot non-linearity), up to 0.21 % of a gyro gain."""
+                         gyro_rtol: float = 1e-3) -> None:
+    """Gains within ``rtol`` of the simulator's truth, the gyro's within ``gyro_rtol`` (eq. 7 with the angle
+    the gimbal really turned: its servos turn 180 +- up to 0.38 deg); a full model's cross-axis terms
+    within 5 of their stated uncertainty."""
     world = line.stations[record.station].world
     assert world is not None
     truth = world.truth[record.slot]
     for kind in ("accel", "mag", "gyro"):
         cal = getattr(record, kind)
         assert isinstance(cal, SensorCalibration), getattr(cal, "reason", "")
-        np.testing.assert_allclose(np.array(cal.gain, dtype=float), np.diag(getattr(truth, kind).K),
+        true = getattr(truth, kind).K
+        np.testing.assert_allclose(np.array(cal.gain_diagonal(), dtype=float), np.diag(true),
                                    rtol=gyro_rtol if kind == "gyro" else rtol,
                                    err_msg=f"{record.unit_serial} {kind}")
+        if np.ndim(cal.gain) == 2:  # the full model: its cross-axis terms within 5 of their stated u
+            u = np.array(cal.quality.gain_std, dtype=float)
+            assert np.all(np.abs(np.array(cal.gain, dtype=float) - true) <= 5 * u), f"{record.unit_serial} {kind}"
 
 
 def unit_dirs(out: Path) -> list[Path]:

@@ -61,14 +61,14 @@ def test_demo_with_a_moved_pose_fails_exactly_that_gimbal_and_writes_the_truth(
         cal = getattr(records[0], kind)
         assert isinstance(cal, SensorCalibration)
         true = np.array(truth["SIM-gimbal-02-000-0"][kind]["gain"])
-        np.testing.assert_allclose(np.array(cal.gain, dtype=float), np.diag(true), rtol=5e-3)
+        np.testing.assert_allclose(np.array(cal.gain_diagonal(), dtype=float), np.diag(true), rtol=5e-3)
         if kind != "gyro":
             np.testing.assert_allclose(np.array(cal.bias, dtype=float), truth["SIM-gimbal-02-000-0"][kind]["bias"],
                                        atol=0.05)
 
 
 @pytest.mark.parametrize(("fault", "check"), [
-    ("servo-short", "gyro.rotation_angle_"),  # the rotation stopped 30 deg short: eq. 7 alone says gain +20 %
+    ("servo-short", "gyro.rotation_angle_"),  # the rotations stopped 30 deg short: the rig's check fails them
     ("rate-error", "unit.sample_period"),     # the IMU runs 2 % fast
     ("mounted-rotated", "unit.pose_angle_max"),  # seated 90 deg off: its gyro axes are not the ones turned
     ("lag", "unit.segment_time"),             # the agent stalled mid-rotation

@@ -125,7 +125,9 @@ def test_worst_parameter_against_the_product() -> None:
 
 
 def test_two_sites_give_different_gravity_and_excitation() -> None:
-    r = default_routine()
+    # the report's own z rotation, by pan (the shipped routines turn z by roll, about a horizontal axis)
+    r = default_routine().model_copy(update={"steps": [
+        *default_routine().steps[:3], RotationStep(axis="z", gimbal_axis="pan", start_deg=-90, end_deg=90)]})
     equator = routine_report(r, GIMBAL, SensorNoise(), Site(latitude_deg=0.0, date=dt.date(2026, 6, 1)), None, 1)
     north = routine_report(r, GIMBAL, SensorNoise(), Site(latitude_deg=60.0, date=dt.date(2026, 6, 1)), None, 1)
     assert equator["gravity_mps2"] == pytest.approx(9.7803, abs=1e-4)
@@ -179,6 +181,12 @@ gimbal_axis = "roll"
 start_deg = -90
 end_deg = 90
 still_as_static = true
+[[steps]]
+kind = "rotation"
+axis = "z"
+gimbal_axis = "pan"
+start_deg = -90
+end_deg = 90
 """)
     assert main(["routine", "check", "--compare", str(other), "--json", "--product",
                  str(builtin_path("sim-imu")), "--site", "60,0,0,2026-06-01"]) == 0
@@ -189,12 +197,13 @@ still_as_static = true
         assert d["cycle_s"] > 0 and d["site"]["gravity_mps2"] == pytest.approx(9.8191, abs=1e-4)
     assert doc["routine"] == "madgwick-2010" and doc["compare"]["routine"] == "short"
     assert doc["compare"]["predicted_sd"]["gyro"]["gain"][1] is None  # no rotation about y
-    assert doc["compare"]["poses"] == 6 and doc["compare"]["rotations"] == 1
+    assert doc["compare"]["poses"] == 6 and doc["compare"]["rotations"] == 2
     assert doc["compare"]["static_poses"] == 8  # the rotation's still windows too
     assert main(["routine", "check", "--compare", str(other)]) == 0
     text = capsys.readouterr().out
     assert "madgwick-2010" in text and "short" in text and "units per hour per gimbal" in text
-    assert "poorly excited: step 3 rotation z (pan)" in text
+    assert "poorly excited: step 2 rotation z (pan)" in text
+    assert "refused: accel" in text  # 8 poses for the full model's 9 parameters
 
 
 def test_cli_takes_slots_noise_site_and_product_from_the_station_file(

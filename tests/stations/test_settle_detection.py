@@ -101,7 +101,9 @@ def test_the_fast_routine_passes_through_the_real_solver() -> None:
         # the still windows of the three rotations are static poses of the accelerometer fit
         static = sum(len(s.poses()) for s in routine.steps if isinstance(s, PosesStep))
         assert len(fit.dataset.poses_deg) == static + 6
-    assert batch.cycle_s <= 70.0  # the report's routine: 96.7 s
+    # the report's routine: 104 s; the fast one's poses between the axes (the full model's cross-axis terms)
+    # and its z rotation by roll (gravity-referenced) cost it 14 s over its first 68
+    assert batch.cycle_s <= 85.0
 
 
 

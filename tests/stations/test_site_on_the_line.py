@@ -35,7 +35,7 @@ def test_the_solver_fits_to_the_sites_gravity_and_the_record_names_it(
         assert world is not None
         accel = record.accel
         assert isinstance(accel, SensorCalibration)
-        ratio = np.array(accel.gain, dtype=float) / np.diag(world.truth[record.slot].accel.K)
+        ratio = np.array(accel.gain_diagonal(), dtype=float) / np.diag(world.truth[record.slot].accel.K)
         # the gains recover the truth to a few 1e-4; the site's gravity moves them by 8.9e-4
         np.testing.assert_allclose(ratio, g / 9.81, rtol=3e-4)
     finally:

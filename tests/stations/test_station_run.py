@@ -85,9 +85,9 @@ def test_default_routine_recovers_the_true_parameters(make_station: Callable[...
             result = getattr(fit, kind.value)
             assert isinstance(result, SensorCalibration), getattr(result, "reason", "")
             true = getattr(truth, kind.value)
-            gain = np.array(result.gain, dtype=float)
-            # the simulated servos turn 180 +- up to 0.38 deg (pot non-linearity): up to 0.21 % in a gyro gain
-            rtol = 3e-3 if kind is SensorKind.GYRO else 2e-3
+            gain = np.array(result.gain_diagonal(), dtype=float)
+            # eq. 7 with the angle the gimbal really turned (its servos turn 180 +- up to 0.38 deg)
+            rtol = 1e-3 if kind is SensorKind.GYRO else 2e-3
             np.testing.assert_allclose(gain, np.diag(true.K), rtol=rtol, err_msg=kind.value)
             if kind is not SensorKind.GYRO:
                 z.extend((np.array(result.bias) - true.b) / np.array(result.quality.bias_std))
