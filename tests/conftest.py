@@ -26,7 +26,8 @@ TIERS = ("unit", "bus", "process", "browser", "faults")
 #: A test that requests one of these fixtures (directly or through another fixture) talks over a real bus.
 BUS_FIXTURES = frozenset({"router", "client", "make_line"})
 #: A test module that uses one of these names starts real sessions (bus) or other processes (process) itself.
-_MODULE_NAMES = {"process": ("subprocess", "Proc"), "bus": ("open_session", "InProcessLine", "build_station")}
+_MODULE_NAMES = {"process": ("subprocess", "Proc"),
+                 "bus": ("zenoh", "free_port", "open_session", "InProcessLine", "build_station")}
 #: Tests of these tiers run on one xdist worker, one after the other: each drives a line in real time, and two
 #: of them side by side on two cores stretch each other's segments.
 REALTIME_GROUP = "realtime"
@@ -42,23 +43,28 @@ def _module_tier(module: ModuleType | None) -> str:
 
 
 def tier_of(item: pytest.Item) -> str:
-    """The tier of a test: its explicit ``browser`` or ``faults`` marker, else what its fixtures and its module
-    use."""
-    for tier in ("faults", "browser"):
-        if item.get_closest_marker(tier) is not None:
-            return tier
+    """The tier of a test: the highest of its own tier marker (a module that runs a line through a command says
+    so), what its fixtures use and what its module uses."""
+    marked = [t for t in TIERS if item.get_closest_marker(t) is not None]
     fixtures = set(getattr(item, "fixturenames", ()))
     by_module = _module_tier(getattr(item, "module", None))
     by_fixture = "bus" if fixtures & BUS_FIXTURES else "unit"
-    return max(by_module, by_fixture, key=TIERS.index)
+    return max([*marked, by_module, by_fixture], key=TIERS.index)
 
 
-def _shares_module_fixture(item: pytest.Item) -> bool:
-    """The test uses a fixture made once per module (Monte-Carlo figures, a served line): the module's tests
-    stay on one xdist worker, or each worker would make it again."""
+def _module_fixture_group(item: pytest.Item) -> str | None:
+    """The tests that use one making of a fixture made once per module (Monte-Carlo figures, a served line) stay
+    on one xdist worker, or each worker would make it again: the module, and the parameter of each such
+    fixture that has one (each Monte-Carlo case is made once, on one worker). None if the test uses none."""
     info = getattr(item, "_fixtureinfo", None)
-    defs = info.name2fixturedefs.values() if info is not None else ()
-    return any(d[-1].scope in ("module", "package") for d in defs if d)
+    defs = info.name2fixturedefs if info is not None else {}
+    shared = sorted(name for name, d in defs.items() if d and d[-1].scope in ("module", "package"))
+    if not shared:
+        return None
+    callspec = getattr(item, "callspec", None)
+    params = callspec.indices if callspec is not None else {}
+    chosen = [f"{name}={params[name]}" for name in shared if name in params]
+    return item.nodeid.split("::")[0] + (f"[{','.join(chosen)}]" if chosen else "")
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
@@ -70,8 +76,8 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             continue
         if tier in _REALTIME_TIERS:
             item.add_marker(pytest.mark.xdist_group(REALTIME_GROUP))
-        elif _shares_module_fixture(item):
-            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::")[0]))
+        elif (group := _module_fixture_group(item)) is not None:
+            item.add_marker(pytest.mark.xdist_group(group))
 
 
 # -- ports ----------------------------------------------------------------------------------------------------

@@ -13,6 +13,9 @@ from linecal.demo_cli import FAULTS, affected_units, judge
 from shared.records import SensorCalibration, load_record
 from stations.sim.faults import FAULT_NAMES
 
+#: `linecal demo` runs the in-process line: router, solver, results and stations on the bus.
+pytestmark = pytest.mark.bus
+
 
 def test_the_demo_offers_every_fault_of_the_simulator() -> None:
     assert FAULTS == FAULT_NAMES
