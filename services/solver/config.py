@@ -1,0 +1,38 @@
+"""How a solver runs: its line, its worker id, its bus, how it fits, batches, waits and retries."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field
+
+from services.solver.fitting import FitSettings
+from shared.bus import BusConfig
+from shared.frozen import Frozen
+
+
+class SolverConfig(Frozen):
+    line: str = "line"
+    worker: str = "solver-1"
+    bus: BusConfig = BusConfig(connect=["tcp/127.0.0.1:7447"])
+    fit: FitSettings = FitSettings()
+    #: A batch closes when this many units are waiting, or this long after its first unit arrived.
+    batch_units: int = Field(default=64, ge=1)
+    batch_window_s: float = Field(default=0.5, ge=0)
+    #: How long a completed run may wait for lost sample blocks before it is failed.
+    grace_s: float = Field(default=5.0, gt=0)
+    #: Directory where records wait for the results service's acknowledgement (survives a restart).
+    spool: Path | None = None
+    #: Build the solvers for this many poses at start-up (the routine's static pose count).
+    warm_poses: int = 45
+    #: The line's default product (a product TOML file) for runs whose station names none; without it such
+    #: runs are UNRATED, never PASS.
+    product_file: Path | None = None
+    #: How often the stations are asked for the runs they retain (besides at start and when a solver
+    #: leaves): a run nobody filed is fetched, a final report a station missed is sent again.
+    adopt_interval_s: float = Field(default=30.0, gt=0)
+    #: How long a station may take to list its runs or replay one.
+    fetch_timeout_s: float = Field(default=30.0, gt=0)
+    #: A run with a verification phase: how long (real time after its ``fitted`` report) the station may
+    #: take to send its ``RunVerified``; then its units are filed with a failed ``verification`` check.
+    verify_timeout_s: float = Field(default=600.0, gt=0)
