@@ -54,6 +54,7 @@ from stations.gimbal import GimbalConfig
 from stations.imu.config import open_imu
 from stations.maestro.driver import MaestroDriver
 from stations.routine import Routine, SensorNoise, ServoTiming, default_routine, load_routine
+from stations.runner import open_maestro, open_slot_imu
 from stations.sim.truth import UnitSpread, UnitTruth
 from stations.sim.world import SimConfig, SimWorld
 
@@ -139,7 +140,8 @@ def run_batch(routine: Routine, slots: int, seed: int, time_scale: float = 1000.
     publisher = AssemblingPublisher(name, RunAssembler(grace_s=1.0))
     agent = StationAgent(config, MaestroDriver(config.maestro.port), {s.slot: open_imu(s.port, s.adapter)
                                                                        for s in config.slots},
-                         publisher, clock, routine)  # type: ignore[arg-type]
+                         publisher, clock, routine, reopen_imu=open_slot_imu,  # type: ignore[arg-type]
+                         reopen_servos=open_maestro)
     try:
         t0 = clock.now()
         outcome = agent.run({s.slot: f"U{seed}-{s.slot}" for s in config.slots})

@@ -37,7 +37,7 @@ def routine_report(routine: Any, gimbal: Any, noise: Any, site: Any, product: An
     ``design.Nominal``) replaces the product's nominal gains (and a zero bias)."""
     from services.calibration.design import Noise, Nominal, Rotation, StaticPose, predict, worst_parameter
     from shared.kinematics import mounting_matrix, sensor_to_world
-    from stations.routine import check_routine, plan_routine, rotation_axis_world, rotation_sign
+    from stations.routine import check_routine, plan_routine, quantised_turn, rotation_axis_world
 
     check = check_routine(routine, gimbal, servos)
     plan = plan_routine(routine, gimbal, servos)
@@ -47,11 +47,8 @@ def routine_report(routine: Any, gimbal: Any, noise: Any, site: Any, product: An
     rotations = []
     for r in plan.rotations:
         st = r.step
-        ax = gimbal.axis(st.gimbal_axis)
         try:
-            # the angle the quantised targets really turn, signed as the sensor turns (as the agent states it)
-            angle = rotation_sign(st, gimbal.mounting_deg) * (ax.to_deg(ax.to_qus(st.end_deg, st.gimbal_axis))
-                                                              - ax.to_deg(ax.to_qus(st.start_deg, st.gimbal_axis)))
+            angle, _ = quantised_turn(st, gimbal)  # as the agent states it
         except LinecalError:
             continue  # a problem check_routine reports; the rotation cannot run, so it predicts nothing
         if angle == 0:

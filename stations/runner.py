@@ -11,13 +11,27 @@ import zenoh
 
 from shared.bus import open_session, watch_bus
 from shared.errors import LinecalError
-from stations.agent import RunOutcome, StationAgent, open_maestro, open_slot_imu
+from stations.agent import RunOutcome, StationAgent
 from stations.clock import Clock, ScaledClock, VirtualClock
-from stations.config import StationConfig
+from stations.config import SlotConfig, StationConfig
+from stations.imu.base import ImuSource
+from stations.imu.config import open_imu
+from stations.maestro.driver import MaestroDriver
 from stations.publisher import StationPublisher
 from stations.sim.world import SimWorld
 
 log = logging.getLogger("linecal.station")
+
+
+def open_slot_imu(slot: SlotConfig) -> ImuSource:
+    """The IMU of a slot, opened from its configuration (at start-up and when it is opened again)."""
+    return open_imu(slot.port, slot.adapter)
+
+
+def open_maestro(config: StationConfig) -> MaestroDriver:
+    """The station's Maestro, opened from its configuration (at start-up and when it is opened again)."""
+    m = config.maestro
+    return MaestroDriver(m.port, device=m.device, baudrate=m.baudrate, timeout_s=m.timeout_s)
 
 
 @dataclass
@@ -77,7 +91,8 @@ def build_station(config: StationConfig, session: zenoh.Session | None = None) -
         servos = open_maestro(config)
         imus = {s.slot: open_slot_imu(s) for s in config.slots}
         publisher = StationPublisher(session, config.line, config.station, config.retention)
-        agent = StationAgent(config, servos, imus, publisher, clock)
+        agent = StationAgent(config, servos, imus, publisher, clock, reopen_imu=open_slot_imu,
+                             reopen_servos=open_maestro)
     except BaseException:
         if world is not None:
             world.unregister()

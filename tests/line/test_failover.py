@@ -43,7 +43,7 @@ def solvers(
 
 def crash_after(station: Station, segments: int, then: Callable[[], None]) -> threading.Event:
     """Call ``then`` in the station's thread once it published ``segments`` segments of its run."""
-    real = station.agent._segment
+    real = station.agent.capture.segment
     done = threading.Event()
     count = 0
 
@@ -55,7 +55,7 @@ def crash_after(station: Station, segments: int, then: Callable[[], None]) -> th
             then()
             done.set()
 
-    station.agent._segment = segment  # type: ignore[method-assign]
+    station.agent.capture.segment = segment  # type: ignore[method-assign]
     return done
 
 

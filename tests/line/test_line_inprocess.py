@@ -43,7 +43,7 @@ def test_a_station_that_dies_mid_run(make_line: Callable[..., Any]) -> None:
     line.add_station("ok", slots=1, time_scale=TIME_SCALE, seed=1)
     dying = line.add_station("dies", slots=1, time_scale=TIME_SCALE, seed=2)
     # the station's process goes: its bus session closes in the middle of the grid
-    real_segment = dying.agent._segment
+    real_segment = dying.agent.capture.segment
     count = 0
 
     def segment_then_crash(*args: Any, **kwargs: Any) -> None:
@@ -53,7 +53,7 @@ def test_a_station_that_dies_mid_run(make_line: Callable[..., Any]) -> None:
         if count == 10:
             dying.session.close()
 
-    dying.agent._segment = segment_then_crash  # type: ignore[method-assign]
+    dying.agent.capture.segment = segment_then_crash  # type: ignore[method-assign]
     outcomes = line.run_all()
     assert outcomes["ok"].completed and not outcomes["dies"].completed
     reps = reports(line, 2)

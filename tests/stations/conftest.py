@@ -20,6 +20,7 @@ from stations.imu.framed import FrameFormat
 from stations.imu.line import LineFormat
 from stations.maestro.driver import MaestroDriver
 from stations.routine import Routine, default_routine, load_routine
+from stations.runner import open_maestro, open_slot_imu
 from stations.sim.pty_server import PtyServer
 from stations.sim.world import SimConfig, SimDevice, SimWorld
 
@@ -169,7 +170,8 @@ def sim_agent() -> Iterator[Callable[..., SimAgent]]:
         servos = MaestroDriver(config.maestro.port, timeout_s=config.maestro.timeout_s)
         imus = {s.slot: open_imu(s.port, s.adapter) for s in config.slots}
         pub = RecordingPublisher()
-        agent = StationAgent(config, servos, imus, pub, clock, routine or short_routine())  # type: ignore[arg-type]
+        agent = StationAgent(config, servos, imus, pub, clock, routine or short_routine(),  # type: ignore[arg-type]
+                             reopen_imu=open_slot_imu, reopen_servos=open_maestro)
         made.append((SimAgent(agent, world, clock, pub), world))
         return made[-1][0]
 

@@ -146,7 +146,7 @@ def test_an_abort_during_the_verification_keeps_what_was_measured_and_says_why(
     sa = sim_agent(_verifying(), product_file=builtin_path("sim-imu"))
     serials = {0: "A-0", 1: "A-1"}
     sa.publisher.answer = _fitted(sa, serials, {s: _parameters(sa.world.truth[s]) for s in serials})
-    real_move = sa.agent._move
+    real_move = sa.agent.motion.move
     verify_moves = 0
 
     def move(pose: Any, phase: str, settle_by_gyro: bool = True) -> Any:
@@ -157,7 +157,7 @@ def test_an_abort_during_the_verification_keeps_what_was_measured_and_says_why(
                 sa.agent.abort("operator pressed Abort")
         return real_move(pose, phase, settle_by_gyro)
 
-    sa.agent._move = move  # type: ignore[method-assign]
+    sa.agent.motion.move = move  # type: ignore[method-assign]
     assert sa.agent.run(serials).completed
     (verified,) = sa.publisher.verified()
     assert "operator pressed Abort" in verified.reason
@@ -215,13 +215,13 @@ def test_a_port_released_for_a_writer_command_is_opened_again_and_streams(sim_ag
     reader = sa.agent.readers[0]
     assert reader.wait_first_sample(5.0)
     before = reader.source
-    with sa.agent._released(0):
+    with sa.agent.verification.released(0):
         assert reader._released  # the reader leaves the closed port alone while the command runs
     assert reader.source is not before and reader.seen_sample and reader.error is None
     # a port that cannot be opened again is a failed device, said as such (the supervision takes it up)
-    sa.agent._reopen_imu = lambda cfg: (_ for _ in ()).throw(OSError(2, "No such file or directory"))  # type: ignore[method-assign]
+    sa.agent.devices.reopen_imu = lambda cfg: (_ for _ in ()).throw(OSError(2, "No such file or directory"))  # type: ignore[method-assign]
     try:
-        with sa.agent._released(0):
+        with sa.agent.verification.released(0):
             pass
     except LinecalError as exc:
         assert "could not open the port again after the calibration writer" in str(exc)

@@ -12,10 +12,12 @@ import pytest
 
 from shared.errors import DeviceError
 from shared.wire.messages import GimbalState, RunAborted, RunStarted
-from stations.agent import FIRST_SAMPLE_WAIT_S, RunOutcome, StationAgent
+from stations.agent import RunOutcome, StationAgent
 from stations.clock import Clock, ScaledClock
 from stations.config import SlotConfig, StationConfig, SupervisionConfig
 from stations.imu.base import AdapterStats, ImuSource, RawBlock
+from stations.runner import open_maestro
+from stations.supervision import FIRST_SAMPLE_WAIT_S
 from tests.stations.conftest import ManualClock, RecordingPublisher, SimAgent, short_routine
 
 
@@ -97,7 +99,7 @@ def make_agent() -> Iterator[Make]:
             return reopened[-1]
 
         agent = StationAgent(config, IdleServos(), {0: first}, pub, clock or ManualClock(),  # type: ignore[arg-type]
-                             short_routine(), reopen_imu=reopen_imu)
+                             short_routine(), reopen_imu=reopen_imu, reopen_servos=open_maestro)
         made.append(agent)
         return agent, pub, reopened
 

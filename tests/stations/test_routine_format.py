@@ -11,6 +11,7 @@ from shared.errors import ConfigError
 from shared.wire.messages import Pose
 from stations.config import load_station
 from stations.gimbal import GimbalConfig
+from stations.gimbal_travel import move_time_s, order_for_travel, travel_s
 from stations.routine import (
     PosesStep,
     RotationStep,
@@ -18,9 +19,6 @@ from stations.routine import (
     check_routine,
     default_routine,
     load_routine,
-    move_time_s,
-    order_for_travel,
-    travel_s,
 )
 
 FAST = Path(__file__).resolve().parents[2] / "deploy" / "routine-fast.toml"

@@ -13,13 +13,14 @@ import pytest
 
 from shared.errors import DeviceError
 from shared.wire.messages import GimbalState, RunAborted, RunCompleted, RunStarted
-from stations.agent import RunOutcome, StationAgent, open_maestro, open_slot_imu
+from stations.agent import RunOutcome, StationAgent
 from stations.cli import EXIT_DEVICES_LOST
 from stations.clock import Clock, ScaledClock
 from stations.config import MaestroConfig, SlotConfig, StationConfig, SupervisionConfig
 from stations.imu.framed import FrameFormat
 from stations.imu.line import LineFormat
 from stations.maestro.driver import MaestroDriver
+from stations.runner import open_maestro, open_slot_imu
 from stations.sim.pty_server import PtyServer
 from stations.sim.world import SimConfig, SimWorld
 from tests.deploy.procs import Proc
@@ -75,7 +76,8 @@ def test_an_imu_port_that_vanishes_mid_run_aborts_it_and_the_next_run_completes(
     servers = [_serve(world, "imu0", link)]
     pub = RecordingPublisher()
     agent = StationAgent(config, open_maestro(config), {s.slot: open_slot_imu(s) for s in config.slots},
-                         pub, clock, short_routine())  # type: ignore[arg-type]
+                         pub, clock, short_routine(), reopen_imu=open_slot_imu,  # type: ignore[arg-type]
+                         reopen_servos=open_maestro)
     real_move = agent.gimbal.move
     moves = 0
 
@@ -215,7 +217,7 @@ def test_a_maestro_port_that_fails_mid_run_aborts_it_and_is_reopened_with_backof
     pub = RecordingPublisher()
     imus = {s.slot: open_slot_imu(s) for s in config.slots}
     agent = StationAgent(config, open_maestro(config), imus, pub, clock, short_routine(),  # type: ignore[arg-type]
-                         reopen_servos=reopen_servos)
+                         reopen_imu=open_slot_imu, reopen_servos=reopen_servos)
     real_move = agent.gimbal.move
     moves = 0
 
