@@ -271,19 +271,25 @@ def _note(note: str) -> str:
 
 
 def _table(result: Any, verdict: Any, product: Any) -> str:
+    from shared.records import COVERAGE_FACTOR
+
     q = result.quality
     against = f"against product {product.name}" if product is not None else \
         "no product limits given (--limits PRODUCT.toml), so not a PASS"
     lines = [f"{result.sensor.value} calibration, {result.model.value} model: {verdict.value} ({against})"]
     unit = _SHORT_UNITS.get(result.sensor.value, result.output_unit)
-    header = ["axis", f"gain ({unit}/count)", f"gain sd ({unit}/count)", f"bias ({unit})", f"bias sd ({unit})",
+    header = ["axis", f"gain ({unit}/count)", f"U ({unit}/count)", f"bias ({unit})", f"U ({unit})",
               "bias raw (counts)"]
     rows = []
+
+    def U(u: Any) -> Any:  # the expanded uncertainty, k = 2, as a certificate states it
+        return None if u is None else COVERAGE_FACTOR * u
+
     for a, axis in enumerate("xyz"):
         gain = result.gain[a][a] if result.model.value == "full" else result.gain[a]
         gsd = q.gain_std[a][a] if result.model.value == "full" else q.gain_std[a]
-        rows.append([axis, _fmt(gain), _fmt(gsd, NOT_MEASURED), _fmt(result.bias[a]),
-                     _fmt(q.bias_std[a], NOT_MEASURED), _fmt(result.bias_raw[a])])
+        rows.append([axis, _fmt(gain), _fmt(U(gsd), NOT_MEASURED), _fmt(result.bias[a]),
+                     _fmt(U(q.bias_std[a]), NOT_MEASURED), _fmt(result.bias_raw[a])])
     widths = [max(len(c) for c in col) for col in zip(header, *rows, strict=True)]
     for r in (header, *rows):
         lines.append("  " + r[0].ljust(widths[0]) + "".join(c.rjust(w + 2) for c, w in
@@ -292,8 +298,14 @@ def _table(result: Any, verdict: Any, product: Any) -> str:
         lines.append(f"  field: {result.output_unit}")
     if result.model.value == "full":
         lines.append("  gain matrix: " + "; ".join(" ".join(_fmt(v) for v in row) for row in result.gain))
+    solver = "solved exactly" if q.solver_status == "closed_form" else \
+        f"Ipopt {q.solver_status} in {q.iterations} iteration(s)"
     lines.append(f"  residual rms {_fmt(q.rms)}, max {_fmt(q.max_abs_residual)} {q.residual_unit}; "
-                 f"{q.n_samples} samples; Ipopt {q.solver_status} in {q.iterations} iteration(s)")
+                 f"{q.n_samples} samples; {solver}")
+    if q.uncertainty_budget:
+        from services.results.record_text import budget_line
+
+        lines.append(f"  U = {COVERAGE_FACTOR:g}u; {budget_line(result)}")
     for c in result.checks:
         if c.name.startswith("rotation_angle") or c.failed or c.passed is None:
             state = {True: "ok  ", False: "FAIL", None: "not done"}[c.passed]

@@ -57,7 +57,7 @@ def test_show_gives_uncertainties_and_the_record_path(tmp_path: Path, capsys: py
     out = capsys.readouterr().out
     assert "failed rms_max: 0.5 outside ..0.05 m/s^2" in out and "not checked gain_sd: no sd" in out
     assert f"record: {tmp_path / 'U1' / 'g1-run-0' / 'calibration.json'}" in out
-    assert "gain [0.0006 ± 1e-07" in out and "bias [0.1 ± 0.001" in out
+    assert "gain [0.0006 ± 2e-07" in out and "bias [0.1 ± 0.002" in out and "(± U, k = 2)" in out
     assert not re.search(r"\d{9,}", out)  # no 16-digit floats
 
 

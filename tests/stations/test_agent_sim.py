@@ -94,7 +94,7 @@ def test_rate_error_shows_against_the_station_clock(sim_agent: Callable[..., Sim
 
 
 def test_lag_stretches_the_rotation_it_hits_beyond_its_expected_duration(sim_agent: Callable[..., SimAgent]) -> None:
-    sa = sim_agent(faults=[{"name": "lag"}])
+    sa = sim_agent(faults=[{"name": "lag", "gimbal_axis": "pan"}])
     assert sa.agent.run(SERIALS).completed
     for seg in sa.publisher.segments():
         assert seg.t_first_s is not None and seg.t_end_s is not None and seg.expected_s is not None

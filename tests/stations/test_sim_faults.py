@@ -19,7 +19,7 @@ GIMBAL = GimbalConfig()
 
 
 def test_servo_short_stalls_30_deg_before_the_target_while_the_maestro_reports_it() -> None:
-    w, g, clock = world(faults=[{"name": "servo-short"}])
+    w, g, clock = world(faults=[{"name": "servo-short", "gimbal_axis": "pan"}])
     g.move(Pose(pan_deg=-90))
     clock.sleep(1.0)
     start = w.physics.joint_deg("pan")
@@ -96,7 +96,7 @@ def test_mounted_rotated_turns_gravity_in_the_sensor_frame_by_90_deg_about_z() -
 
 
 def test_lag_jumps_the_clock_inside_the_next_sleep_after_the_move_starts() -> None:
-    w, g, clock = world(faults=[{"name": "lag"}])
+    w, g, clock = world(faults=[{"name": "lag", "gimbal_axis": "pan"}])
     g.move(Pose(pan_deg=-90))  # a 90 deg pan move: no lag
     assert w.lags_injected == 0
     w.physics.set_target(GIMBAL.pan.channel, GIMBAL.pan.to_qus(90, "pan"))  # 180 deg: the agent stalls

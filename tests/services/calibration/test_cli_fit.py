@@ -197,7 +197,7 @@ def test_table_columns_say_their_units(tmp_path: Path, rng: np.random.Generator,
     f = _write(tmp_path / "a.csv", {"ax": raw[:, 0], "ay": raw[:, 1], "az": raw[:, 2]})
     assert main(["fit", "accel", str(f), "--field", "9.81"]) == 3
     header = capsys.readouterr().out.splitlines()[1].split()
-    assert " ".join(header) == ("axis gain (m/s^2/count) gain sd (m/s^2/count) bias (m/s^2) bias sd (m/s^2) "
+    assert " ".join(header) == ("axis gain (m/s^2/count) U (m/s^2/count) bias (m/s^2) U (m/s^2) "
                                 "bias raw (counts)")
     raw = static_raw(rng, np.diag([1e-3, 1e-3, 1e-3]), np.zeros(3), 1.0, n=50)
     f = _write(tmp_path / "m.csv", {"mx": raw[:, 0], "my": raw[:, 1], "mz": raw[:, 2]})

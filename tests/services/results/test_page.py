@@ -79,7 +79,7 @@ def test_the_page_gives_every_check_with_its_window_and_result() -> None:
     assert rows["gyro.rotation_angle_z"][5:7] == ["not checked", "no mx..mz columns"]
     assert rows["unit.pose_angle_max"][3] == "2.5"
     # gains and biases with their sds, per axis
-    assert rows["accelerometer"][3:6] == ["x", "0.0006 ± 1e-07", "0.1 ± 0.001"]
+    assert rows["accelerometer"][3:6] == ["x", "0.0006 ± 2e-07", "0.1 ± 0.002"]  # ± U = 2u
     assert "no plots were drawn" in html
 
 
@@ -93,7 +93,7 @@ def test_a_refused_sensor_and_a_full_gain_are_shown() -> None:
                                    "quality": gyro.quality.model_copy(update={"gain_std": [[1e-6] * 3] * 3})})
     rows = _rows(unit_page(rec.model_copy(update={"mag": failure, "gyro": full}), {}))
     assert rows["magnetometer"][2:4] == ["ERROR", "no numbers: all poses in one plane (z)"]
-    assert rows["gyroscope"][4].startswith("[0.0153 ± 1e-06, 2e-05 ± 1e-06, 0 ± 1e-06]")
+    assert rows["gyroscope"][4].startswith("[0.0153 ± 2e-06, 2e-05 ± 2e-06, 0 ± 2e-06]")  # ± U = 2u
 
 
 def test_plots_are_linked_beside_the_page_or_embedded() -> None:
