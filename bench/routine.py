@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from linecal.routine_check import routine_report, servo_timing
+from linecal.routine_check import routine_prediction, servo_timing
 from services.calibration.design import Nominal
 from services.solver.assembler import RunAssembler, RunReady
 from services.solver.fitting import BatchFitter, FitSettings, UnitFit
@@ -198,7 +198,7 @@ def predicted_var(routine: Routine, gimbal: GimbalConfig, rate_hz: float, servos
                       accel_bias=vec(truth.accel.b), mag_bias=vec(truth.mag.b))
     noise = SensorNoise(rate_hz=rate_hz, accel_mps2=truth.accel.noise_sd, mag=truth.mag.noise_sd,
                         gyro_dps=truth.gyro.noise_sd)
-    report = routine_report(routine, gimbal, noise, None, None, 1, servos, nominal=nominal)
+    report = routine_prediction(routine, gimbal, noise, None, None, 1, servos, nominal=nominal)
     out: dict[tuple[str, str, str], float] = {}
     for sensor, what, a in PREDICTED:
         i = "xyz".index(a)

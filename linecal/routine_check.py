@@ -29,8 +29,8 @@ def _finite(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
 
 
-def routine_report(routine: Any, gimbal: Any, noise: Any, site: Any, product: Any, slots: int,
-                   servos: Any = None, nominal: Any = None) -> dict[str, Any]:
+def routine_prediction(routine: Any, gimbal: Any, noise: Any, site: Any, product: Any, slots: int,
+                       servos: Any = None, nominal: Any = None) -> dict[str, Any]:
     """Everything ``linecal routine check`` says about one routine, as a JSON-ready dict: the checks, the
     cycle time and units per hour, every parameter's predicted sd (calibration.json's units), the worst
     parameter against the product's limits and what the site leaves poorly excited. ``nominal`` (a

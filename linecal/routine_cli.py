@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from linecal.routine_check import group_problems, routine_report, servo_timing
+from linecal.routine_check import group_problems, routine_prediction, servo_timing
 from shared.errors import ConfigError
 
 #: Exit code of a routine that cannot run (bad options exit 2 as well, as everywhere in linecal).
@@ -63,7 +63,7 @@ def _fmt(x: float | None, digits: int = 3) -> str:
     return "-" if x is None else f"{x:.{digits}g}"
 
 
-def _print_reports(reports: list[dict[str, Any]]) -> None:
+def _print_predictions(reports: list[dict[str, Any]]) -> None:
     for r in reports:  # first, so that a bad routine is not taken for a good one
         for problem in group_problems(r["problems"]):
             print(f"problem in {r['routine']}: {problem}")
@@ -116,14 +116,14 @@ def _run_routine_check(args: argparse.Namespace) -> int:
     product = load_product(product_path) if product_path else None
     slots = len(cfg.slots) if cfg is not None else 1
     servos = servo_timing(cfg)
-    reports = [routine_report(routine, gimbal, noise, site, product, slots, servos)]
+    reports = [routine_prediction(routine, gimbal, noise, site, product, slots, servos)]
     if args.compare:
-        reports.append(routine_report(load_routine(args.compare), gimbal, noise, site, product, slots, servos))
+        reports.append(routine_prediction(load_routine(args.compare), gimbal, noise, site, product, slots, servos))
     if args.json:
         doc = reports[0] | ({"compare": reports[1]} if len(reports) > 1 else {})
         print(json.dumps(doc))
     else:
-        _print_reports(reports)
+        _print_predictions(reports)
     bad = [r["routine"] for r in reports if r["problems"]]
     if bad:
         print(f"linecal routine check: routine {' and '.join(bad)} cannot run on this gimbal (problems "

@@ -85,7 +85,8 @@ def register(sub: Any) -> None:
     ex.add_argument("--allow-fail", action="store_true",
                     help="export the calibration of a unit that did not pass (FAIL or ERROR)")
     ex.set_defaults(handler=_results_export)
-    rp = acts.add_parser("report", help="a unit's one-page HTML report (plots, checks, gains and biases)")
+    rp = acts.add_parser("report", help="a unit's one-page HTML summary, its report.html (plots, checks, gains and "
+                                              "biases)")
     rp.add_argument("serial")
     rp.add_argument("--out", type=Path, required=True, help="the results directory (the service's `out`)")
     rp.add_argument("--run", metavar="RUN_ID", help="this run (default: the latest)")
@@ -94,7 +95,7 @@ def register(sub: Any) -> None:
                     help="write the page here: a file, or a directory that gets SERIAL-RUN.html (default: "
                          "SERIAL-RUN.html in the current directory); the plots are embedded, so the page stands "
                          "alone")
-    rp.set_defaults(handler=_results_report)
+    rp.set_defaults(handler=_results_page)
     ve = acts.add_parser("verify", help="check every stored file against the sha256 kept when it was filed")
     ve.add_argument("--out", type=Path, required=True, help="the results directory (the service's `out`)")
     ve.set_defaults(handler=_results_verify)
@@ -232,14 +233,14 @@ def _results_verify(args: argparse.Namespace) -> int:
     from services.results.store import ResultStore
 
     with ResultStore(args.out, create=False) as store:
-        report = store.verify()
-    for p in report.problems:
+        audit = store.verify()
+    for p in audit.problems:
         what = "no digests kept (filed before they were)" if p.kind == "unrecorded" else "since filing"
         print(f"{p.kind}: {p.path} ({what})")
-    if report.problems:
-        print(f"{len(report.problems)} file(s) differ from what was filed in {store.out}", file=sys.stderr)
+    if audit.problems:
+        print(f"{len(audit.problems)} file(s) differ from what was filed in {store.out}", file=sys.stderr)
         return 1
-    print(f"all {report.files} file(s) of {report.units} calibration(s) in {store.out} are as filed")
+    print(f"all {audit.files} file(s) of {audit.units} calibration(s) in {store.out} are as filed")
     return 0
 
 
@@ -344,7 +345,7 @@ def _write_file(to: Path, name: str, text: str) -> Path:
     return dest
 
 
-def _results_report(args: argparse.Namespace) -> int:
+def _results_page(args: argparse.Namespace) -> int:
     from services.results.lookup import find_record
     from services.results.unit_folder import UnitFolder
     from shared.serials import check_serial

@@ -35,9 +35,9 @@ from stations.config import StationConfig
 from stations.gimbal import Gimbal
 from stations.gimbal_state import StateReporter
 from stations.imu.base import ImuSource
+from stations.link import StationLink
 from stations.maestro.driver import ServoController
 from stations.motion import Motion
-from stations.publisher import StationPublisher
 from stations.routine import GridStep, PosesStep, Routine
 from stations.run_context import RunContext
 from stations.supervision import (
@@ -69,23 +69,23 @@ class StationAgent:
     agent gives the ones that open it from the configuration, as at start-up)."""
 
     def __init__(self, config: StationConfig, servos: ServoController, imus: dict[int, ImuSource],
-                 publisher: StationPublisher, clock: Clock, routine: Routine | None = None, *,
+                 link: StationLink, clock: Clock, routine: Routine | None = None, *,
                  reopen_imu: ImuFactory, reopen_servos: ServoFactory) -> None:
         self.config = config
         self.clock = clock
-        self.publisher = publisher
+        self.link = link
         self.routine = routine or config.routine()
         self.product = load_product(config.product_file) if config.product_file is not None else None
         self.ctx = RunContext(clock)
         self.gimbal = Gimbal(config.gimbal, servos, clock)
-        self.devices = DeviceSupervisor(config, servos, imus, publisher.samples, self.ctx, reopen_imu, reopen_servos,
+        self.devices = DeviceSupervisor(config, servos, imus, link.samples, self.ctx, reopen_imu, reopen_servos,
                                         on_servos=self._servos_reopened)
-        self.state = StateReporter(config, self.routine, self.ctx, publisher.state, lambda: self.devices.degraded)
+        self.state = StateReporter(config, self.routine, self.ctx, link.state, lambda: self.devices.degraded)
         self.devices.publish_health = self.state.publish_health
         self.motion = Motion(config, self.routine, self.product, self.gimbal, self.ctx, self.state, self.devices)
-        self.capture = SegmentCapture(config, self.ctx, self.motion, self.devices, publisher)
+        self.capture = SegmentCapture(config, self.ctx, self.motion, self.devices, link)
         self.verification = Verification(lambda: self.product, self.ctx, self.motion, self.capture, self.devices,
-                                         publisher, self.state)
+                                         link, self.state)
         self.readers = self.devices.readers
         #: Guards the run id and the abort flag, so an abort for a run about to begin is not lost.
         self._run_lock = threading.Lock()
@@ -184,7 +184,7 @@ class StationAgent:
 
     def _wait_for_solver(self) -> None:
         waited = 0.0
-        while not self.publisher.solver_present():
+        while not self.link.solver_present():
             if waited == 0.0 or waited >= 10.0:
                 log.warning("no solver on the bus of line %s: waiting before starting the run (start the solver "
                             "service, or check the station's line name and router)", self.config.line)
@@ -266,7 +266,7 @@ class StationAgent:
             self.verification.raw_output(serials)
             for slot, r in ctx.active.items():
                 r.begin_run(run_id, serials[slot])
-            self.publisher.event(self._started(serials, run_id))
+            self.link.event(self._started(serials, run_id))
             log.info("run %s started: units %s", run_id, ", ".join(serials[s] for s in sorted(serials)))
             for i, step in enumerate(self.routine.steps):
                 ctx.step = i
@@ -276,7 +276,7 @@ class StationAgent:
                     self.capture.rotation(run_id, step)
             blocks = {slot: r.end_run() for slot, r in ctx.active.items()}
             verify = self.routine.verify
-            self.publisher.event(RunCompleted(run_id=run_id, ended_at=utc_now(), segments=ctx.segments_done,
+            self.link.event(RunCompleted(run_id=run_id, ended_at=utc_now(), segments=ctx.segments_done,
                                               blocks=blocks), ends_run=verify is None)
             log.info("run %s completed: %d segments", run_id, ctx.segments_done)
             unverified = self.verification.run(run_id, serials, verify) if verify is not None else ""
@@ -288,7 +288,7 @@ class StationAgent:
             reason = str(exc)
             log.error("run %s aborted: %s", run_id, reason)
             try:
-                self.publisher.event(RunAborted(run_id=run_id, ended_at=utc_now(), reason=reason))
+                self.link.event(RunAborted(run_id=run_id, ended_at=utc_now(), reason=reason))
             except LinecalError as bus_exc:  # the bus itself is gone: the solver sees the token vanish
                 log.error("could not report the abort: %s", bus_exc)
             self.motion.follow_to_rest()
@@ -303,4 +303,4 @@ class StationAgent:
     def close(self) -> None:
         self.ctx.closing.set()
         self.devices.close()
-        self.publisher.close()
+        self.link.close()

@@ -15,8 +15,8 @@ import logging
 from shared.errors import DeviceError, LinecalError
 from shared.wire.messages import Pose, Segment, SegmentKind, SlotRange
 from stations.config import StationConfig
+from stations.link import StationLink
 from stations.motion import Motion
-from stations.publisher import StationPublisher
 from stations.routine import GridStep, PosesStep, RotationStep, quantised_turn
 from stations.run_context import Mark, RunContext
 from stations.supervision import DeviceSupervisor
@@ -34,7 +34,7 @@ def angles(pose: Pose) -> str:
 
 class SegmentCapture:
     def __init__(self, config: StationConfig, ctx: RunContext, motion: Motion, devices: DeviceSupervisor,
-                 events: StationPublisher) -> None:
+                 events: StationLink) -> None:
         self.config = config
         self._ctx = ctx
         self._motion = motion

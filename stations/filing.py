@@ -16,7 +16,7 @@ def wait_filed(station: Station, run_id: str, timeout_s: float) -> bool:
     dropped, and the run stays retained for a solver that takes it over."""
     if timeout_s <= 0:
         return True
-    report = station.agent.publisher.wait_report(run_id, timeout_s)
+    report = station.agent.link.wait_run_report(run_id, timeout_s)
     serials = [station.serials[s] for s in sorted(station.serials)]
     if report is None or not report.final:
         got = f"only a {report.status!r} report" if report is not None else "no report"

@@ -16,8 +16,8 @@ from stations.clock import Clock, ScaledClock, VirtualClock
 from stations.config import SlotConfig, StationConfig
 from stations.imu.base import ImuSource
 from stations.imu.config import open_imu
+from stations.link import StationLink
 from stations.maestro.driver import MaestroDriver
-from stations.publisher import StationPublisher
 from stations.sim.world import SimWorld
 
 log = logging.getLogger("linecal.station")
@@ -90,8 +90,8 @@ def build_station(config: StationConfig, session: zenoh.Session | None = None) -
             watch = watch_bus(session, f"station {config.station}")
         servos = open_maestro(config)
         imus = {s.slot: open_slot_imu(s) for s in config.slots}
-        publisher = StationPublisher(session, config.line, config.station, config.retention)
-        agent = StationAgent(config, servos, imus, publisher, clock, reopen_imu=open_slot_imu,
+        link = StationLink(session, config.line, config.station, config.retention)
+        agent = StationAgent(config, servos, imus, link, clock, reopen_imu=open_slot_imu,
                              reopen_servos=open_maestro)
     except BaseException:
         if world is not None:

@@ -19,8 +19,8 @@ from shared.wire.messages import RunVerified, SegmentKind, SlotVerification, Ver
 from shared.wire.results import RunReport
 from stations.capture import SegmentCapture
 from stations.gimbal_state import StateReporter
+from stations.link import StationLink
 from stations.motion import Motion
-from stations.publisher import StationPublisher
 from stations.reader import SegmentStats
 from stations.routine import VerifyPhase
 from stations.run_context import RunContext
@@ -40,7 +40,7 @@ def _mean_of(stats: SegmentStats) -> VerifyMean:
 
 class Verification:
     def __init__(self, product: Callable[[], Product | None], ctx: RunContext, motion: Motion,
-                 capture: SegmentCapture, devices: DeviceSupervisor, publisher: StationPublisher,
+                 capture: SegmentCapture, devices: DeviceSupervisor, link: StationLink,
                  state: StateReporter) -> None:
         """``product``: the station's product (the agent's, read at each run)."""
         self._product = product
@@ -48,7 +48,7 @@ class Verification:
         self._motion = motion
         self._capture = capture
         self._devices = devices
-        self._publisher = publisher
+        self._link = link
         self._state = state
 
     @property
@@ -102,7 +102,7 @@ class Verification:
         out = [sv.model_copy(update={"poses": poses[slot], "reason": sv.reason or (reason if not sv.skipped else "")})
                for slot, sv in sorted(slots.items())]
         try:
-            self._publisher.event(RunVerified(run_id=run_id, ended_at=utc_now(), slots=out, reason=reason))
+            self._link.event(RunVerified(run_id=run_id, ended_at=utc_now(), slots=out, reason=reason))
         except LinecalError as exc:
             log.error("could not publish the verification of run %s: %s", run_id, exc)
         if reason:
@@ -130,7 +130,7 @@ class Verification:
         self._state.publish_still("waiting for the fit")
         while (left := deadline - time.monotonic()) > 0:
             self._ctx.check()
-            report = self._publisher.wait_report(run_id, min(left, 0.25), final=False)
+            report = self._link.wait_run_report(run_id, min(left, 0.25), final=False)
             if report is not None:
                 return report
         return None

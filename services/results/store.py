@@ -81,7 +81,7 @@ class FileProblem:
 
 
 @dataclass(frozen=True)
-class VerifyReport:
+class FileAudit:
     problems: list[FileProblem]
     units: int  # unit directories in the index
     files: int  # files whose digest matched
@@ -262,7 +262,7 @@ class ResultStore:
             except sqlite3.Error as exc:
                 raise write_error(f"indexing unit {record.unit_serial} run {record.run_id}", exc) from exc
 
-    def verify(self) -> VerifyReport:
+    def verify(self) -> FileAudit:
         """Compare every indexed unit's files with the digests kept when they were filed; also report unit
         directories the index does not know (their files are ``added``)."""
         with self._lock:
@@ -301,7 +301,7 @@ class ResultStore:
             if rel not in indexed:
                 problems += [FileProblem("added", f"{rel}/{p.name}") for p in sorted(unit.iterdir())
                              if p.is_file() and _recorded(p.name)]
-        return VerifyReport(problems, len(rows), matched)
+        return FileAudit(problems, len(rows), matched)
 
     def list(self, serial: str | None = None) -> list[IndexRow]:
         q = "SELECT unit_serial, run_id, station, line, verdict, ended_at, path FROM calibrations"

@@ -94,7 +94,7 @@ class SolverService:
                 self.solvers.joined(wid)
         self._solver_sub = session.liveliness().declare_subscriber(self.keys.solvers_alive, self._on_solver,
                                                                     history=True)
-        self.hold = VerificationHold(config, self.ledger, self.counters, self._report, self._file, self.owns)
+        self.hold = VerificationHold(config, self.ledger, self.counters, self._announce, self._file, self.owns)
         self.intake = StationIntake(session, config.line, self._on_outcome, config.grace_s, accept=self.owns,
                                     on_fatal=self._die, on_station=self._on_station,
                                     on_partial=lambda _st, _rid: self.adopter.sweep.set(),
@@ -196,7 +196,8 @@ class SolverService:
         with suppress(zenoh.ZError):
             self._reports.put(report.model_dump_json().encode())
 
-    def _report(self, report: RunReport) -> None:
+    def _announce(self, report: RunReport) -> None:
+        """The run report on the bus, signed by this solver; a final one the ledger keeps to send again."""
         report = report.model_copy(update={"worker": self.worker})
         if report.final:
             self.ledger.final(report)
@@ -205,7 +206,7 @@ class SolverService:
     def _failed(self, station: str, run_id: str, reason: str, serials: list[str], aborted: bool = False) -> None:
         self.counters.count("runs_failed")
         log.warning("run %s of station %s not fitted: %s", run_id, station, reason)
-        self._report(RunReport(station=station, run_id=run_id, status="failed", reason=reason, serials=serials,
+        self._announce(RunReport(station=station, run_id=run_id, status="failed", reason=reason, serials=serials,
                                aborted=aborted))
 
     # -- a run's way: assembled, fitted, (held,) filed --------------------------------------------------
@@ -252,7 +253,7 @@ class SolverService:
               fitted: bool) -> None:
         self.ledger.file(key, units, {r.record.unit_serial for r in requests})
         if fitted:
-            self._report(RunReport(station=key[0], run_id=key[1], status="fitted", units=list(units.values())))
+            self._announce(RunReport(station=key[0], run_id=key[1], status="fitted", units=list(units.values())))
         for req in requests:
             self.delivery.submit(req, run.ready_at, on_ack=self._on_ack)
         self._maybe_final(key)
@@ -284,11 +285,11 @@ class SolverService:
             reason = "; ".join(f"unit {u.unit_serial} {u.status}: {'; '.join(u.reasons)}" for u in bad)
             log.warning("run %s of station %s: %d of %d unit(s) not filed: %s", key[1], key[0], len(bad), len(units),
                         reason)
-            self._report(RunReport(station=key[0], run_id=key[1], status="failed", reason=reason, units=units))
+            self._announce(RunReport(station=key[0], run_id=key[1], status="failed", reason=reason, units=units))
         else:
             self.counters.count("runs_filed")
             log.info("run %s of station %s filed: %d unit(s)", key[1], key[0], len(units))
-            self._report(RunReport(station=key[0], run_id=key[1], status="filed", units=units))
+            self._announce(RunReport(station=key[0], run_id=key[1], status="filed", units=units))
 
     def close(self) -> None:
         self._closing.set()

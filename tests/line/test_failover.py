@@ -60,7 +60,7 @@ def crash_after(station: Station, segments: int, then: Callable[[], None]) -> th
 
 
 def final(station: Station, run_id: str, timeout_s: float = 90.0) -> RunReport:
-    report = station.agent.publisher.wait_report(run_id, timeout_s)
+    report = station.agent.link.wait_run_report(run_id, timeout_s)
     assert report is not None and report.final, report
     return report
 
@@ -82,19 +82,19 @@ def test_a_run_is_filed_only_once_the_results_service_acknowledged_it(make_line:
     st = line.add_station("g", slots=2, time_scale=TIME_SCALE, seed=5)
     out = st.run(0)
     assert out.completed
-    fitted = st.agent.publisher.wait_report(out.run_id, 60, final=False)
+    fitted = st.agent.link.wait_run_report(out.run_id, 60, final=False)
     assert fitted is not None and fitted.status == "fitted"
     assert {u.status for u in fitted.units} == {"pending"}
     d = line.solver.delivery
     assert d.wait_until(lambda: d.counters["retries"] >= 1, 30)  # nobody acknowledges yet
-    latest = st.agent.publisher.wait_report(out.run_id, 0, final=False)
+    latest = st.agent.link.wait_run_report(out.run_id, 0, final=False)
     assert latest is not None and not latest.final  # without acknowledgements there is no final word
-    assert [r.run_id for r in st.agent.publisher.retention.listing()] == [out.run_id]  # still kept
+    assert [r.run_id for r in st.agent.link.retention.listing()] == [out.run_id]  # still kept
     line.start_results()
     report = final(st, out.run_id)
     assert report.status == "filed" and report.worker == "solver-1"
     assert [(u.status, u.ack) for u in report.units] == [("filed", "stored"), ("filed", "stored")]
-    assert st.agent.publisher.retention.listing() == []  # released by the final report
+    assert st.agent.link.retention.listing() == []  # released by the final report
     assert line.solver.counters["runs_filed"] == 1 and line.solver.counters["units_filed"] == 2
 
 
@@ -152,7 +152,7 @@ def test_a_solver_restarted_after_a_crash_files_the_runs_without_the_routine_run
     # the stations carry on to the end of their routines, then wait for a fit to verify: their runs are retained
     for st in (a, b):
         assert _waits_for_the_fit(line, st.config.station), line.monitor.states.get(st.config.station)
-    assert [r.complete for r in a.agent.publisher.retention.listing()] == [False]  # its verification is to come
+    assert [r.complete for r in a.agent.link.retention.listing()] == [False]  # its verification is to come
     assert records(line.out) == []
     new = solvers(line, "solver-1")  # the restart: it fetches the runs, fits them, the stations verify them
     runner.join(timeout=120)
@@ -165,7 +165,7 @@ def test_a_solver_restarted_after_a_crash_files_the_runs_without_the_routine_run
     recs = records(line.out)
     assert sorted((r.unit_serial, r.run_id) for r in recs) == sorted(
         (f"SIM-{n}-000-{slot}", outcomes[n].run_id) for n, slots in (("a", 1), ("b", 2)) for slot in range(slots))
-    assert a.agent.publisher.retention.listing() == [] == b.agent.publisher.retention.listing()
+    assert a.agent.link.retention.listing() == [] == b.agent.link.retention.listing()
 
 
 def test_a_solver_killed_mid_run_hands_its_runs_to_the_survivor(

@@ -65,7 +65,7 @@ def manual_clock() -> ManualClock:
 
 
 @dataclass
-class RecordingPublisher:
+class RecordingLink:
     """Stands in for the bus: keeps every block and event the agent publishes."""
 
     blocks: dict[int, list[tuple[np.ndarray, np.ndarray]]] = field(default_factory=dict)
@@ -90,7 +90,7 @@ class RecordingPublisher:
         self.events.append(event)
         self.ends_run.append(ends_run)
 
-    def wait_report(self, run_id: str, timeout_s: float, final: bool = True) -> RunReport | None:
+    def wait_run_report(self, run_id: str, timeout_s: float, final: bool = True) -> RunReport | None:
         """The solver's word on a run: ``answer``'s (a test's fitted report, to verify), by default that the
         run failed: no solver fits here, so no verification follows a run."""
         return self.answer(run_id)
@@ -130,7 +130,7 @@ class SimAgent:
     agent: StationAgent
     world: SimWorld
     clock: VirtualClock
-    publisher: RecordingPublisher
+    link: RecordingLink
 
 
 def short_routine(dwell_s: float = 0.5, still_s: float = 1.0) -> Routine:
@@ -169,7 +169,7 @@ def sim_agent() -> Iterator[Callable[..., SimAgent]]:
         world = SimWorld(name, config.simulator, config.gimbal, adapters, clock).register()
         servos = MaestroDriver(config.maestro.port, timeout_s=config.maestro.timeout_s)
         imus = {s.slot: open_imu(s.port, s.adapter) for s in config.slots}
-        pub = RecordingPublisher()
+        pub = RecordingLink()
         agent = StationAgent(config, servos, imus, pub, clock, routine or short_routine(),  # type: ignore[arg-type]
                              reopen_imu=open_slot_imu, reopen_servos=open_maestro)
         made.append((SimAgent(agent, world, clock, pub), world))

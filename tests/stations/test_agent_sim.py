@@ -45,20 +45,20 @@ def test_the_same_seed_gives_the_same_data_whatever_the_load_and_the_chunking(
         stop.set()
         for h in hogs:
             h.join()
-    assert _segment_table(quiet.publisher.segments()) == _segment_table(busy.publisher.segments())
+    assert _segment_table(quiet.link.segments()) == _segment_table(busy.link.segments())
     for slot in (0, 1):
-        (s1, d1), (s2, d2) = quiet.publisher.raw(slot), busy.publisher.raw(slot)
+        (s1, d1), (s2, d2) = quiet.link.raw(slot), busy.link.raw(slot)
         np.testing.assert_array_equal(s1, s2)
         np.testing.assert_array_equal(d1, d2)
     # it was chunked differently: the blocks start at other samples (their number may happen to agree)
-    starts = [[int(seq[0]) for seq, _ in sa.publisher.blocks[0]] for sa in (quiet, busy)]
+    starts = [[int(seq[0]) for seq, _ in sa.link.blocks[0]] for sa in (quiet, busy)]
     assert starts[0] != starts[1]
 
 
 def test_segments_carry_the_station_clock_and_the_expected_duration(sim_agent: Callable[..., SimAgent]) -> None:
     sa = sim_agent(seed=2)
     assert sa.agent.run(SERIALS).completed
-    segs = sa.publisher.segments()
+    segs = sa.link.segments()
     assert len(segs) == short_routine().segments_expected()
     for seg in segs:
         assert seg.t_first_s is not None and seg.t_end_s is not None and seg.expected_s is not None
@@ -80,11 +80,11 @@ def test_segments_carry_the_station_clock_and_the_expected_duration(sim_agent: C
 def test_rate_error_shows_against_the_station_clock(sim_agent: Callable[..., SimAgent]) -> None:
     sa = sim_agent(faults=[{"name": "rate-error", "slot": 0}])
     assert sa.agent.run(SERIALS).completed
-    started = next(e for e in sa.publisher.events if isinstance(e, RunStarted))
+    started = next(e for e in sa.link.events if isinstance(e, RunStarted))
     assert [s.rate_hz for s in started.slots] == [256.0, 256.0]  # what the units report
     n = {0: 0, 1: 0}
     t = 0.0
-    for seg in sa.publisher.segments():
+    for seg in sa.link.segments():
         assert seg.t_first_s is not None and seg.t_end_s is not None
         t += seg.t_end_s - seg.t_first_s
         for r in seg.ranges:
@@ -96,7 +96,7 @@ def test_rate_error_shows_against_the_station_clock(sim_agent: Callable[..., Sim
 def test_lag_stretches_the_rotation_it_hits_beyond_its_expected_duration(sim_agent: Callable[..., SimAgent]) -> None:
     sa = sim_agent(faults=[{"name": "lag"}])
     assert sa.agent.run(SERIALS).completed
-    for seg in sa.publisher.segments():
+    for seg in sa.link.segments():
         assert seg.t_first_s is not None and seg.t_end_s is not None and seg.expected_s is not None
         took = seg.t_end_s - seg.t_first_s
         if seg.kind is SegmentKind.ROTATION and seg.rotation_axis == "z":
@@ -120,8 +120,8 @@ def test_a_pose_that_moves_twice_aborts_the_run_naming_pose_slot_and_figures(
     assert "static pose 3 of 4 in step 0 (pan 0, roll 45, tilt 45 deg)" in reason
     assert "slot 0: gyro sd" in reason and "slot 1: gyro sd" in reason and "limit 50" in reason
     assert reason.count("gyro sd") == 4  # both measurements, both slots
-    assert [e.reason for e in sa.publisher.events if isinstance(e, RunAborted)] == [reason]
-    assert len(sa.publisher.segments()) == 3  # the poses before it; the moving one never published
+    assert [e.reason for e in sa.link.events if isinstance(e, RunAborted)] == [reason]
+    assert len(sa.link.segments()) == 3  # the poses before it; the moving one never published
     assert sum("measuring it again" in r.message for r in caplog.records) == 1
 
 
@@ -131,7 +131,7 @@ def test_a_pose_that_moved_once_is_measured_again_and_the_run_goes_on(
     with caplog.at_level(logging.WARNING, "linecal.station"):
         assert sa.agent.run(SERIALS).completed
     assert sum("measuring it again" in r.message for r in caplog.records) == 1
-    static = [s for s in sa.publisher.segments() if s.kind is SegmentKind.STATIC]
+    static = [s for s in sa.link.segments() if s.kind is SegmentKind.STATIC]
     assert [s.pose.roll_deg for s in static] == [0, 0, 45, 45]
     assert static[3].t_first_s is not None and static[2].t_end_s is not None
     assert static[3].t_first_s > static[2].t_end_s + 1.0  # the second measurement: after the first dwell
@@ -162,4 +162,4 @@ def test_a_still_window_of_a_rotation_that_moves_aborts_the_run(sim_agent: Calla
     outcome = sa.agent.run(SERIALS)
     assert not outcome.completed
     assert "the still window after rotation x in step 0 (pan 0, roll 90, tilt 0 deg)" in outcome.reason
-    assert sa.publisher.segments() == []  # none of the rotation's three segments went out
+    assert sa.link.segments() == []  # none of the rotation's three segments went out

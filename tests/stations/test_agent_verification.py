@@ -1,7 +1,7 @@
 """The station's verification phase: the solver's fit written into each unit through the product's writer,
 then the unit's calibrated output read at poses the fit did not use (``RunVerified``).
 
-The agent runs its real drivers on the simulated gimbal; the recording publisher stands in for the bus and
+The agent runs its real drivers on the simulated gimbal; the recording link stands in for the bus and
 the solver: its ``answer`` is the solver's report on the run. Written here are the simulator's true
 parameters, so the unit's calibrated output must show the true fields.
 """
@@ -67,17 +67,17 @@ def test_the_fit_is_written_into_each_unit_and_read_back_at_the_verification_pos
         sim_agent: Callable[..., SimAgent]) -> None:
     sa = sim_agent(_verifying(), product_file=builtin_path("sim-imu"))
     serials = {0: "V-0", 1: "V-1"}
-    sa.publisher.answer = _fitted(sa, serials, {s: _parameters(sa.world.truth[s]) for s in serials})
-    blocks_before = {s: len(b) for s, b in sa.publisher.blocks.items()}
+    sa.link.answer = _fitted(sa, serials, {s: _parameters(sa.world.truth[s]) for s in serials})
+    blocks_before = {s: len(b) for s, b in sa.link.blocks.items()}
     outcome = sa.agent.run(serials)
     assert outcome.completed, outcome.reason
-    (done,) = [e for e in sa.publisher.events if isinstance(e, RunCompleted)]
+    (done,) = [e for e in sa.link.events if isinstance(e, RunCompleted)]
     # the verification's samples are not the run's data: no block follows the RunCompleted
-    assert {s: len(b) - blocks_before.get(s, 0) for s, b in sa.publisher.blocks.items()} == done.blocks
-    (verified,) = sa.publisher.verified()
+    assert {s: len(b) - blocks_before.get(s, 0) for s, b in sa.link.blocks.items()} == done.blocks
+    (verified,) = sa.link.verified()
     assert verified.run_id == outcome.run_id and not verified.reason
     # the station keeps the run for a solver until the verification, not only until the fit's data
-    ends = {type(e).__name__: end for e, end in zip(sa.publisher.events, sa.publisher.ends_run, strict=True)}
+    ends = {type(e).__name__: end for e, end in zip(sa.link.events, sa.link.ends_run, strict=True)}
     assert ends["RunCompleted"] is False
     assert [sv.slot for sv in verified.slots] == [0, 1]  # slot 0 streams lines, slot 1 frames
     for sv in verified.slots:
@@ -100,9 +100,9 @@ def test_the_fit_is_written_into_each_unit_and_read_back_at_the_verification_pos
 def test_without_a_writer_the_raw_counts_are_read_for_the_line_to_apply(sim_agent: Callable[..., SimAgent]) -> None:
     sa = sim_agent(_verifying())  # no product, so no writer
     serials = {0: "R-0", 1: "R-1"}
-    sa.publisher.answer = _fitted(sa, serials, {s: _parameters(sa.world.truth[s]) for s in serials})
+    sa.link.answer = _fitted(sa, serials, {s: _parameters(sa.world.truth[s]) for s in serials})
     assert sa.agent.run(serials).completed
-    (verified,) = sa.publisher.verified()
+    (verified,) = sa.link.verified()
     for sv in verified.slots:
         assert sv.output == "raw" and sv.writer == "" and len(sv.poses) == 4
         raw_accel = np.asarray(sv.poses[0].dwell.mean[0:3])
@@ -116,9 +116,9 @@ def test_a_unit_without_parameters_is_skipped_and_a_refused_write_is_said(sim_ag
     serials = {0: "S-0", 1: "S-1"}
     bad = _parameters(sa.world.truth[0])
     bad = bad.model_copy(update={"gyro": bad.gyro.model_copy(update={"bias": [math.nan, 0.0, 0.0]})})
-    sa.publisher.answer = _fitted(sa, serials, {0: bad})  # slot 1's fit did not pass: no parameters
+    sa.link.answer = _fitted(sa, serials, {0: bad})  # slot 1's fit did not pass: no parameters
     assert sa.agent.run(serials).completed
-    (verified,) = sa.publisher.verified()
+    (verified,) = sa.link.verified()
     by_slot = {sv.slot: sv for sv in verified.slots}
     assert by_slot[1].skipped and by_slot[1].poses == [] and "not written" in by_slot[1].reason
     assert not by_slot[0].skipped and by_slot[0].poses == []
@@ -127,10 +127,10 @@ def test_a_unit_without_parameters_is_skipped_and_a_refused_write_is_said(sim_ag
 
 def test_no_fit_in_time_ends_the_phase_saying_so(sim_agent: Callable[..., SimAgent]) -> None:
     sa = sim_agent(_verifying(fit_wait_s=0.5), product_file=builtin_path("sim-imu"))
-    sa.publisher.answer = lambda run_id: None  # the solver never answers
+    sa.link.answer = lambda run_id: None  # the solver never answers
     outcome = sa.agent.run({0: "N-0", 1: "N-1"})
     assert outcome.completed  # the fit's data are complete: the run is not aborted
-    (verified,) = sa.publisher.verified()
+    (verified,) = sa.link.verified()
     assert "no fit of run" in verified.reason and "within 0.5 s" in verified.reason
     assert all(sv.poses == [] for sv in verified.slots)
 
@@ -138,14 +138,14 @@ def test_no_fit_in_time_ends_the_phase_saying_so(sim_agent: Callable[..., SimAge
 def test_a_run_the_solver_failed_is_not_verified(sim_agent: Callable[..., SimAgent]) -> None:
     sa = sim_agent(_verifying(), product_file=builtin_path("sim-imu"))  # the default answer: run failed
     assert sa.agent.run({0: "F-0", 1: "F-1"}).completed
-    assert sa.publisher.verified() == []
+    assert sa.link.verified() == []
 
 
 def test_an_abort_during_the_verification_keeps_what_was_measured_and_says_why(
         sim_agent: Callable[..., SimAgent]) -> None:
     sa = sim_agent(_verifying(), product_file=builtin_path("sim-imu"))
     serials = {0: "A-0", 1: "A-1"}
-    sa.publisher.answer = _fitted(sa, serials, {s: _parameters(sa.world.truth[s]) for s in serials})
+    sa.link.answer = _fitted(sa, serials, {s: _parameters(sa.world.truth[s]) for s in serials})
     real_move = sa.agent.motion.move
     verify_moves = 0
 
@@ -159,7 +159,7 @@ def test_an_abort_during_the_verification_keeps_what_was_measured_and_says_why(
 
     sa.agent.motion.move = move  # type: ignore[method-assign]
     assert sa.agent.run(serials).completed
-    (verified,) = sa.publisher.verified()
+    (verified,) = sa.link.verified()
     assert "operator pressed Abort" in verified.reason
     assert all(len(sv.poses) == 2 for sv in verified.slots)
 
@@ -167,14 +167,14 @@ def test_an_abort_during_the_verification_keeps_what_was_measured_and_says_why(
 def test_a_unit_tested_again_is_put_back_to_raw_output_before_its_fit(sim_agent: Callable[..., SimAgent]) -> None:
     sa = sim_agent(_verifying(), product_file=builtin_path("sim-imu"))
     serials = {0: "T-0", 1: "T-1"}
-    sa.publisher.answer = _fitted(sa, serials, {s: _parameters(sa.world.truth[s]) for s in serials})
+    sa.link.answer = _fitted(sa, serials, {s: _parameters(sa.world.truth[s]) for s in serials})
     assert sa.agent.run(serials).completed  # written: the units now stream calibrated counts
-    assert all(sv.output == "unit" and len(sv.poses) == 4 for sv in sa.publisher.verified()[0].slots)
-    sa.publisher.blocks.clear()
-    sa.publisher.answer = lambda run_id: RunReport(station="?", run_id=run_id, status="failed", reason="test")
+    assert all(sv.output == "unit" and len(sv.poses) == 4 for sv in sa.link.verified()[0].slots)
+    sa.link.blocks.clear()
+    sa.link.answer = lambda run_id: RunReport(station="?", run_id=run_id, status="failed", reason="test")
     assert sa.agent.run(serials).completed  # the same units again, as after a FAIL
     for slot in serials:
-        _, data = sa.publisher.raw(slot)
+        _, data = sa.link.raw(slot)
         accel = np.linalg.norm(data[:, 0:3].astype(float), axis=1)
         # raw counts (about 16,384 per g) from the first published sample, not 1e-3 m/s^2 counts (9,810)
         assert accel.min() > 14_000, (slot, accel.min())
@@ -199,13 +199,13 @@ def test_an_entry_point_that_hangs_does_not_hang_the_run(sim_agent: Callable[...
     sa = sim_agent(_verifying())
     sa.agent.product = hanging
     serials = {0: "H-0", 1: "H-1"}
-    sa.publisher.answer = _fitted(sa, serials, {s: _parameters(sa.world.truth[s]) for s in serials})
+    sa.link.answer = _fitted(sa, serials, {s: _parameters(sa.world.truth[s]) for s in serials})
     try:
         assert sa.agent.run(serials).completed
     finally:
         release.set()
         sys.modules.pop("hanging_writer", None)
-    (verified,) = sa.publisher.verified()
+    (verified,) = sa.link.verified()
     for sv in verified.slots:
         assert sv.poses == [] and "did not return within 2.2 s" in sv.reason, sv.reason
 

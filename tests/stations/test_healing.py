@@ -18,7 +18,7 @@ from stations.config import SlotConfig, StationConfig, SupervisionConfig
 from stations.imu.base import AdapterStats, ImuSource, RawBlock
 from stations.runner import open_maestro
 from stations.supervision import FIRST_SAMPLE_WAIT_S
-from tests.stations.conftest import ManualClock, RecordingPublisher, SimAgent, short_routine
+from tests.stations.conftest import ManualClock, RecordingLink, SimAgent, short_routine
 
 
 class StreamingSource:
@@ -66,7 +66,7 @@ class IdleServos:
     def close(self) -> None: ...
 
 
-class SolverWatch(RecordingPublisher):
+class SolverWatch(RecordingLink):
     """Tells the test when the run asks for the solver: the step right before the first-sample wait."""
 
     def __init__(self) -> None:
@@ -78,7 +78,7 @@ class SolverWatch(RecordingPublisher):
         return True
 
 
-Make = Callable[..., tuple[StationAgent, RecordingPublisher, list[ImuSource]]]
+Make = Callable[..., tuple[StationAgent, RecordingLink, list[ImuSource]]]
 
 
 @pytest.fixture
@@ -87,11 +87,11 @@ def make_agent() -> Iterator[Make]:
     made: list[StationAgent] = []
 
     def make(first: ImuSource, reopen: Callable[[], ImuSource], *, attempts: int = 2, clock: Clock | None = None,
-             publisher: RecordingPublisher | None = None) -> tuple[StationAgent, RecordingPublisher, list[ImuSource]]:
+             publisher: RecordingLink | None = None) -> tuple[StationAgent, RecordingLink, list[ImuSource]]:
         config = StationConfig(station="heal", slots=[SlotConfig(slot=0, port="/dev/imu0")],
                                supervision=SupervisionConfig(reopen_attempts=attempts, backoff_first_s=0.01,
                                                              backoff_max_s=0.02))
-        pub = publisher or RecordingPublisher()
+        pub = publisher or RecordingLink()
         reopened: list[ImuSource] = []
 
         def reopen_imu(_slot: SlotConfig) -> ImuSource:
@@ -182,8 +182,8 @@ def test_an_imu_of_an_empty_slot_that_fails_mid_run_does_not_abort_it(sim_agent:
     assert outcome.completed, outcome.reason
     assert moves > 3
     # it is opened again all the same, and the next run may use it
-    _state(sa.publisher.states, lambda s: s.health == "degraded" and "IMU slot 1" in s.degraded_reason)
-    _state(sa.publisher.states, lambda s: s.health == "ok")
+    _state(sa.link.states, lambda s: s.health == "degraded" and "IMU slot 1" in s.degraded_reason)
+    _state(sa.link.states, lambda s: s.health == "ok")
     agent.gimbal.move = real_move  # type: ignore[method-assign]
     both = agent.run({0: "IMU-0043", 1: "IMU-0044"})
     assert both.completed, both.reason

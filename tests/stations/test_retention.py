@@ -15,7 +15,7 @@ from shared.wire.keys import LineKeys
 from shared.wire.messages import RunAborted, RunCompleted
 from shared.wire.results import RetainedRuns, RetentionNotice, RunReport, UnitReport
 from shared.wire.samples import SampleBlockHeader, decode_block
-from stations.publisher import StationPublisher
+from stations.link import StationLink
 from stations.retention import RetentionConfig, RunRetention
 
 
@@ -71,7 +71,7 @@ def _header(run_id: str, block: int) -> SampleBlockHeader:
 def test_a_station_answers_for_its_retained_runs_and_releases_them_on_the_final_report(
         client: Callable[[], zenoh.Session]) -> None:
     keys = LineKeys("l")
-    pub = StationPublisher(client(), "l", "st1", RetentionConfig(max_runs=2))
+    pub = StationLink(client(), "l", "st1", RetentionConfig(max_runs=2))
     solver = client()
     notices: queue.Queue[RetentionNotice] = queue.Queue()
     sub = solver.declare_subscriber(keys.station("st1", "retention"),
@@ -99,10 +99,10 @@ def test_a_station_answers_for_its_retained_runs_and_releases_them_on_the_final_
         reports = solver.declare_publisher(keys.solver_reports)
         unit = UnitReport(unit_serial="U1", slot=0, verdict=Verdict.PASS, status="filed", ack="stored")
         reports.put(RunReport(station="st1", run_id="st1-a", status="fitted", units=[unit]).model_dump_json())
-        assert pub.wait_report("st1-a", 10, final=False) is not None
+        assert pub.wait_run_report("st1-a", 10, final=False) is not None
         assert [x.run_id for x in pub.retention.listing()] == ["st1-a", "st1-b"]
         reports.put(RunReport(station="st1", run_id="st1-a", status="filed", units=[unit]).model_dump_json())
-        rep = pub.wait_report("st1-a", 10)
+        rep = pub.wait_run_report("st1-a", 10)
         assert rep is not None and rep.status == "filed"
         assert [x.run_id for x in pub.retention.listing()] == ["st1-b"]
         # two more runs: the oldest retained one goes, and the station says so on the bus

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from linecal.cli import main
-from linecal.routine_check import routine_report
+from linecal.routine_check import routine_prediction
 from linecal.routine_cli import parse_site
 from services.calibration.design import Noise, Nominal, StaticPose, field_prediction
 from shared.kinematics import sensor_to_world
@@ -84,7 +84,7 @@ def test_noise_defaults_are_the_simulated_units() -> None:
 
 
 def test_report_units_per_hour_and_the_gyro_formula() -> None:
-    doc = routine_report(default_routine(), GIMBAL, SensorNoise(), None, None, 2)
+    doc = routine_prediction(default_routine(), GIMBAL, SensorNoise(), None, None, 2)
     assert doc["units_per_hour"] == pytest.approx(2 * 3600 / doc["cycle_s"], rel=2e-3)
     # eq. 7-8 by hand for the tilt rotation: n rotation samples, 512 still samples either side
     move_s = 180 / TILT_DPS + MOVE_EXTRA_S
@@ -111,12 +111,12 @@ def test_field_sd_scales_with_noise_and_averaging() -> None:
 
 def test_worst_parameter_against_the_product() -> None:
     product = builtin_product("sim-imu")
-    doc = routine_report(default_routine(), GIMBAL, SensorNoise(), None, product, 1)
+    doc = routine_prediction(default_routine(), GIMBAL, SensorNoise(), None, product, 1)
     worst = doc["worst"]
     assert worst is not None and worst["ratio"] < 1  # the report's routine meets the simulated product
     assert worst["ratio"] == pytest.approx(worst["sd"] / worst["limit"], rel=1e-12)
     tight = product.model_copy(update={"mag": product.mag.model_copy(update={"bias_sd_max": 1e-5})})
-    tight_doc = routine_report(default_routine(), GIMBAL, SensorNoise(), None, tight, 1)
+    tight_doc = routine_prediction(default_routine(), GIMBAL, SensorNoise(), None, tight, 1)
     assert tight_doc["worst"]["parameter"].startswith("mag.bias_")
     assert tight_doc["worst"]["ratio"] > 5
     # the product's nominal gain scales the absolute gain sd
@@ -126,8 +126,8 @@ def test_worst_parameter_against_the_product() -> None:
 
 def test_two_sites_give_different_gravity_and_excitation() -> None:
     r = default_routine()
-    equator = routine_report(r, GIMBAL, SensorNoise(), Site(latitude_deg=0.0, date=dt.date(2026, 6, 1)), None, 1)
-    north = routine_report(r, GIMBAL, SensorNoise(), Site(latitude_deg=60.0, date=dt.date(2026, 6, 1)), None, 1)
+    equator = routine_prediction(r, GIMBAL, SensorNoise(), Site(latitude_deg=0.0, date=dt.date(2026, 6, 1)), None, 1)
+    north = routine_prediction(r, GIMBAL, SensorNoise(), Site(latitude_deg=60.0, date=dt.date(2026, 6, 1)), None, 1)
     assert equator["gravity_mps2"] == pytest.approx(9.7803, abs=1e-4)
     assert north["gravity_mps2"] == pytest.approx(9.8191, abs=1e-4)
     assert north["inclination_deg"] > 65 > -20 > equator["inclination_deg"]
@@ -140,7 +140,7 @@ def test_two_sites_give_different_gravity_and_excitation() -> None:
 
 def test_a_grid_that_never_turns_an_axis_is_poorly_excited() -> None:
     flat = Routine(steps=[GridStep(roll_deg=[0.0, 90.0, 180.0, -90.0], tilt_deg=[0.0])])
-    doc = routine_report(flat, GIMBAL, SensorNoise(), None, None, 1)
+    doc = routine_prediction(flat, GIMBAL, SensorNoise(), None, None, 1)
     assert any(n.startswith("accel x:") for n in doc["excitation"])
     assert not any(n.startswith("accel y:") or n.startswith("accel z:") for n in doc["excitation"])
     # sensor x's share of gravity is -sin(tilt) cos(roll): tilts 0 and 45 at roll 0 and 90 span 0.71 of it
@@ -148,9 +148,9 @@ def test_a_grid_that_never_turns_an_axis_is_poorly_excited() -> None:
     half = Routine(steps=[GridStep(roll_deg=[0.0, 90.0], tilt_deg=[0.0, 45.0])])
     most = Routine(steps=[GridStep(roll_deg=[0.0, 90.0], tilt_deg=[-45.0, 0.0, 45.0])])
     assert any(n.startswith("accel x:")
-               for n in routine_report(half, GIMBAL, SensorNoise(), None, None, 1)["excitation"])
+               for n in routine_prediction(half, GIMBAL, SensorNoise(), None, None, 1)["excitation"])
     assert not any(n.startswith("accel x:")
-                   for n in routine_report(most, GIMBAL, SensorNoise(), None, None, 1)["excitation"])
+                   for n in routine_prediction(most, GIMBAL, SensorNoise(), None, None, 1)["excitation"])
 
 
 def test_parse_site() -> None:
@@ -222,7 +222,7 @@ seed = 1
     assert doc["slots"] == 2 and doc["units_per_hour"] == pytest.approx(7200 / doc["cycle_s"], rel=2e-3)
     assert doc["gravity_mps2"] == pytest.approx(9.8191, abs=1e-4) and doc["product"] == "sim-imu"
     site = Site(latitude_deg=60.0, date=dt.date(2026, 6, 1))
-    plain = routine_report(default_routine(), GIMBAL, SensorNoise(), site, builtin_product("sim-imu"), 2)
+    plain = routine_prediction(default_routine(), GIMBAL, SensorNoise(), site, builtin_product("sim-imu"), 2)
     sd, plain_sd = doc["predicted_sd"], plain["predicted_sd"]
     assert sd["accel"]["bias"] == pytest.approx([2 * b for b in plain_sd["accel"]["bias"]], rel=1e-9)
     assert sd["mag"]["gain"] == pytest.approx(plain_sd["mag"]["gain"], rel=1e-9)
@@ -234,7 +234,8 @@ def test_the_gimbals_heading_turns_the_field_in_the_world_frame() -> None:
 
     def mag_sd(heading: float | None) -> list[float]:
         site = Site(latitude_deg=60.0, date=day, heading_deg=heading)
-        return routine_report(default_routine(), GIMBAL, SensorNoise(), site, None, 1)["predicted_sd"]["mag"]["bias"]
+        doc = routine_prediction(default_routine(), GIMBAL, SensorNoise(), site, None, 1)
+        return doc["predicted_sd"]["mag"]["bias"]
 
     # x at pan 0 pointing to magnetic north is the default; a quarter turn away changes what the grid sees
     assert mag_sd(declination) == pytest.approx(mag_sd(None), rel=1e-9)

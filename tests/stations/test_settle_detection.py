@@ -39,12 +39,12 @@ def _detect(ceiling_s: float | None = None, sd_dps: float = 0.25) -> SettleDetec
 def _starts(sa: SimAgent) -> list[float]:
     """When each static pose and still window began (station clock)."""
     assert sa.agent.run(SERIALS).completed
-    segs: list[Segment] = sa.publisher.segments()
+    segs: list[Segment] = sa.link.segments()
     return [s.t_first_s for s in segs if s.kind is not SegmentKind.ROTATION and s.t_first_s is not None]
 
 
 def _rotation_ends(sa: SimAgent) -> list[float]:
-    return [s.t_end_s - s.t_first_s for s in sa.publisher.segments()
+    return [s.t_end_s - s.t_first_s for s in sa.link.segments()
             if s.kind is SegmentKind.ROTATION and s.t_end_s is not None and s.t_first_s is not None]
 
 
@@ -111,7 +111,7 @@ def test_a_rotation_runs_at_its_own_speed_and_gives_the_axis_its_speed_back(
         RotationStep(axis="y", gimbal_axis="tilt", start_deg=-90, end_deg=90, still_s=0.5, speed=117)])
     sa = sim_agent(routine, seed=3)
     assert sa.agent.run(SERIALS).completed
-    (rot,) = [s for s in sa.publisher.segments() if s.kind is SegmentKind.ROTATION]
+    (rot,) = [s for s in sa.link.segments() if s.kind is SegmentKind.ROTATION]
     assert rot.t_end_s is not None and rot.t_first_s is not None and rot.expected_s is not None
     fast_dps = 117 * 0.25 / 0.010 * 180 / 2048  # the HS-645MG's slew, 257 deg/s
     configured_dps = 100 * 0.25 / 0.010 * 180 / 2048

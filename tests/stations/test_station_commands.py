@@ -125,10 +125,10 @@ def test_an_abort_for_a_run_not_begun_aborts_it_as_it_begins(sim_agent: Callable
     sa.agent.abort("not this one", "r-other")
     out = sa.agent.run({0: "U-1"}, "r-1")
     assert not out.completed and out.run_id == "r-1" and out.reason == "operator changed the batch"
-    aborted = [e for e in sa.publisher.events if isinstance(e, RunAborted)]
+    aborted = [e for e in sa.link.events if isinstance(e, RunAborted)]
     assert [(e.run_id, e.reason) for e in aborted] == [("r-1", "operator changed the batch")]
     assert sa.agent.run({0: "U-1"}, "r-2").completed  # another run's abort does not touch it
-    assert isinstance(sa.publisher.events[-1], RunCompleted)
+    assert isinstance(sa.link.events[-1], RunCompleted)
 
 
 def _station_file(tmp_path: Path, name: str, router: str) -> Path:

@@ -24,7 +24,7 @@ from stations.runner import open_maestro, open_slot_imu
 from stations.sim.pty_server import PtyServer
 from stations.sim.world import SimConfig, SimWorld
 from tests.deploy.procs import Proc
-from tests.stations.conftest import RecordingPublisher, SimAgent, short_routine
+from tests.stations.conftest import RecordingLink, SimAgent, short_routine
 
 #: Simulated seconds per real second. The devices stream on their own, as real ones do (a virtual clock
 #: would stand still while the agent waits for a sample, and a pty drops what came before it was opened).
@@ -74,7 +74,7 @@ def test_an_imu_port_that_vanishes_mid_run_aborts_it_and_the_next_run_completes(
     clock = ScaledClock(TIME_SCALE)
     world = world_factory(name, config, clock)
     servers = [_serve(world, "imu0", link)]
-    pub = RecordingPublisher()
+    pub = RecordingLink()
     agent = StationAgent(config, open_maestro(config), {s.slot: open_slot_imu(s) for s in config.slots},
                          pub, clock, short_routine(), reopen_imu=open_slot_imu,  # type: ignore[arg-type]
                          reopen_servos=open_maestro)
@@ -175,14 +175,14 @@ def test_a_batch_with_slot_1_empty_runs_slot_0_only(sim_agent: Callable[..., Sim
     sa = sim_agent()
     outcome = sa.agent.run({0: "IMU-0042"})
     assert outcome.completed, outcome.reason
-    started = next(e for e in sa.publisher.events if isinstance(e, RunStarted))
+    started = next(e for e in sa.link.events if isinstance(e, RunStarted))
     assert [(s.slot, s.unit_serial) for s in started.slots] == [(0, "IMU-0042")]
-    segments = sa.publisher.segments()
+    segments = sa.link.segments()
     assert len(segments) == started.segments_expected
     assert all([r.slot for r in seg.ranges] == [0] for seg in segments)
-    done = next(e for e in sa.publisher.events if isinstance(e, RunCompleted))
-    assert list(done.blocks) == [0] and done.blocks[0] == len(sa.publisher.blocks[0])
-    assert 1 not in sa.publisher.blocks  # the empty slot's reader streams on, unpublished
+    done = next(e for e in sa.link.events if isinstance(e, RunCompleted))
+    assert list(done.blocks) == [0] and done.blocks[0] == len(sa.link.blocks[0])
+    assert 1 not in sa.link.blocks  # the empty slot's reader streams on, unpublished
     assert sa.agent.readers[1].mark()[0] > 0
     # a slot the station does not have, or no unit at all, is refused
     for bad, says in (({5: "IMU-1"}, "slot"), ({}, "at least one")):
@@ -214,7 +214,7 @@ def test_a_maestro_port_that_fails_mid_run_aborts_it_and_is_reopened_with_backof
         attempts.put("opened")
         return driver
 
-    pub = RecordingPublisher()
+    pub = RecordingLink()
     imus = {s.slot: open_slot_imu(s) for s in config.slots}
     agent = StationAgent(config, open_maestro(config), imus, pub, clock, short_routine(),  # type: ignore[arg-type]
                          reopen_imu=open_slot_imu, reopen_servos=reopen_servos)

@@ -1,4 +1,4 @@
-"""The predicted sd of a routine (services/calibration/design.py, through ``routine_report``, what
+"""The predicted sd of a routine (services/calibration/design.py, through ``routine_prediction``, what
 ``linecal routine check`` prints) against the spread of the real batched fits on synthetic data of that
 routine: within 10 % for every gain and bias of the accelerometer, magnetometer and gyroscope, for both
 shipped routines (deploy/routine.toml, deploy/routine-fast.toml) and a synthetic one that mixes every
@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from linecal.routine_check import routine_report
+from linecal.routine_check import routine_prediction
 from services.calibration.design import Nominal
 from services.calibration.field import FieldFitter, FieldJob
 from services.calibration.gyro import GyroFitter, GyroJob, GyroRotation
@@ -122,7 +122,7 @@ def _report(r: Routine) -> dict[str, object]:
     magnetometer's hard iron of 0.3 field units moves its bias sd by some 15 % against b = 0)."""
     unit = Nominal(accel=_diag(ACCEL_K), mag=_diag(MAG_K), gyro=_diag(GYRO_K), accel_bias=tuple(ACCEL_B),
                    mag_bias=tuple(MAG_B))
-    return routine_report(r, GIMBAL, NOISE, None, None, 1, nominal=unit)
+    return routine_prediction(r, GIMBAL, NOISE, None, None, 1, nominal=unit)
 
 
 def _field_spread(rng: np.random.Generator, kind: SensorKind, r: Routine) -> tuple[FloatArray, FloatArray]:

@@ -29,7 +29,7 @@ from shared.wire.messages import (
 )
 from shared.wire.results import RunReport
 from shared.wire.samples import SampleBlockHeader
-from stations.publisher import StationPublisher
+from stations.link import StationLink
 from stations.routine import DEFAULT_VERIFY_POSES_DEG
 from tests.services.calibration.test_verification import FIELD, RATE_HZ, TRUE_B, TRUE_K, _slot
 
@@ -46,7 +46,7 @@ def _counts(rng: np.random.Generator, R: np.ndarray, rate_dps: np.ndarray) -> np
     return np.concatenate(raw) + rng.normal(scale=[3, 3, 3, 2, 2, 2, 1, 1, 1])
 
 
-def _run_messages(pub: StationPublisher) -> None:
+def _run_messages(pub: StationLink) -> None:
     """The report's grid (45 poses) and three 180 deg rotations, made through the true calibration, then
     the verification the station measured after the solver's first fit."""
     rng = np.random.default_rng(3)
@@ -98,7 +98,7 @@ def _run_messages(pub: StationPublisher) -> None:
 def test_a_restarted_solver_fetches_the_run_with_its_verification_and_files_it(
         client: Callable[[], zenoh.Session], tmp_path: Path, fitter_for: Callable[[FitSettings], BatchFitter]) -> None:
     keys = LineKeys(LINE)
-    pub = StationPublisher(client(), LINE, STATION)
+    pub = StationLink(client(), LINE, STATION)
     reports: queue.Queue[RunReport] = queue.Queue()
     watcher = client()
     sub = watcher.declare_subscriber(keys.solver_reports,
@@ -124,7 +124,7 @@ def test_a_restarted_solver_fetches_the_run_with_its_verification_and_files_it(
         verify = [c for c in record.checks if c.name.startswith("verify_")]
         assert len(verify) == 6 and all(c.passed for c in verify)
         assert not [c for c in record.checks if c.failed]
-        assert pub.wait_report(RUN, 30) is not None and pub.retention.listing() == []  # released: filed
+        assert pub.wait_run_report(RUN, 30) is not None and pub.retention.listing() == []  # released: filed
         # the fit itself, against the truth the data were made from
         assert np.allclose(record.accel.model_dump()["gain"], np.diag(TRUE_K["accel"]), rtol=2e-3)
     finally:

@@ -1,5 +1,6 @@
-"""What a station puts on the bus: sample blocks, events, gimbal state, and its liveliness token; and what
-it answers: the runs it retains until the solver's final report (``stations.retention``)."""
+"""The station's link to the bus, both ways: what it puts there (sample blocks, events, gimbal state, its
+liveliness token), what it hears (the solver's run reports, which it waits on) and what it answers (the runs
+it retains until the solver's final report, ``stations.retention``)."""
 
 from __future__ import annotations
 
@@ -34,7 +35,7 @@ log = logging.getLogger("linecal.station")
 QUERY_QUEUE = 16
 
 
-class StationPublisher:
+class StationLink:
     def __init__(self, session: zenoh.Session, line: str, station: str,
                  retention: RetentionConfig | None = None) -> None:
         keys = LineKeys(line)
@@ -84,7 +85,7 @@ class StationPublisher:
                 del self._reports[next(iter(self._reports))]
             self._reported.notify_all()
 
-    def wait_report(self, run_id: str, timeout_s: float, final: bool = True) -> RunReport | None:
+    def wait_run_report(self, run_id: str, timeout_s: float, final: bool = True) -> RunReport | None:
         """The solver's latest report on run ``run_id`` once it is final (``final``) or any report came; the
         latest one (perhaps only ``fitted``), or None, if none that would do came within ``timeout_s``."""
         with self._reported:
