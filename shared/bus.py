@@ -8,15 +8,14 @@ from pathlib import Path
 from typing import Any, Literal
 
 import zenoh
-from pydantic import BaseModel, ConfigDict
 
 from shared.errors import BusError
+from shared.frozen import Frozen
 
 
-class BusConfig(BaseModel):
+class BusConfig(Frozen):
     """How a process joins the line's bus. On a line: one router, everything else a client."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
     mode: Literal["router", "peer", "client"] = "client"
     connect: list[str] = []
     listen: list[str] = []

@@ -21,29 +21,28 @@ import tomllib
 from importlib import resources
 from pathlib import Path
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import Field, ValidationError, model_validator
 
 from shared.errors import ConfigError
 from shared.fileconfig import describe_validation_error
+from shared.frozen import Frozen
 from shared.limits import CheckLimits, Limits, SensorLimits
 
 
-class OutputLsb(BaseModel):
+class OutputLsb(Frozen):
     """How a written unit reports calibrated values: output units per count of each sensor."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
     accel: float = Field(gt=0)  # m/s^2 per count
     mag: float = Field(gt=0)  # field units per count
     gyro: float = Field(gt=0)  # deg/s per count
 
 
-class Writer(BaseModel):
+class Writer(Frozen):
     """What stores a calibration in a unit over its port: a Python entry point ``module:function`` (called
     with the slot's port, see ``stations/writer.py``) or a command (its arguments, with ``{port}``,
     ``{serial}`` and ``{parameters}``, a JSON file of ``UnitParameters``, replaced; the station closes the
     port while it runs). Once written, the unit reports calibrated values in ``output_lsb`` counts."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
     entry_point: str | None = Field(default=None, pattern=r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$")
     command: list[str] | None = Field(default=None, min_length=1)
     #: ``module:function`` that puts a unit back to raw output before its fit (a written unit tested again),
@@ -69,8 +68,7 @@ _NEW_CHECK_DEFAULTS = ("verify_field_magnitude_max_rel", "verify_gravity_angle_m
                        "verify_gyro_rest_max_dps")
 
 
-class Product(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
+class Product(Frozen):
     name: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
     description: str = ""
     accel: SensorLimits = SensorLimits()

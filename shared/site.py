@@ -15,9 +15,10 @@ from __future__ import annotations
 import datetime as dt
 import math
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
 from shared.errors import ConfigError
+from shared.frozen import Frozen
 
 #: WGS84 normal gravity at the equator (m/s^2), Somigliana's constant k and the first eccentricity squared.
 _GAMMA_E_MPS2 = 9.7803253359
@@ -34,24 +35,22 @@ def normal_gravity_mps2(latitude_deg: float, altitude_m: float = 0.0) -> float:
     return on_ellipsoid - FREE_AIR_PER_S2 * altitude_m
 
 
-class MagneticField(BaseModel):
+class MagneticField(Frozen):
     """The Earth field at a site: inclination (below the horizontal, positive down), declination (east of
     true north) and total intensity (nT), and the model they came from."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
     inclination_deg: float
     declination_deg: float
     intensity_nt: float
     model: str
 
 
-class Site(BaseModel):
+class Site(Frozen):
     """A line's place on Earth. ``date`` is when the magnetic field is evaluated (the WMM drifts by about a
     tenth of a degree a year); without it the model's epoch is used, so a result never depends on the day
     a command runs. ``heading_deg`` is the true heading of the gimbal's x axis at pan 0, if known; without
     it the prediction takes that axis to point to magnetic north (as the simulator does)."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
     latitude_deg: float = Field(ge=-90, le=90)
     #: East positive; only the magnetic field depends on it.
     longitude_deg: float = Field(default=0.0, ge=-180, le=180)
@@ -89,10 +88,9 @@ class Site(BaseModel):
                           altitude_m=self.altitude_m, date=self.date, gravity_mps2=round(self.gravity_mps2(), 6))
 
 
-class SiteValues(BaseModel):
+class SiteValues(Frozen):
     """The site a calibration was made at and the gravity its accelerometer fit used (``m`` of eq. 6)."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
     latitude_deg: float
     longitude_deg: float
     altitude_m: float

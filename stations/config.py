@@ -4,10 +4,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import Field, field_validator
 
 from shared.bus import BusConfig
 from shared.fileconfig import load_toml
+from shared.frozen import Frozen
 from shared.site import Site
 from shared.wire.keys import check_chunk
 from stations.gimbal import GimbalConfig
@@ -18,11 +19,7 @@ from stations.routine import Routine, SensorNoise, default_routine, load_routine
 from stations.sim.world import SimConfig
 
 
-class _Model(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-
-class MaestroConfig(_Model):
+class MaestroConfig(Frozen):
     port: str = "/dev/ttyACM0"
     #: Pololu protocol device number; None for the compact protocol.
     device: int | None = Field(default=None, ge=0, le=127)
@@ -30,7 +27,7 @@ class MaestroConfig(_Model):
     timeout_s: float = Field(default=0.2, gt=0)
 
 
-class SlotConfig(_Model):
+class SlotConfig(Frozen):
     slot: int = Field(ge=0)
     port: str
     adapter: AdapterConfig = LineFormat()
@@ -42,7 +39,7 @@ class SlotConfig(_Model):
     block_samples: int = Field(default=128, ge=1, le=65536)
 
 
-class StillnessConfig(_Model):
+class StillnessConfig(Frozen):
     """How still a unit must be in a static pose and the still windows of a gyro rotation: the standard
     deviation of each raw channel about the segment's mean, raw counts. The defaults suit 16-bit MEMS
     (MPU-9250 class: white noise about 7 gyro counts at +-500 deg/s, 55 accelerometer counts at +-2 g):
@@ -53,7 +50,7 @@ class StillnessConfig(_Model):
     accel_sd_max_counts: float = Field(default=300.0, gt=0)
 
 
-class SupervisionConfig(_Model):
+class SupervisionConfig(Frozen):
     """How the agent reopens a failed device (an IMU or the Maestro port): it waits ``backoff_first_s``,
     doubling after each failed attempt up to ``backoff_max_s`` (station clock), and after
     ``reopen_attempts`` failed attempts in a row it gives up: the station command then exits with its
@@ -64,7 +61,7 @@ class SupervisionConfig(_Model):
     backoff_max_s: float = Field(default=10.0, gt=0)
 
 
-class StationConfig(_Model):
+class StationConfig(Frozen):
     station: str
     line: str = "line"
     bus: BusConfig = BusConfig(connect=["tcp/127.0.0.1:7447"])

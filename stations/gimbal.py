@@ -10,9 +10,10 @@ from __future__ import annotations
 import threading
 from collections.abc import Callable
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 
 from shared.errors import DeviceError, LinecalError
+from shared.frozen import Frozen
 from shared.wire.messages import Pose
 from stations.clock import Clock
 from stations.maestro.driver import ServoController
@@ -28,7 +29,7 @@ class AngleOutOfRangeError(LinecalError):
 MAX_PULSE_US = 0x3FFF / 4
 
 
-class AxisConfig(BaseModel):
+class AxisConfig(Frozen):
     """One servo axis: the Maestro pulse range and the angles at its two ends, mapped linearly.
 
     ``min_deg`` is the angle at ``min_us`` and ``max_deg`` the angle at ``max_us``. An axis whose angle
@@ -36,7 +37,6 @@ class AxisConfig(BaseModel):
     e.g. ``min_deg = 180, max_deg = -180``; its range is still ``-180..180`` deg (``low_deg..high_deg``).
     """
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
     channel: int = Field(ge=0, le=23)
     min_us: float = Field(gt=0, le=MAX_PULSE_US)
     max_us: float = Field(gt=0, le=MAX_PULSE_US)
@@ -93,10 +93,9 @@ def _hs785(channel: int) -> AxisConfig:
     return AxisConfig(channel=channel, min_us=1248, max_us=1744, min_deg=-180, max_deg=180, speed=6)
 
 
-class GimbalConfig(BaseModel):
+class GimbalConfig(Frozen):
     """Defaults: the report's gimbal (pan ch 0, roll ch 1 on HS-785HB; tilt ch 2 on HS-645MG)."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
     pan: AxisConfig = _hs785(0)
     roll: AxisConfig = _hs785(1)
     # HS-645MG, about 0.7 s per 180 deg: speed 100 ramps the pulse at 220 deg/s

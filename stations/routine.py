@@ -30,10 +30,11 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 
 from shared.errors import ConfigError, LinecalError
 from shared.fileconfig import describe_validation_error
+from shared.frozen import Frozen
 from shared.kinematics import mounting_matrix, pose_angle_deg, rot_x, rot_z, sensor_to_world
 from shared.sensor_model import FloatArray
 from shared.wire.messages import Pose
@@ -41,11 +42,7 @@ from stations.gimbal import AXIS_NAMES, AngleOutOfRangeError, GimbalConfig
 from stations.gimbal_travel import speed_dps
 
 
-class _Model(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-
-class Span(_Model):
+class Span(Frozen):
     """``start:step:stop`` inclusive, as in the report's ``-180 : 45 : 180``."""
 
     start: float
@@ -60,7 +57,7 @@ class Span(_Model):
 Angles = list[float] | Span
 
 
-class GridStep(_Model):
+class GridStep(Frozen):
     kind: Literal["grid"] = "grid"
     pan_deg: Angles = [0.0]
     roll_deg: Angles = Span(start=-180, stop=180, step=45)
@@ -75,7 +72,7 @@ class GridStep(_Model):
                 for p in vals(self.pan_deg) for r in vals(self.roll_deg) for t in vals(self.tilt_deg)]
 
 
-class PosesStep(_Model):
+class PosesStep(Frozen):
     """Static poses in the order given, ``[pan, roll, tilt]`` in degrees each."""
 
     kind: Literal["poses"] = "poses"
@@ -100,7 +97,7 @@ class PosesStep(_Model):
         return [Pose(pan_deg=p, roll_deg=r, tilt_deg=t) for p, r, t in self.poses_deg]
 
 
-class RotationStep(_Model):
+class RotationStep(Frozen):
     kind: Literal["rotation"] = "rotation"
     #: The sensor axis this rotation turns about (with the default mounting: roll x, tilt y, pan z).
     axis: Literal["x", "y", "z"]
@@ -122,7 +119,7 @@ class RotationStep(_Model):
         return self.pose.model_copy(update={f"{self.gimbal_axis}_deg": self.end_deg})
 
 
-class SettleDetection(_Model):
+class SettleDetection(Frozen):
     """A move is settled when every slot's raw gyro is still (see the module docstring)."""
 
     #: Largest standard deviation of the raw gyro over ``window_s``, any axis, deg/s.
@@ -134,7 +131,7 @@ class SettleDetection(_Model):
     gyro_dps_per_count: float | None = Field(default=None, gt=0)
 
 
-class VerifyPhase(_Model):
+class VerifyPhase(Frozen):
     """The routine's last phase: once the solver's fit of the run is back, the station writes it into each
     unit (the product's ``[writer]``; without one the calibration is applied on the line) and reads the
     calibrated output at poses the fit did not use, ``dwell_s`` each. Each pose differs from the one before
@@ -180,7 +177,7 @@ Step = Annotated[GridStep | PosesStep | RotationStep, Field(discriminator="kind"
 _NEW_STEP_DEFAULTS: dict[str, object] = {"speed": None, "still_as_static": False}
 
 
-class Routine(_Model):
+class Routine(Frozen):
     name: str = "madgwick-2010"
     description: str = ""
     steps: list[Step] = Field(min_length=1)
@@ -287,7 +284,7 @@ def quantised_turn(step: RotationStep, gimbal: GimbalConfig) -> tuple[float, flo
     return rotation_sign(step, gimbal.mounting_deg) * span, abs(span)
 
 
-class RoutineCheck(_Model):
+class RoutineCheck(Frozen):
     poses: int
     rotations: int
     segments: int
@@ -424,7 +421,7 @@ def rotation_axis_world(step: RotationStep) -> FloatArray:
     return np.asarray(axis, dtype=float)
 
 
-class SensorNoise(_Model):
+class SensorNoise(Frozen):
     """White noise per sample of the station's units (output units) and their sample rate, for the
     prediction of a routine's accuracy; the defaults are the simulated units' (``stations/sim/truth.py``)."""
 

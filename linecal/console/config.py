@@ -7,16 +7,16 @@ import ipaddress
 import socket
 from pathlib import Path
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 
 from shared.bus import BusConfig
 from shared.errors import ConfigError
 from shared.fileconfig import load_toml
+from shared.frozen import Frozen
 from shared.wire.keys import check_chunk
 
 
-class ConsoleConfig(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
+class ConsoleConfig(Frozen):
     line: str
     #: Address and port the web server binds; a non-loopback host needs ``token`` or ``user``/``password``.
     host: str = "127.0.0.1"

@@ -34,11 +34,12 @@ from pathlib import Path
 from typing import Any
 
 import zenoh
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import Field, ValidationError
 
 from services.results.store import PLOTS_PENDING, ResultStore, StoreClosedError, StoreWriteError, draw_plots
 from shared.bus import BusConfig
 from shared.errors import DataError
+from shared.frozen import Frozen
 from shared.serials import check_serial
 from shared.wire.keys import LineKeys
 from shared.wire.messages import ENCODING_JSON
@@ -50,8 +51,7 @@ log = logging.getLogger("linecal.results")
 LOOKUP_QUEUE = 64
 
 
-class ResultsConfig(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
+class ResultsConfig(Frozen):
     line: str = "line"
     out: Path = Path("linecal-results")
     bus: BusConfig = BusConfig(connect=["tcp/127.0.0.1:7447"])

@@ -14,9 +14,10 @@ from __future__ import annotations
 import struct
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import Field, ValidationError
 
 from shared.errors import DataError
+from shared.frozen import Frozen
 
 ENCODING = "application/x-linecal-samples; v=1"
 MAGIC = b"LCS1"
@@ -24,8 +25,7 @@ COLUMNS = ("ax", "ay", "az", "gx", "gy", "gz", "mx", "my", "mz")
 _HEAD = struct.Struct("<4sI")
 
 
-class SampleBlockHeader(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
+class SampleBlockHeader(Frozen):
     station: str
     run_id: str
     slot: int = Field(ge=0)

@@ -13,8 +13,9 @@ import binascii
 import struct
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
+from shared.frozen import Frozen
 from stations.imu.base import (
     MAX_REPLY_BYTES,
     REPLY_START,
@@ -31,8 +32,7 @@ PAYLOAD = struct.Struct("<I9h")
 FRAME_BYTES = len(HEADER) + PAYLOAD.size + 2
 
 
-class FrameFormat(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
+class FrameFormat(Frozen):
     kind: Literal["framed"] = "framed"
     rate_hz: float = Field(default=256.0, gt=0)
     baudrate: int = 921600

@@ -11,18 +11,18 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 
+from shared.frozen import Frozen
 from stations.imu.base import N_VALUES, REPLY_START, AdapterStats, RawBlock, ReplyStore, SeqUnwrapper
 from stations.imu.port import SerialImu
 
 VALUE_COLUMNS = ("ax", "ay", "az", "gx", "gy", "gz", "mx", "my", "mz")
 
 
-class LineFormat(BaseModel):
+class LineFormat(Frozen):
     """Column order names each field: the nine values, optional ``seq`` and ``tag``, ``_`` to skip."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
     kind: Literal["line"] = "line"
     delimiter: str = ","
     columns: tuple[str, ...] = ("tag", "seq", *VALUE_COLUMNS)
