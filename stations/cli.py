@@ -101,12 +101,8 @@ def register(sub: Any) -> None:
 
 def _run_station(args: argparse.Namespace) -> int:
     from shared.batch import parse_serial_args
-    from stations.agent import new_run_id
-    from stations.batch_file import BatchFile
-    from stations.commands import QueuedBatch, StationCommands
     from stations.config import load_station
-    from stations.filing import wait_filed
-    from stations.runner import build_station
+    from stations.operation import Batches, operate
     from stations.simserve import with_state_dir
 
     config = load_station(args.config)
@@ -130,61 +126,15 @@ def _run_station(args: argparse.Namespace) -> int:
         config = with_state_dir(config, args.state_dir)
     if args.connect:
         config = config.model_copy(update={"bus": config.bus.model_copy(update={"connect": args.connect})})
-    station = build_station(config)
-    try:
-        # always declared: abort, home and jog work on every station; start only with --commands
-        commands = StationCommands(station, accept_start=args.commands, not_started=(
-            f"station {config.station} does not take start commands: it was started without --commands (its "
-            f"batches come from {'--serials-file' if args.serials_file else '--serial or the simulator'})"))
-    except BaseException:
-        station.close()
-        raise
-    failures = 0
-    stopped_by: list[str] = []
-
-    def on_signal(name: str) -> None:  # systemd stop or Ctrl-C: end cleanly, reason on the bus
-        stopped_by.append(name)
-        commands.interrupt()
-        station.agent.shutdown(f"the station was stopped ({name})")
-
-    def on_lost() -> None:  # a device stayed down: end the batch wait too
-        stop.set()
-        commands.interrupt()
-
-    stop = stop_on_signals(on_signal)
-    station.agent.on_lost = on_lost
-    watch = BatchFile(args.serials_file, slots) if args.serials_file else None
-    waits = " or ".join(([f"{args.serials_file} (lines SLOT=SERIAL)"] if watch else [])
-                        + ([f"a start command on {commands.key}"] if args.commands else []))
-    try:
-        i = 0
-        while (args.runs == 0 or i < args.runs) and not stop.is_set():
-            if waits:
-                log.info("waiting for the next batch of units: %s", waits)
-                batch = commands.next_batch(stop, watch)
-                if batch is None:
-                    break
-            else:
-                batch = QueuedBatch(serials, new_run_id(config.station), "command line")
-                commands.claim(batch)  # start commands are refused here: nothing else can hold the station
-            if stop.is_set():
-                break
-            outcome = commands.run(i, batch)
-            if stop.is_set():
-                break  # aborted on request or the agent gave up: not a failed batch
-            failures += not (outcome.completed and wait_filed(station, outcome.run_id, args.report_timeout_s))
-            i += 1
-    finally:
-        commands.close()
-        station.close()
-    if station.agent.lost.is_set() and not stopped_by:
+    done = operate(config, Batches(serials, args.serials_file, args.commands), args.runs, args.report_timeout_s)
+    if done.lost_reason is not None and done.stopped_by is None:
         log.error("exiting with code %d so that the station is started afresh: %s", EXIT_DEVICES_LOST,
-                  station.agent.lost_reason)
+                  done.lost_reason)
         return EXIT_DEVICES_LOST
-    if stopped_by:
-        log.info("stopping (%s)", stopped_by[0])
-        return 130 if stopped_by[0] == "SIGINT" else 0
-    return 1 if failures else 0
+    if done.stopped_by is not None:
+        log.info("stopping (%s)", done.stopped_by)
+        return 130 if done.stopped_by == "SIGINT" else 0
+    return 1 if done.failures else 0
 
 
 def _run_command(args: argparse.Namespace) -> int:
