@@ -64,7 +64,8 @@ def _module_fixture_group(item: pytest.Item) -> str | None:
     callspec = getattr(item, "callspec", None)
     params = callspec.indices if callspec is not None else {}
     chosen = [f"{name}={params[name]}" for name in shared if name in params]
-    return item.nodeid.split("::")[0] + (f"[{','.join(chosen)}]" if chosen else "")
+    # no brackets in a group name: xdist takes a name ending in "]" for a test's parameters
+    return item.nodeid.split("::")[0] + "".join(f":{c}" for c in chosen)
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

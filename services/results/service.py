@@ -36,7 +36,8 @@ from typing import Any
 import zenoh
 from pydantic import Field, ValidationError
 
-from services.results.store import PLOTS_PENDING, ResultStore, StoreClosedError, StoreWriteError, draw_plots
+from services.results.store import ResultStore, StoreClosedError, StoreWriteError, draw_plots
+from services.results.unit_folder import UnitFolder
 from shared.bus import BusConfig
 from shared.errors import DataError
 from shared.frozen import Frozen
@@ -328,7 +329,7 @@ class ResultsService:
                 self.counters["plot_errors"] += 1
                 log.error("plots of %s failed, the record stays without them: %s", path, exc)
                 with suppress(OSError):
-                    (path / PLOTS_PENDING).unlink()
+                    UnitFolder(path).give_up_plots()
         with self._plot_cv:
             self._plotting.discard(path)
             self._plot_cv.notify_all()

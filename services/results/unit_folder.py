@@ -105,5 +105,9 @@ class UnitFolder:
 
     def drawn(self) -> None:
         """The plots are filed: the pending mark goes."""
-        (self.path / PLOTS_PENDING).unlink(missing_ok=True)
+        self.give_up_plots()
         fsync_dir(self.path)
+
+    def give_up_plots(self) -> None:
+        """No plots will be drawn (they failed): the folder stops waiting for them."""
+        (self.path / PLOTS_PENDING).unlink(missing_ok=True)
