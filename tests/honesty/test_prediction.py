@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from linecal.routine_check import routine_report
+from linecal.routine_check import routine_prediction
 from services.calibration.design import Nominal
 from shared.product import load_product
 from stations.config import load_station
@@ -51,7 +51,7 @@ def test_routine_check_predicts_the_records_budget(world: World, sensor: str, pa
     spread = UnitSpread()
     nominal = replace(Nominal.from_limits(product.limits()), accel_bias=(spread.accel_bias_sd_mps2,) * 3,
                       mag_bias=(spread.mag_bias_sd,) * 3)
-    report = routine_report(default_routine(), station.gimbal, station.noise, None, product, 2, nominal=nominal)
+    report = routine_prediction(default_routine(), station.gimbal, station.noise, None, product, 2, nominal=nominal)
     predicted = np.asarray(report["predicted_u"][sensor]["gain_rel" if part == "gain" else "bias"], dtype=float)
     stated = _stated(world, sensor, part)
     ratio = stated / predicted
