@@ -23,11 +23,12 @@ from shared.unit_dataset import UnitDataset
 # -- tiers ----------------------------------------------------------------------------------------------------
 #: The tiers, cheapest first; a test is in the highest one it reaches.
 TIERS = ("unit", "bus", "process", "browser", "faults")
-#: A test that requests one of these fixtures (directly or through another fixture) talks over a real bus.
-BUS_FIXTURES = frozenset({"router", "client", "make_line"})
+#: A test that requests one of these fixtures (directly or through another fixture) talks over a real bus
+#: (``demo_unit`` runs a unit through the in-process line).
+BUS_FIXTURES = frozenset({"router", "client", "make_line", "demo_unit"})
 #: A test module that uses one of these names starts real sessions (bus) or other processes (process) itself.
 _MODULE_NAMES = {"process": ("subprocess", "Proc"),
-                 "bus": ("zenoh", "free_port", "open_session", "InProcessLine", "build_station")}
+                 "bus": ("zenoh", "free_port", "open_session", "InProcessLine", "build_station", "run_demo_unit")}
 #: Tests of these tiers run on one xdist worker, one after the other: each drives a line in real time, and two
 #: of them side by side on two cores stretch each other's segments.
 REALTIME_GROUP = "realtime"
