@@ -23,9 +23,9 @@ def _check_against_truth(results: Path, truth_file: Path, station: str) -> None:
             cal = getattr(rec, kind)
             assert isinstance(cal, SensorCalibration)
             true_gain = np.diag(np.array(truth[str(rec.slot)][kind]["gain"]))
-            # the simulated servos turn 180 +- up to 0.38 deg (pot non-linearity): up to 0.21 % in a gyro gain
-            rtol = 3e-3 if kind == "gyro" else 2e-3
-            np.testing.assert_allclose(np.array(cal.gain, dtype=float), true_gain, rtol=rtol)
+            # eq. 7 with the angle the gimbal really turned (its servos turn 180 +- up to 0.38 deg)
+            rtol = 1e-3 if kind == "gyro" else 2e-3
+            np.testing.assert_allclose(np.array(cal.gain_diagonal(), dtype=float), true_gain, rtol=rtol)
 
 
 def test_router_services_and_two_stations_as_processes(tmp_path: Path) -> None:
