@@ -53,6 +53,8 @@ def _rounding(J: FloatArray, along: FloatArray, raw: FloatArray, quiet: np.ndarr
     """``J^T cov(dr) J`` of the ADC step kept in the means of quiet axes: a pose visited again (the grid's
     poses along one axis, whatever the roll) rounds the same way, so its rounding is shared, not averaged."""
     out = np.zeros((J.shape[1], J.shape[1]))
+    if not np.any(quiet):  # the usual case: noise dithers every axis
+        return out
     groups: dict[tuple[float, ...], list[int]] = {}
     for i, row in enumerate(np.round(raw)):
         groups.setdefault(tuple(row.tolist()), []).append(i)

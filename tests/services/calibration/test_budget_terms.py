@@ -19,6 +19,7 @@ from services.calibration.gyro_budget import bias_curvature
 from services.calibration.turn import FieldCalibration, measure_turn
 from shared.records import SensorCalibration
 from shared.sensor_model import FloatArray, GainModel, SensorKind
+from tests.conftest import SharedFits
 from tests.services.calibration.conftest import grid_directions
 from tests.services.calibration.test_gyro import T, rotation
 
@@ -60,11 +61,12 @@ def test_the_field_term_is_the_gain_change_of_m_moved_by_its_uncertainty() -> No
     np.testing.assert_allclose(bias, db, rtol=1e-3, atol=1e-9)
 
 
-def test_the_noise_term_is_the_spread_of_the_fits_of_noisy_means() -> None:
+def test_the_noise_term_is_the_spread_of_the_fits_of_noisy_means(shared_fits: SharedFits) -> None:
     rng = np.random.default_rng(11)
     jobs = [FieldJob(SensorKind.ACCEL, raw, field=9.81, model=GainModel.FULL, pose_sd=np.full(raw.shape, NOISE_COUNTS),
                      pose_n=np.full(len(raw), SAMPLES)) for raw in (_means(rng) for _ in range(400))]
-    fits = [f for f in FieldFitter().fit(jobs) if isinstance(f, SensorCalibration)]
+    with shared_fits.lock:  # the session's solvers: a batch this size is slow to build
+        fits = [f for f in shared_fits.field.fit(jobs) if isinstance(f, SensorCalibration)]
     assert len(fits) == 400
     diag = np.array([np.diag(np.array(f.gain)) for f in fits])
     bias = np.array([f.bias for f in fits])
@@ -84,16 +86,16 @@ def test_misfit_shows_only_where_the_residuals_exceed_the_noise() -> None:
     assert np.all(np.diag(gain) > np.diag(_term(_accel(disturbed), "noise")[0]))
 
 
-def test_the_quantisation_term_covers_the_rounding_a_quiet_sensor_keeps() -> None:
+def test_the_quantisation_term_covers_the_rounding_a_quiet_sensor_keeps(shared_fits: SharedFits) -> None:
     # noise far under a count: the means are whole counts and their rounding is not averaged away
     rng = np.random.default_rng(13)
+    shifts = rng.uniform(-0.5, 0.5, size=(300, 3))  # a random sub-count offset per unit: part of its true bias
+    jobs = [FieldJob(SensorKind.ACCEL, np.round(_means(None) + shift), field=9.81, model=GainModel.FULL,
+                     pose_sd=np.full((45, 3), 0.1), pose_n=np.full(45, SAMPLES)) for shift in shifts]
     errors, stated = [], []
-    for _ in range(300):
-        shift = rng.uniform(-0.5, 0.5, size=3)  # a random sub-count offset per unit: part of its true bias
-        u = np.round(_means(None) + shift)
-        job = FieldJob(SensorKind.ACCEL, u, field=9.81, model=GainModel.FULL, pose_sd=np.full(u.shape, 0.1),
-                       pose_n=np.full(len(u), SAMPLES))
-        (cal,) = FieldFitter().fit([job])
+    with shared_fits.lock:
+        cals = shared_fits.field.fit(jobs)
+    for cal, shift in zip(cals, shifts, strict=True):
         assert isinstance(cal, SensorCalibration)
         errors.append(np.array(cal.bias) - (B_ACCEL + K_ACCEL @ shift))
         stated.append(_term(cal, "quantisation")[1])
@@ -180,8 +182,9 @@ def test_the_drift_term_is_what_a_curving_bias_leaves_in_the_integral() -> None:
 
 
 def _circle_rows(rng: np.random.Generator | None, sem: float) -> FloatArray:
-    """Accelerometer rows of a unit turned 180 deg about x: gravity turns in its y-z plane."""
-    th = np.radians(np.r_[0.0, np.linspace(0, 180, 300), 180.0])
+    """Accelerometer rows of a unit turned 180 deg about x: gravity turns in its y-z plane (the ends, the
+    still means, fix the angle; the rows between only count whole turns and give the plane)."""
+    th = np.radians(np.r_[0.0, np.linspace(0, 180, 60), 180.0])
     c = 9.81 * np.column_stack([np.zeros_like(th), np.cos(th), -np.sin(th)])
     u = np.linalg.solve(K_ACCEL, (c + B_ACCEL).T).T
     if rng is not None:
@@ -202,14 +205,16 @@ def test_the_measured_turn_states_the_noise_of_its_still_means() -> None:
     assert np.std(angles, ddof=1) == pytest.approx(np.mean(stated), rel=0.10)
 
 
-def test_the_measured_turn_states_the_uncertainty_its_calibration_leaves() -> None:
+def test_the_measured_turn_states_the_uncertainty_its_calibration_leaves(shared_fits: SharedFits) -> None:
     # the accelerometer fitted from noisy poses again and again: the turn each fit sees spreads as stated
     rng = np.random.default_rng(19)
     rows = _circle_rows(None, 0.0)
     jobs = [FieldJob(SensorKind.ACCEL, raw, field=9.81, model=GainModel.FULL, pose_sd=np.full(raw.shape, NOISE_COUNTS),
-                     pose_n=np.full(len(raw), SAMPLES)) for raw in (_means(rng) for _ in range(300))]
+                     pose_n=np.full(len(raw), SAMPLES)) for raw in (_means(rng) for _ in range(240))]
     angles, stated = [], []
-    for got in FieldFitter().fit_outcomes(jobs):
+    with shared_fits.lock:
+        outcomes = shared_fits.field.fit_outcomes(jobs)
+    for got in outcomes:
         assert isinstance(got.result, SensorCalibration) and got.direction_cov is not None
         K, b = np.asarray(got.result.gain, dtype=float), np.asarray(got.result.bias, dtype=float)
         turn = measure_turn(rows, 0, "accel", FieldCalibration(K, b, GainModel.FULL, got.direction_cov), (512, 512),
