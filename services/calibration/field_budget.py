@@ -41,12 +41,12 @@ def _dK_db(dtheta: FloatArray, model: GainModel) -> tuple[FloatArray, FloatArray
 
 
 def _term_of_covariance(name: str, detail: str, cov: FloatArray, model: GainModel) -> Term:
-    """A term from a parameter covariance: its eigenvectors are independent perturbations."""
+    """A term from a parameter covariance: each parameter's standard deviation (its eigenvectors would be
+    the independent perturbations; their squares sum to the diagonal)."""
     if not np.all(np.isfinite(cov)):
         return Term.unknown(name, detail)
-    lam, V = np.linalg.eigh((cov + cov.T) / 2)
-    pert = [_dK_db(V[:, k] * np.sqrt(max(lam[k], 0.0)), model) for k in range(len(lam))]
-    return Term.from_perturbations(name, detail, [p[0] for p in pert], [p[1] for p in pert])
+    gain_sd, bias_sd = _dK_db(np.sqrt(np.clip(np.diag(cov), 0.0, None)), model)
+    return Term(name, detail, np.abs(gain_sd), np.abs(bias_sd))
 
 
 def _rounding(J: FloatArray, along: FloatArray, raw: FloatArray, quiet: np.ndarray) -> FloatArray:
