@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import signal
 import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -28,6 +29,10 @@ def test_a_dead_batch_thread_withdraws_the_solver_and_says_why(client: Callable[
         solver.on_fatal(told.set)
         solver._ready.put(object())  # type: ignore[arg-type]  # a bug: not a run; the batch thread dies on it
         assert told.wait(30) and "batch thread died" in solver.fatal_reason
+        # the token's withdrawal reaches the router a moment after the undeclare: ask again until it has
+        deadline = time.monotonic() + 20
+        while _solvers_alive(watcher) and time.monotonic() < deadline:
+            pass
         assert _solvers_alive(watcher) == []  # the other solvers may take its runs over now
         assert solver.status()["fatal"] == solver.fatal_reason
         late = threading.Event()
