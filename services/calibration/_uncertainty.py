@@ -1,8 +1,5 @@
-"""Parameter standard deviations from the Jacobian at the optimum: ``cov = s^2 (J^T J)^-1``.
-
-``s^2 = sum r_i^2 / (n - p)`` is the residual variance; with no spare degree of freedom the uncertainty
-is unknown and reported as NaN rather than as a misleading zero. Batched over units, weighted by sample.
-"""
+"""Eq. 5's residuals and their Jacobian at the optimum, batched over units: what the uncertainty budget
+(``field_budget.py``) and the routine's prediction (``design.py``) push the noise through."""
 
 from __future__ import annotations
 
@@ -27,16 +24,3 @@ def field_jacobian(raw: FloatArray, K: FloatArray, b: FloatArray, model: GainMod
             cols.append(-(n[..., a] * raw[..., c2] + n[..., c2] * raw[..., a]))
     cols.extend(n[..., a] for a in range(3))
     return np.stack(cols, axis=-1)
-
-
-def parameter_std(J: FloatArray, residuals: FloatArray, weights: FloatArray) -> FloatArray:
-    """Standard deviation of every parameter, (B, p); NaN where ``n <= p``."""
-    p = J.shape[-1]
-    n = weights.sum(axis=1)
-    dof = n - p
-    s2 = np.einsum("bn,bn->b", weights, residuals**2) / np.where(dof > 0, dof, 1)
-    info = np.einsum("bnp,bn,bnq->bpq", J, weights, J)
-    cov = s2[:, None, None] * np.linalg.pinv(info)
-    std = np.sqrt(np.clip(np.diagonal(cov, axis1=1, axis2=2), 0.0, None))
-    std[dof <= 0] = np.nan
-    return np.asarray(std, dtype=float)

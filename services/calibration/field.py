@@ -22,6 +22,7 @@ import numpy as np
 from services.calibration._checks import check_pose_count, check_samples, excitation, unexcited
 from services.calibration._ellipsoid import ellipsoid_guess
 from services.calibration._stacked import StackedSolver
+from services.calibration._theta import OFF_DIAGONAL, gains_of, theta_of
 from services.calibration._uncertainty import field_jacobian, field_residuals
 from services.calibration.budget import record_std, record_terms
 from services.calibration.field_budget import field_budget
@@ -38,7 +39,6 @@ from shared.sensor_model import (
 )
 
 N_PARAMS = {GainModel.DIAGONAL: 6, GainModel.FULL: 9}
-_OFF_DIAGONAL = ((0, 1), (0, 2), (1, 2))
 #: Largest factor by which a fitted gain may differ from the closed-form guess before it is degenerate.
 MAX_GAIN_MOVE = 5.0
 
@@ -98,24 +98,6 @@ def gain_matrix(theta: ca.SX, model: GainModel) -> ca.SX:
     )
 
 
-def _gains_np(theta: FloatArray, model: GainModel) -> FloatArray:
-    """(B, p) parameters -> (B, 3, 3) gain matrices."""
-    K = np.zeros((theta.shape[0], 3, 3))
-    K[:, [0, 1, 2], [0, 1, 2]] = theta[:, :3]
-    if model is GainModel.FULL:
-        for col, (i, j) in enumerate(_OFF_DIAGONAL, start=3):
-            K[:, i, j] = K[:, j, i] = theta[:, col]
-    return K
-
-
-def _theta_np(K: FloatArray, b: FloatArray, model: GainModel) -> FloatArray:
-    parts = [K[:, [0, 1, 2], [0, 1, 2]]]
-    if model is GainModel.FULL:
-        parts.append(np.stack([K[:, i, j] for i, j in _OFF_DIAGONAL], axis=1))
-    parts.append(b)
-    return np.concatenate(parts, axis=1)
-
-
 def field_objective(model: GainModel, n_poses: int) -> ca.Function:
     """Eq. 6 for one unit in normalised variables; parameters are the scaled poses and their weights."""
     n_theta = N_PARAMS[model]
@@ -137,7 +119,7 @@ def normalise(
     s = np.median(np.linalg.norm(raw - u0[:, None, :], axis=-1), axis=1)
     v = (raw - u0[:, None, :]) / s[:, None, None]
     params = np.concatenate([v.transpose(0, 2, 1).reshape(len(v), -1), w], axis=1)
-    theta0 = _theta_np(K0 * (s / m)[:, None, None], (b0 - np.einsum("bij,bj->bi", K0, u0)) / m[:, None], model)
+    theta0 = theta_of(K0 * (s / m)[:, None, None], (b0 - np.einsum("bij,bj->bi", K0, u0)) / m[:, None], model)
     f64 = np.float64
     return theta0.astype(f64), params.astype(f64), (m.astype(f64), np.asarray(s, dtype=f64), u0.astype(f64))
 
@@ -147,7 +129,7 @@ def denormalise(
 ) -> tuple[FloatArray, FloatArray]:
     """``K`` (B, 3, 3) and ``b`` (B, 3) in physical units from normalised parameters."""
     m, s, u0 = scaling
-    K = _gains_np(theta, model) * (m / s)[:, None, None]
+    K = gains_of(theta, model) * (m / s)[:, None, None]
     return K, np.asarray(m[:, None] * theta[:, -3:] + np.einsum("bij,bj->bi", K, u0), dtype=float)
 
 
@@ -318,7 +300,7 @@ def unexcited_cross_axis(J: FloatArray, model: GainModel, what: str) -> str | No
     worst = 3 + int(np.argmax(inflation[3:6]))
     if inflation[worst] <= MAX_CROSS_AXIS_INFLATION:
         return None
-    i, j = _OFF_DIAGONAL[worst - 3]
+    i, j = OFF_DIAGONAL[worst - 3]
     return (f"{what}: the poses do not excite the cross-axis term K_{'xyz'[i]}{'xyz'[j]} of the full model (its "
             f"variance is {inflation[worst]:.0f}x that of a balanced design, over {MAX_CROSS_AXIS_INFLATION:g}): "
             f"it needs poses with the field between the {'xyz'[i]} and {'xyz'[j]} axes. Add such poses (the "

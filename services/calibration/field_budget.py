@@ -25,19 +25,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from services.calibration._theta import gains_of
 from services.calibration.budget import Term, chi2_upper, student_inflation
 from shared.sensor_model import FloatArray, GainModel
 
-_OFF_DIAGONAL = ((0, 1), (0, 2), (1, 2))
-
 
 def _dK_db(dtheta: FloatArray, model: GainModel) -> tuple[FloatArray, FloatArray]:
-    """A parameter perturbation (theta order: diagonal gains, off-diagonal gains, bias) as ``dK``, ``db``."""
-    dK = np.diag(dtheta[:3])
-    if model is GainModel.FULL:
-        for col, (i, j) in enumerate(_OFF_DIAGONAL, start=3):
-            dK[i, j] = dK[j, i] = dtheta[col]
-    return dK, dtheta[-3:]
+    """A parameter perturbation (``_theta``'s order) as ``dK``, ``db``."""
+    return gains_of(dtheta[None], model)[0], dtheta[-3:]
 
 
 def _term_of_covariance(name: str, detail: str, cov: FloatArray, model: GainModel) -> Term:

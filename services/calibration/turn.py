@@ -28,13 +28,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from services.calibration._theta import gains_of, theta_of
 from shared.sensor_model import FloatArray, GainModel
 
 #: The two sensor axes spanning the plane perpendicular to each rotation axis, right-handed.
 PLANE = {0: (1, 2), 1: (2, 0), 2: (0, 1)}
 #: Smallest share of a field perpendicular to the rotation axis for each sensor to measure the turn.
 MIN_SHARE = {"accel": 0.5, "mag": 0.2}
-_OFF_DIAGONAL = ((0, 1), (0, 2), (1, 2))
 
 
 @dataclass(frozen=True)
@@ -48,19 +48,10 @@ class FieldCalibration:
     cov: FloatArray | None = None
 
     def theta(self) -> FloatArray:
-        parts = [np.diag(self.K)]
-        if self.model is GainModel.FULL:
-            parts.append(np.array([self.K[i, j] for i, j in _OFF_DIAGONAL]))
-        parts.append(self.b)
-        return np.concatenate(parts)
+        return np.asarray(theta_of(self.K[None], self.b[None], self.model)[0], dtype=float)
 
     def with_theta(self, theta: FloatArray) -> tuple[FloatArray, FloatArray]:
-        K = np.diag(theta[:3]) if self.model is GainModel.DIAGONAL else self.K.copy()
-        if self.model is GainModel.FULL:
-            K[[0, 1, 2], [0, 1, 2]] = theta[:3]
-            for col, (i, j) in enumerate(_OFF_DIAGONAL, start=3):
-                K[i, j] = K[j, i] = theta[col]
-        return K, theta[-3:]
+        return gains_of(theta[None], self.model)[0], theta[-3:]
 
 
 @dataclass(frozen=True)
