@@ -98,7 +98,7 @@ class InProcessLine:
     settings, on solvers built before (default: the solver builds its own)."""
 
     def __init__(self, out: Path, line: str = "demo", fit: FitSettings | None = None, plots: bool = True,
-                 results: bool = True, batch_window_s: float = 0.5, grace_s: float = 3.0,
+                 results: bool = True, batch_window_s: float = 0.0, grace_s: float = 3.0,
                  serve: bool = False, endpoint: str | None = None,
                  fitter_for: Callable[[FitSettings], BatchFitter] | None = None) -> None:
         self.line = line

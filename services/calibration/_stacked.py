@@ -7,7 +7,10 @@ for the routine's 45 poses this beats a re-used one-unit solver (also mapped on 
 Ipopt's fixed cost per call (~300 us) is paid once per batch. For large problems (hundreds of poses)
 the stacked NLP is slow to build, and one unit's solver run over the batch on two threads wins.
 Batch sizes are rounded up to powers of two (padding repeats the first unit) so a service sees only a
-handful of shapes.
+handful of shapes, and batches beyond ``max_batch`` (8) are solved in chunks of it: a stacked NLP's build
+grows with its size (0.6 s for all four shapes up to 8 units at 45 poses, 5.8 s up to 64) while its solve
+per unit hardly shrinks beyond 8, so every shape is built at start-up (``warm``) and none on a run's
+critical path.
 
 A stacked NLP couples its units through the common convergence test, so every unit's own gradient is
 checked afterwards and a unit that did not converge is solved again alone.
@@ -38,8 +41,9 @@ from shared.sensor_model import FloatArray
 _CONVERGED = {"Solve_Succeeded", "Solved_To_Acceptable_Level", "Search_Direction_Becomes_Too_Small"}
 
 
-#: Largest batch (parameters x units) built as one stacked NLP; larger ones run a one-unit solver per unit.
-_SX_LIMIT = 50_000
+#: Largest chunk (parameters x units) built as one stacked NLP; beyond it (8 units of more than about 150
+#: poses) one unit's solver runs over the batch on two threads instead.
+_SX_LIMIT = 5_000
 #: Threads (each with its own one-unit solver) for large batches: the line server's two cores.
 _THREADS = 2
 
@@ -81,7 +85,7 @@ class StackedSolver:
     last call, so concurrent calls would mix up the units' figures."""
 
     def __init__(self, objective: ca.Function, *, tol: float = 1e-10, grad_tol: float = 1e-7,
-                 max_batch: int = 128, max_iter: int = 200) -> None:
+                 max_batch: int = 8, max_iter: int = 200) -> None:
         self._f = objective
         self.n_theta = objective.size1_in(0)
         self.n_param = objective.size1_in(1)
@@ -138,12 +142,15 @@ class StackedSolver:
         return self._unit_solvers
 
     def warm(self, batch: int) -> None:
-        """Build the solver for this batch size now (start-up), not on the first job."""
-        size = _bucket(min(batch, self._max_batch))
-        if self._per_unit(size):
+        """Build now (start-up), not on the first job, every solver a batch of up to ``batch`` units uses:
+        each power-of-two size up to it (a smaller batch, or a chunk's remainder, pads to one of them)."""
+        top = _bucket(min(batch, self._max_batch))
+        if self._per_unit(top):
             self._units()
-        else:
+        size = 1
+        while size <= top and not self._per_unit(size):
             self._solver(size)
+            size *= 2
 
     def solve(self, theta0: FloatArray, params: FloatArray) -> StackedSolution:
         """Solve every row of ``params`` starting from the matching row of ``theta0``."""

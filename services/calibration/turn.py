@@ -73,47 +73,62 @@ class MeasuredTurn:
         return float(np.hypot(self.noise_sd_deg, self.calibration_sd_deg))
 
 
-def _turned_deg(c: FloatArray, n: FloatArray) -> float:
+def _turned_deg(c: FloatArray, n: FloatArray) -> FloatArray:
     """Angle (deg) the sensor turned about the unit axis ``n``: a fixed field seen from a sensor turning by
     +theta turns by -theta in its frame. The field's part along the axis stays put, so the angle is taken in
-    the plane perpendicular to ``n``; unwrapped along the rows, the ends are the still means."""
-    p = c - np.outer(c @ n, n)
-    e1 = p[0] / np.linalg.norm(p[0])
+    the plane perpendicular to ``n``; unwrapped along the rows, the ends are the still means. Many at once:
+    ``c`` (m, rows, 3) and ``n`` (m, 3) give (m,)."""
+    p = c - np.einsum("mri,mi->mr", c, n)[..., None] * n[:, None, :]
+    e1 = p[:, 0] / np.linalg.norm(p[:, 0], axis=1, keepdims=True)
     e2 = np.cross(n, e1)
-    phi = np.unwrap(np.arctan2(p @ e2, p @ e1))
-    return float(-np.degrees(phi[-1] - phi[0]))
+    phi = np.unwrap(np.arctan2(np.einsum("mri,mi->mr", p, e2), np.einsum("mri,mi->mr", p, e1)), axis=1)
+    return np.asarray(-np.degrees(phi[:, -1] - phi[:, 0]), dtype=float)
+
+
+def _normals(c: FloatArray, axis: int) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The rotation axis as the normal of the plane through the calibrated rows (``c`` (m, rows, 3): m
+    traces at once, (m, 3)), and the singular values and directions of the centred rows, (m, 3) and
+    (m, 3, 3), for its covariance."""
+    centred = c - c.mean(axis=1, keepdims=True)
+    _, sing, vt = np.linalg.svd(centred, full_matrices=False)
+    n = vt[:, 2] * np.where(vt[:, 2, axis] >= 0, 1.0, -1.0)[:, None]
+    return n, sing, vt
 
 
 def _normal(c: FloatArray, axis: int) -> tuple[FloatArray, FloatArray]:
     """The rotation axis as the normal of the plane through the calibrated rows, and its direction's
     covariance (3x3): the rows' scatter off the plane over their spread along each in-plane direction (a
     half turn spreads less across its chord than along it, so the axis is less sure in that direction)."""
-    centred = c - c.mean(axis=0)
-    _, sing, vt = np.linalg.svd(centred, full_matrices=False)
-    n = vt[2] * (1.0 if vt[2][axis] >= 0 else -1.0)
+    n, sing, vt = _normals(c[None], axis)
     dof = max(len(c) - 3, 1)
-    out_sd = float(sing[2] / np.sqrt(dof))  # per-row scatter off the plane
+    out_sd = float(sing[0, 2] / np.sqrt(dof))  # per-row scatter off the plane
     cov = sum((out_sd / s) ** 2 * np.outer(v, v) if s > 0 else np.full((3, 3), np.inf)
-              for s, v in zip(sing[:2], vt[:2], strict=True))
-    return n, np.asarray(cov, dtype=float)
+              for s, v in zip(sing[0, :2], vt[0, :2], strict=True))
+    return n[0], np.asarray(cov, dtype=float)
 
 
 def _along(ends: FloatArray, axis: int) -> FloatArray:
-    """The axis of a rotation the field does not turn (it lies along it): the mean direction of its ends."""
-    d = ends / np.linalg.norm(ends, axis=1, keepdims=True)
-    n = d.mean(axis=0)
-    n = n / np.linalg.norm(n)
-    return np.asarray(n * (1.0 if n[axis] >= 0 else -1.0), dtype=float)
+    """The axis of a rotation the field does not turn (it lies along it): the mean direction of its ends,
+    ``ends`` (m, 2, 3) for m at once, (m, 3)."""
+    d = ends / np.linalg.norm(ends, axis=2, keepdims=True)
+    n = d.mean(axis=1)
+    n = n / np.linalg.norm(n, axis=1, keepdims=True)
+    return np.asarray(n * np.where(n[:, axis] >= 0, 1.0, -1.0)[:, None], dtype=float)
 
 
 def _jacobian(f: Callable[[FloatArray], FloatArray], x: FloatArray, step: FloatArray) -> FloatArray:
-    """Central differences of ``f`` at ``x`` (outputs, inputs)."""
-    cols = []
-    for i in range(len(x)):
-        e = np.zeros_like(x)
-        e[i] = step[i]
-        cols.append((f(x + e) - f(x - e)) / (2 * step[i]))
-    return np.column_stack(cols)
+    """Central differences of ``f`` at ``x`` (outputs, inputs); ``f`` takes every perturbed ``x`` at once
+    (rows) and gives their outputs (rows)."""
+    e = np.diag(step)
+    out = f(np.vstack([x + e, x - e]))
+    k = len(x)
+    return np.asarray(((out[:k] - out[k:]) / (2 * step)[:, None]).T, dtype=float)
+
+
+def _calibrated(rows: FloatArray, cal: FieldCalibration, thetas: FloatArray) -> FloatArray:
+    """``rows`` (r, 3) calibrated by each of ``thetas`` (m, n_theta): (m, r, 3)."""
+    K = gains_of(thetas, cal.model)
+    return np.asarray(np.einsum("ri,mji->mrj", rows, K) - thetas[:, None, -3:], dtype=float)
 
 
 def _still_noise(rows: FloatArray) -> FloatArray:
@@ -157,8 +172,8 @@ def measure_turn(rows: FloatArray, axis: int, sensor: str, cal: FieldCalibration
                 "the rotation hardly turns it")
     n_trace, n_cov = _normal(c, axis)
     ref_ends = None if reference is None else reference.ends @ reference.cal.K.T - reference.cal.b
-    n = n_trace if ref_ends is None else _along(ref_ends, axis)
-    angle = _turned_deg(c, n)
+    n = n_trace if ref_ends is None else _along(ref_ends[None], axis)[0]
+    angle = float(_turned_deg(c[None], n[None])[0])
 
     # (a) the still means' noise: each end's raw mean, sd / sqrt(count) per axis (and the reference's)
     sd = np.asarray(still_sd, dtype=float) if still_sd is not None else np.tile(_still_noise(rows), (2, 1))
@@ -171,11 +186,14 @@ def measure_turn(rows: FloatArray, axis: int, sensor: str, cal: FieldCalibration
         x_sem = np.r_[x_sem, np.asarray(reference.sem, dtype=float).ravel()]
 
     def angle_of_ends(v: FloatArray) -> FloatArray:
-        r = rows.copy()
-        r[[0, -1]] = v[:6].reshape(2, 3)
+        r = np.repeat(rows[None], len(v), axis=0)
+        r[:, [0, -1]] = v[:, :6].reshape(-1, 2, 3)
         ct = r @ cal.K.T - cal.b
-        nt = n if reference is None else _along(v[6:].reshape(2, 3) @ reference.cal.K.T - reference.cal.b, axis)
-        return np.asarray([_turned_deg(ct, nt)], dtype=float)
+        if reference is None:
+            nt = np.broadcast_to(n, (len(v), 3))
+        else:
+            nt = _along(v[:, 6:].reshape(-1, 2, 3) @ reference.cal.K.T - reference.cal.b, axis)
+        return _turned_deg(ct, nt)[:, None]
 
     if np.all(np.isfinite(x_sem)) and np.all(x_sem > 0):
         g = _jacobian(angle_of_ends, x, np.maximum(x_sem, 1e-9))[0]
@@ -188,19 +206,19 @@ def measure_turn(rows: FloatArray, axis: int, sensor: str, cal: FieldCalibration
     parts: list[tuple[FieldCalibration, Callable[[FloatArray], FloatArray]]] = []
 
     def own(t: FloatArray) -> FloatArray:
-        K, b = cal.with_theta(t)
-        ct = rows @ K.T - b
-        nt_trace = _normal(ct, axis)[0]
-        return np.asarray(np.r_[_turned_deg(ct, nt_trace if reference is None else n), nt_trace], dtype=float)
+        ct = _calibrated(rows, cal, t)
+        nt_trace = _normals(ct, axis)[0]
+        turned = _turned_deg(ct, nt_trace if reference is None else np.broadcast_to(n, (len(t), 3)))
+        return np.asarray(np.column_stack([turned, nt_trace]), dtype=float)
 
     parts.append((cal, own))
     if reference is not None:
         ref = reference
 
         def of_reference(t: FloatArray) -> FloatArray:
-            K, b = ref.cal.with_theta(t)
-            nt = _along(ref.ends @ K.T - b, axis)
-            return np.asarray(np.r_[_turned_deg(c, nt), nt], dtype=float)
+            nt = _along(_calibrated(ref.ends, ref.cal, t), axis)
+            return np.asarray(np.column_stack([_turned_deg(np.broadcast_to(c, (len(t), *c.shape)), nt), nt]),
+                              dtype=float)
 
         parts.append((ref.cal, of_reference))
     for which, f in parts:

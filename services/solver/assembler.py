@@ -323,6 +323,15 @@ class RunAssembler:
         )
 
 
+def static_pose_count(started: RunStarted) -> int:
+    """The static poses the run's accelerometer and magnetometer datasets will have, from its start alone:
+    every segment but the rotations' three, and the still windows of ``still_as_static`` steps."""
+    steps = started.routine.get("steps", [])
+    rotations = sum(1 for step in (steps if isinstance(steps, list) else [])
+                    if isinstance(step, dict) and step.get("kind") == "rotation")
+    return max(started.segments_expected - 3 * rotations, 0) + 2 * len(_still_as_static_steps(started))
+
+
 def _still_as_static_steps(started: RunStarted) -> set[int]:
     """The routine's rotation steps whose still windows are static poses too (``still_as_static``): the
     station's routine as announced at the start of the run."""

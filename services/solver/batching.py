@@ -1,6 +1,10 @@
 """Batching: the runs ready to fit are gathered on one thread into batches across stations (``batch_units``
 units, or ``batch_window_s`` after the first came) and fitted together; a batch that fails is fitted run by
-run, so that one bad run fails only itself."""
+run, so that one bad run fails only itself.
+
+A run's start says how many static poses its datasets will have (``prepare``): the solvers for a shape not
+seen yet are built on the same thread while the run is measured, a minute or more before its data are
+complete, so that no build lands between a run's end and its fit (a station waits for that, gimbal still)."""
 
 from __future__ import annotations
 
@@ -10,6 +14,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
+from dataclasses import dataclass
 
 from pydantic import ValidationError
 
@@ -20,14 +25,23 @@ from services.solver.fitting import BatchFitter, UnitFit
 from shared.errors import DataError
 from shared.fileconfig import describe_validation_error
 from shared.limits import Limits
+from shared.memory import give_back_memory
 from shared.product import Product
 
 log = logging.getLogger("linecal.solver")
 
-#: Hands a fitted run's units over: (run, its fits, its product).
-HandOver = Callable[[RunReady, list[UnitFit], Product | None], None]
+#: Hands a fitted run's units over: (run, its fits, its product); tells its station at once and returns what
+#: files its records, run once every run of the batch has been told.
+HandOver = Callable[[RunReady, list[UnitFit], Product | None], Callable[[], None]]
 #: Fails a run: (station, run id, reason, its unit serials).
 FailRun = Callable[[str, str, str, list[str]], None]
+
+
+@dataclass(frozen=True)
+class _Warm:
+    """Build the solvers for runs of ``n_poses`` static poses (one of them has started)."""
+
+    n_poses: int
 
 
 class Batcher:
@@ -40,10 +54,30 @@ class Batcher:
         self._hand_over = hand_over
         self._fail = fail
         self._die = die
-        self.ready: queue.Queue[RunReady | None] = queue.Queue()
+        self.ready: queue.Queue[RunReady | _Warm | None] = queue.Queue()
+        self._prepared = {config.warm_poses}  # the shapes built or on their way (the service warms this one)
+        self._prepared_lock = threading.Lock()
         self.batch_sizes: deque[int] = deque(maxlen=50)  # the latest batches, for the status
         self.thread = threading.Thread(target=self._batches, name="solver batches", daemon=True)
         self.thread.start()
+
+    def prepare(self, n_poses: int) -> None:
+        """A run with ``n_poses`` static poses has started: have its solvers built before its data are in."""
+        with self._prepared_lock:
+            if n_poses in self._prepared:
+                return
+            self._prepared.add(n_poses)
+        self.ready.put(_Warm(n_poses))
+
+    def _warm(self, item: _Warm) -> None:
+        t0 = time.monotonic()
+        try:
+            self.fitter.warm(item.n_poses, self.config.batch_units)
+        except Exception:  # the run's fit builds them then, or says what is wrong
+            log.exception("building the solvers for %d poses failed", item.n_poses)
+            return
+        log.info("solvers for %d poses built in %.1f s (a run of that shape started)", item.n_poses,
+                 time.monotonic() - t0)
 
     def _batches(self) -> None:
         try:
@@ -57,7 +91,11 @@ class Batcher:
             first = self.ready.get()
             if first is None:
                 return
+            if isinstance(first, _Warm):
+                self._warm(first)
+                continue
             batch = [first]
+            warms: list[_Warm] = []  # a shape announced while a batch gathers is built after its fit
             deadline = time.monotonic() + self.config.batch_window_s
             stop = False
             while sum(len(r.datasets) for r in batch) < self.config.batch_units:
@@ -68,10 +106,17 @@ class Batcher:
                 if nxt is None:
                     stop = True
                     break
-                batch.append(nxt)
+                if isinstance(nxt, _Warm):
+                    warms.append(nxt)
+                else:
+                    batch.append(nxt)
             self._fit_batch(batch)
+            for w in warms:
+                self._warm(w)
             if stop:
                 return
+            if self.ready.empty():  # the line has caught up: the runs' freed blocks go back to the system
+                give_back_memory()
 
     def _product(self, run: RunReady) -> Product | None:
         """The run's product: the one its station named, else the line's default; None: unrated."""
@@ -122,10 +167,19 @@ class Batcher:
         self._counters.count("units_fitted", len(fits))
         log.info("fitted %d unit(s) from %d run(s) in %.3f s", len(fits), len(batch), time.monotonic() - t0)
         i = 0
+        filings: list[tuple[RunReady, Callable[[], None]]] = []
         for run, product in zip(batch, products, strict=True):
             mine: list[UnitFit] = fits[i:i + len(run.datasets)]
             i += len(run.datasets)
-            self._hand_over(run, mine, product)
+            filings.append((run, self._hand_over(run, mine, product)))
+        # every station of the batch hears its fit before any run's files are made (40 ms a unit)
+        for run, file in filings:
+            try:
+                file()
+            except Exception:  # that run only: the batch's others are filed
+                log.exception("filing run %s of station %s failed", run.started.run_id, run.started.station)
+                self._fail(run.started.station, run.started.run_id, "internal solver error while filing the "
+                           "run; see the solver log", [d.unit_serial for d in run.datasets])
 
     def close(self) -> None:
         self.ready.put(None)

@@ -16,9 +16,11 @@ class SolverConfig(Frozen):
     worker: str = "solver-1"
     bus: BusConfig = BusConfig(connect=["tcp/127.0.0.1:7447"])
     fit: FitSettings = FitSettings()
-    #: A batch closes when this many units are waiting, or this long after its first unit arrived.
+    #: A batch closes when this many units are waiting, or this long after its first unit arrived. By default
+    #: a batch takes what is waiting and does not wait for more: every station waits, gimbal still, for its
+    #: fit, and the runs that end during a batch's fit make the next batch.
     batch_units: int = Field(default=64, ge=1)
-    batch_window_s: float = Field(default=0.5, ge=0)
+    batch_window_s: float = Field(default=0.0, ge=0)
     #: How long a completed run may wait for lost sample blocks before it is failed.
     grace_s: float = Field(default=5.0, gt=0)
     #: Directory where records wait for the results service's acknowledgement (survives a restart).

@@ -85,9 +85,12 @@ class BatchFitter:
         self.gyro = GyroFitter()
 
     def warm(self, n_poses: int, batch: int) -> None:
-        """Build the solvers for the routine's shape before the first run arrives."""
+        """Build the solvers for a routine's shape (its static pose count) and batches of up to ``batch``
+        units before the first such run arrives; the diagonal gyro's eq. 7 solver too."""
         for model in {self.settings.accel_model, self.settings.mag_model}:
             self.field.solver(model, n_poses).warm(batch)
+        if self.settings.gyro_model is not GainModel.FULL:
+            self.gyro.axis_solver.warm(batch)
 
     def _field_jobs(self, d: UnitDataset, limits: Limits) -> list[tuple[SensorKind, FieldJob | FitFailure]]:
         s = self.settings

@@ -41,7 +41,8 @@ class StationIntake:
                  on_fatal: Callable[[str], None] | None = None,
                  on_station: Callable[[str, bool], None] | None = None,
                  on_partial: Callable[[str, str], None] | None = None,
-                 on_verified: Callable[[str, RunVerified, bool], None] | None = None) -> None:
+                 on_verified: Callable[[str, RunVerified, bool], None] | None = None,
+                 on_started: Callable[[RunStarted], None] | None = None) -> None:
         self.keys = LineKeys(line)
         self.assembler = RunAssembler(grace_s)
         self.rejected: Counter[str] = Counter()
@@ -54,6 +55,7 @@ class StationIntake:
         self._on_station = on_station
         self._on_partial = on_partial
         self._on_verified = on_verified
+        self._on_started = on_started
         #: Runs taken up here after their start (their owner went): the rest is fetched from the station.
         self.partial: OrderedDict[tuple[str, str], None] = OrderedDict()
         self._queue: queue.Queue[object] = queue.Queue(maxsize=QUEUE_MAX)
@@ -214,6 +216,11 @@ class StationIntake:
             return []
         if not self._wanted(station, event.run_id, replayed, isinstance(event, RunStarted)):
             return []
+        if isinstance(event, RunStarted) and event.station == station and self._on_started is not None:
+            try:
+                self._on_started(event)
+            except Exception:  # a bug downstream must not stop the intake
+                log.exception("preparing for run %s of station %s failed", event.run_id, station)
         return self.assembler.on_event(station, event)
 
     def close(self) -> None:

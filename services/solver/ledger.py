@@ -27,6 +27,7 @@ from enum import StrEnum
 from services.solver.assembler import RunReady
 from shared.errors import LinecalError
 from shared.product import Product
+from shared.records import CalibrationRecord
 from shared.wire.messages import RunVerified
 from shared.wire.results import RunReport, StoreRequest, UnitReport
 
@@ -65,8 +66,11 @@ class Held:
     product: Product | None
     #: Each unit's report; those given ``parameters`` to write are the ones verified.
     units: dict[str, UnitReport]
+    #: The records with their dataset files; empty until they are made (after every run of the batch heard
+    #: its fit), when the records alone are here.
     requests: list[StoreRequest]
     fitted_at: float
+    records: list[CalibrationRecord] = field(default_factory=list)
 
 
 @dataclass

@@ -32,7 +32,7 @@ from contextlib import suppress
 import zenoh
 
 from services.solver.adoption import Adopter
-from services.solver.assembler import Outcome, RunFailed, RunReady
+from services.solver.assembler import Outcome, RunFailed, RunReady, static_pose_count
 from services.solver.batching import Batcher
 from services.solver.config import SolverConfig
 from services.solver.counters import Counters
@@ -69,8 +69,7 @@ class SolverService:
         self.fitter = fitter if fitter is not None else BatchFitter(config.fit)
         default_product = load_product(config.product_file) if config.product_file else None
         t0 = time.monotonic()
-        self.fitter.warm(config.warm_poses, 1)
-        self.fitter.warm(config.warm_poses, 8)
+        self.fitter.warm(config.warm_poses, config.batch_units)
         log.info("solvers built in %.1f s", time.monotonic() - t0)
         self.delivery = Delivery(session, config.line, config.spool)
         self.counters = Counters()
@@ -98,7 +97,8 @@ class SolverService:
         self.intake = StationIntake(session, config.line, self._on_outcome, config.grace_s, accept=self.owns,
                                     on_fatal=self._die, on_station=self._on_station,
                                     on_partial=lambda _st, _rid: self.adopter.sweep.set(),
-                                    on_verified=self.hold.on_verified)
+                                    on_verified=self.hold.on_verified,
+                                    on_started=lambda started: self.batcher.prepare(static_pose_count(started)))
         # announced last: a station that sees the token can rely on the subscriptions being there
         self._token = session.liveliness().declare_token(self.keys.solver_alive(config.worker))
         # then the runs the stations kept for a solver (after a restart: the ones this solver did not file)
@@ -226,18 +226,19 @@ class SolverService:
         site = self.config.fit.site.values() if self.config.fit.site is not None else None
         return make_record(run, fit, product, site)
 
-    def _hand_over(self, run: RunReady, fits: list[UnitFit], product: Product | None) -> None:
-        """Every unit's record to the results service; the run is final once each is acknowledged. A unit
-        whose record cannot be made fails alone."""
+    def _hand_over(self, run: RunReady, fits: list[UnitFit], product: Product | None) -> Callable[[], None]:
+        """The run's fit to its station now; what returns files its records (each unit's dataset files, the
+        slow part), once every run of the batch has heard its fit. A unit whose record cannot be made fails
+        alone; the run is final once each is acknowledged."""
         key = (run.started.station, run.started.run_id)
         units: dict[str, UnitReport] = {}
-        requests: list[StoreRequest] = []
+        made: list[tuple[CalibrationRecord, UnitFit]] = []
         for fit in fits:
             serial = fit.dataset.unit_serial
             try:
                 record = self._record(run, fit, product)
                 units[serial] = unit_report(record, fit)
-                requests.append(StoreRequest(record=record, files=fit.dataset.files()))
+                made.append((record, fit))
             except Exception as exc:  # that unit only
                 log.exception("run %s unit %s: making its record failed", run.started.run_id, serial)
                 units[serial] = UnitReport(unit_serial=serial, slot=fit.dataset.slot, verdict=Verdict.ERROR,
@@ -245,9 +246,11 @@ class SolverService:
                                                                      f"({type(exc).__name__}: {exc}); see its log"])
         self.counters.count("runs_fitted")
         if run.started.routine.get("verify") is not None:
-            self.hold.hold(run, product, units, requests)
-            return
-        self._file(key, run, units, requests, True)
+            attach = self.hold.hold(run, product, units, [record for record, _ in made])
+            return lambda: attach([StoreRequest(record=record, files=fit.dataset.files()) for record, fit in made])
+        self._announce(RunReport(station=key[0], run_id=key[1], status="fitted", units=list(units.values())))
+        return lambda: self._file(key, run, units, [StoreRequest(record=record, files=fit.dataset.files())
+                                                    for record, fit in made], False)
 
     def _file(self, key: RunKey, run: RunReady, units: dict[str, UnitReport], requests: list[StoreRequest],
               fitted: bool) -> None:

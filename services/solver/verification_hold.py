@@ -46,21 +46,27 @@ class VerificationHold:
         self._timer.start()
 
     def hold(self, run: RunReady, product: Product | None, units: dict[str, UnitReport],
-             requests: list[StoreRequest]) -> None:
+             records: list[CalibrationRecord]) -> Callable[[list[StoreRequest]], None]:
         """Report the fit with each verifiable unit's parameters, and keep the records until the station's
-        ``RunVerified`` (or the timeout)."""
+        ``RunVerified`` (or the timeout). What returns attaches their dataset files once made (the run's
+        release makes them itself if it comes first)."""
         key = (run.started.station, run.started.run_id)
-        for req in requests:
-            if (params := parameters_to_write(req.record)) is not None:
-                serial = req.record.unit_serial
-                units[serial] = units[serial].model_copy(update={"parameters": params})
+        for rec in records:
+            if (params := parameters_to_write(rec)) is not None:
+                units[rec.unit_serial] = units[rec.unit_serial].model_copy(update={"parameters": params})
         given = sum(u.parameters is not None for u in units.values())
-        early = self._ledger.hold(key, Held(run, product, units, requests, time.monotonic()))
+        held = Held(run, product, units, [], time.monotonic(), records)
+        early = self._ledger.hold(key, held)
         self._report(RunReport(station=key[0], run_id=key[1], status="fitted", units=list(units.values())))
         log.info("run %s of station %s fitted; %d of %d unit(s) given parameters, waiting for the station's "
                  "verification", key[1], key[0], given, len(units))
         if early is not None:
             self.on_verified(key[0], early, True)
+
+        def attach(requests: list[StoreRequest]) -> None:
+            held.requests = requests
+
+        return attach
 
     def on_verified(self, station: str, event: RunVerified, replayed: bool) -> None:
         """From the intake's thread: a station's verification of a run."""
@@ -98,7 +104,7 @@ class VerificationHold:
         requests: list[StoreRequest] = []
         verify_doc = held.run.started.routine.get("verify")
         expected = len(verify_doc.get("poses_deg", [])) if isinstance(verify_doc, dict) else 0
-        for req in held.requests:
+        for req in held.requests or _requests(held):
             rec = req.record
             slot = self._verified_slot(key[0], rec, held, event, slots, output, expected)
             if slot is None:  # it fails already: nothing was to be written
@@ -164,3 +170,9 @@ class VerificationHold:
     def close(self) -> None:
         self._closing.set()
         self._timer.join(timeout=5)
+
+
+def _requests(held: Held) -> list[StoreRequest]:
+    """The held records with their datasets' files (a run released before its files were attached)."""
+    datasets = {d.unit_serial: d for d in held.run.datasets}
+    return [StoreRequest(record=rec, files=datasets[rec.unit_serial].files()) for rec in held.records]

@@ -65,4 +65,6 @@ def decode_block(payload: bytes) -> tuple[SampleBlockHeader, np.ndarray, np.ndar
         raise DataError(f"sample block holds {len(payload)} bytes, expected {expected} for {n} samples")
     seq = np.frombuffer(payload, dtype="<i8", count=n, offset=end).astype(np.int64)
     data = np.frombuffer(payload, dtype="<i4", count=n * len(COLUMNS), offset=end + n * 8)
-    return header, seq, data.reshape(n, len(COLUMNS)).astype(np.int64)
+    # int32 as on the wire (copied out of the payload): a run's blocks held until it ends take half the
+    # memory of int64, and every statistic of them is taken in float64 or an int64 accumulator anyway
+    return header, seq, data.reshape(n, len(COLUMNS)).astype(np.int32)

@@ -30,6 +30,8 @@ def test_sample_block_layout_and_round_trip() -> None:
     assert header == HEADER
     np.testing.assert_array_equal(seq2, seq)
     np.testing.assert_array_equal(data2, data)
+    # the counts stay 4 bytes each (a run's blocks are held until it ends), in memory of their own
+    assert data2.dtype == np.int32 and seq2.dtype == np.int64 and data2.flags.owndata and data2.flags.writeable
 
 
 @pytest.mark.parametrize("payload, words", [

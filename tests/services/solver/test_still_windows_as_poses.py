@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.solver.assembler import RunAssembler, RunReady
+from services.solver.assembler import RunAssembler, RunReady, static_pose_count
 from shared.wire.messages import Pose, RunCompleted, RunStarted, Segment, SegmentKind, SlotInfo, SlotRange
 from shared.wire.samples import SampleBlockHeader
 
@@ -69,3 +69,10 @@ def test_without_the_flag_the_still_windows_are_only_the_gyros(flag: bool | None
     d = _dataset(flag)[0].datasets[0]
     np.testing.assert_array_equal(d.poses_deg, [[0, 180, 0]])
     assert len(d.accel) == len(d.mag) == 1 and sorted(s.segment for s in d.stillness) == [0, 1, 3]
+
+
+@pytest.mark.parametrize("flag", [True, False, None])
+def test_the_run_start_says_how_many_static_poses_its_datasets_will_have(flag: bool | None) -> None:
+    """The solver builds its solvers for a new shape from the run's start (``static_pose_count``)."""
+    ready, _ = _dataset(flag)
+    assert static_pose_count(ready.started) == len(ready.datasets[0].accel) == (3 if flag else 1)
