@@ -9,25 +9,23 @@ or fsyncs makes every other store request wait behind it. Here the callbacks onl
     latest query --> [look-ups] --> look-up thread
 
 A record is acknowledged as soon as it is durably stored, so units finishing together never wait for
-each other's plots; the plots follow, drawn in worker processes (``plot_processes``) from the files on
-disk. Until they are written the unit directory holds a ``.plots-pending`` mark, so plots interrupted
-by a stop are drawn at the next start. Queues are bounded: at most ``queue_size`` store requests are
-accepted and not yet answered (one more is answered at once "busy", which the solver retries like no
-answer), at most ``queue_size`` units wait for plots in memory (beyond that their marks on disk are
-found by a rescan), and twice ``plot_processes`` plots are in flight.
+each other's plots; the plots follow, drawn in worker processes (``plot_processes``, see
+``services.results.plotting``) from the files on disk. Until they are written the unit directory holds a
+``.plots-pending`` mark, so plots interrupted by a stop, or refused by a full disk, are drawn later. Queues
+are bounded: at most ``queue_size`` store requests are accepted and not yet answered (one more is answered
+at once "busy", which the solver retries like no answer), at most ``queue_size`` units wait for plots in
+memory (beyond that their marks on disk are found by a rescan), and twice ``plot_processes`` plots are in
+flight.
 """
 
 from __future__ import annotations
 
 import logging
-import multiprocessing
 import os
 import queue
 import threading
-import time
 from collections import Counter
 from collections.abc import Callable
-from concurrent.futures import Future, ProcessPoolExecutor
 from contextlib import suppress
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,8 +34,8 @@ from typing import Any
 import zenoh
 from pydantic import Field, ValidationError
 
-from services.results.store import ResultStore, StoreClosedError, StoreWriteError, draw_plots
-from services.results.unit_folder import UnitFolder
+from services.results.plotting import Plotter
+from services.results.store import ResultStore, StoreClosedError, StoreWriteError
 from shared.bus import BusConfig
 from shared.errors import DataError
 from shared.frozen import Frozen
@@ -66,16 +64,11 @@ class ResultsConfig(Frozen):
     queue_size: int = Field(default=256, ge=1)
     #: On stop, how long to wait for plots still to be drawn (the rest are drawn at the next start).
     stop_plots_s: float = Field(default=30.0, ge=0)
+    #: How often plots that a full disk refused are tried again (and after every record stored).
+    plot_retry_s: float = Field(default=10.0, gt=0)
     #: A store request's largest payload; a larger one is refused in the callback, before it is queued (a
     #: real unit's record and datasets take well under 1 MiB; queue_size such requests are held in memory).
     max_request_bytes: int = Field(default=16 * 1024 * 1024, ge=1)
-
-
-def _plot_worker_pid() -> int:
-    """Run in each plot worker at start: imports matplotlib there, says which process it is."""
-    import services.results.plots  # noqa: F401
-
-    return os.getpid()
 
 
 @dataclass
@@ -113,25 +106,12 @@ class ResultsService:
         self._capacity = threading.BoundedSemaphore(config.queue_size)  # store requests accepted, not answered
         self._requests: queue.Queue[_Job | None] = queue.Queue()  # bounded by the capacity
         self._lookups: queue.Queue[zenoh.Query | None] = queue.Queue(maxsize=LOOKUP_QUEUE)
-        self._plot_queue: queue.Queue[Path | None] = queue.Queue(maxsize=config.queue_size)
-        self._rescan = threading.Event()  # the plot queue overflowed: look for pending marks on disk
-        self._plot_cv = threading.Condition()
-        self._plotting: set[Path] = set()  # queued, or being drawn
-        self._closing = False
-        self._pool: ProcessPoolExecutor | None = None
-        self.plot_pids: set[int] = set()
         n_plot = config.plot_processes or os.cpu_count() or 1
-        self._plot_slots = threading.BoundedSemaphore(2 * n_plot)
-        threads = [(self._writer, "writer"), (self._answer_lookups, "look-ups")]
-        if config.plots:
-            # spawn, not fork: this process runs Zenoh's threads
-            self._pool = ProcessPoolExecutor(max_workers=n_plot, mp_context=multiprocessing.get_context("spawn"))
-            for _ in range(n_plot):
-                self._pool.submit(_plot_worker_pid).add_done_callback(self._note_pid)
-            threads.append((self._plotter, "plotter"))
-            if self.store.pending_plots():
-                self._rescan.set()  # plots a stop interrupted
-        self._threads = [threading.Thread(target=t, name=f"results {name}", daemon=True) for t, name in threads]
+        self.plotter = Plotter(self.store, self.counters, processes=n_plot, queue_size=config.queue_size,
+                               accel_field=config.accel_field, mag_field=config.mag_field,
+                               retry_s=config.plot_retry_s) if config.plots else None
+        self._threads = [threading.Thread(target=t, name=f"results {name}", daemon=True)
+                         for t, name in ((self._writer, "writer"), (self._answer_lookups, "look-ups"))]
         for t in self._threads:
             t.start()
         self._entities: list[Any] = [
@@ -141,9 +121,10 @@ class ResultsService:
         ]
         log.info("results service ready: line %s, writing to %s", config.line, self.store.out)
 
-    def _note_pid(self, fut: Future[int]) -> None:
-        with suppress(Exception):
-            self.plot_pids.add(fut.result())
+    @property
+    def plot_pids(self) -> set[int]:
+        """The plot worker processes' ids (none with plots off)."""
+        return self.plotter.pids if self.plotter is not None else set()
 
     def _fail(self, reason: str) -> None:
         """The service cannot go on by itself: say why once, and let its command exit non-zero."""
@@ -244,7 +225,7 @@ class ResultsService:
         rec = request.record
         try:
             files = {name: text.encode() for name, text in request.files.items()}
-            written, path = self.store.store(rec, files, plots_pending=self._pool is not None)
+            written, path = self.store.store(rec, files, plots_pending=self.plotter is not None)
         except DataError as exc:
             self.counters["rejected"] += 1
             log.warning("rejected the record of unit %r run %r: %s", rec.unit_serial, rec.run_id, exc)
@@ -261,7 +242,8 @@ class ResultsService:
         self.counters["stored" if written else "duplicates"] += 1
         if written:
             log.info("stored %s %s (%s) in %s", rec.unit_serial, rec.run_id, rec.verdict.value, path)
-            self._queue_plots(path)
+            if self.plotter is not None:
+                self.plotter.queue(path)
         return StoreAck(unit_serial=rec.unit_serial, run_id=rec.run_id, status="stored" if written else "duplicate",
                         path=str(path))
 
@@ -275,72 +257,10 @@ class ResultsService:
         return job.ack
 
     # -- plots ---------------------------------------------------------------------------------------
-    def _queue_plots(self, path: Path) -> None:
-        if self._pool is None:
-            return
-        with self._plot_cv:
-            self._plotting.add(path)
-        try:
-            self._plot_queue.put_nowait(path)
-        except queue.Full:  # its mark is on disk: the plotter finds it by a rescan
-            with self._plot_cv:
-                self._plotting.discard(path)
-            self._rescan.set()
-
-    def _plotter(self) -> None:
-        while True:
-            if self._rescan.is_set() and self._plot_queue.empty():
-                self._rescan.clear()
-                with self._plot_cv:
-                    found = [p for p in self.store.pending_plots() if p not in self._plotting]
-                    self._plotting.update(found)
-                    self._plot_cv.notify_all()  # a rescan that found nothing may be what wait_plots waits for
-                for p in found:
-                    if not self._submit_plots(p):
-                        return
-                continue
-            try:
-                path = self._plot_queue.get(timeout=1.0 if self._rescan.is_set() else None)
-            except queue.Empty:
-                continue
-            if path is None or not self._submit_plots(path):
-                return
-
-    def _submit_plots(self, path: Path) -> bool:
-        self._plot_slots.acquire()
-        if self._closing or self._pool is None:
-            self._plot_slots.release()
-            return False
-        try:
-            fut = self._pool.submit(draw_plots, path, self.config.accel_field, self.config.mag_field)
-        except RuntimeError:  # the pool is shut down
-            self._plot_slots.release()
-            return False
-        fut.add_done_callback(lambda f: self._plotted(path, f))
-        return True
-
-    def _plotted(self, path: Path, fut: Future[int]) -> None:
-        self._plot_slots.release()
-        try:
-            self.counters["plots"] += fut.result()
-            self.counters["units_plotted"] += 1
-        except Exception as exc:  # a plot is not worth losing anything for: the record is stored
-            if not fut.cancelled():
-                self.counters["plot_errors"] += 1
-                log.error("plots of %s failed, the record stays without them: %s", path, exc)
-                with suppress(OSError):
-                    UnitFolder(path).give_up_plots()
-        with self._plot_cv:
-            self._plotting.discard(path)
-            self._plot_cv.notify_all()
-
-    def wait_plots(self, timeout_s: float) -> bool:
-        """Block until every plot queued so far is drawn (or failed); False on timeout."""
-        deadline = time.monotonic() + timeout_s
-        with self._plot_cv:
-            return self._plot_cv.wait_for(
-                lambda: not self._plotting and self._plot_queue.empty() and not self._rescan.is_set(),
-                max(0.0, deadline - time.monotonic()))
+    def wait_plots(self, timeout_s: float, space_ok: bool = False) -> bool:
+        """Block until every plot queued so far is drawn or given up (``space_ok``: or waits for space on the
+        results disk); False on timeout. True at once with plots off."""
+        return self.plotter is None or self.plotter.wait(timeout_s, space_ok)
 
     # -- look-ups ------------------------------------------------------------------------------------
     def _answer_lookups(self) -> None:
@@ -372,17 +292,10 @@ class ResultsService:
                 e.undeclare()
         self._lookups.put(None)
         self._requests.put(None)  # after what is queued: accepted requests are stored and answered
-        for t in self._threads[:2]:
+        for t in self._threads:
             t.join(timeout=60)
-        if self._pool is not None:
-            if not self.wait_plots(self.config.stop_plots_s):
-                log.warning("stopping with plots still to draw; they are drawn at the next start")
-            self._closing = True
-            with suppress(queue.Full):
-                self._plot_queue.put_nowait(None)
-            self._rescan.clear()
-            self._pool.shutdown(wait=True, cancel_futures=True)
-            self._threads[2].join(timeout=10)
+        if self.plotter is not None:
+            self.plotter.close(self.config.stop_plots_s)
         self.store.close()
 
 

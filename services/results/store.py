@@ -58,14 +58,17 @@ class StoreWriteError(LinecalError):
         self.fatal = fatal
 
 
+def is_transient(exc: BaseException) -> bool:
+    """Whether a failed write may pass without anyone touching the service: a full disk, not a read-only one."""
+    if isinstance(exc, OSError):
+        return exc.errno in _TRANSIENT_ERRNOS
+    return isinstance(exc, sqlite3.Error) and "full" in str(exc)  # sqlite: "database or disk is full" (ENOSPC)
+
+
 def write_error(what: str, exc: OSError | sqlite3.Error) -> StoreWriteError:
     """The ``StoreWriteError`` for a failed write of ``what``: transient for a full disk, fatal otherwise."""
-    if isinstance(exc, OSError):
-        fatal = exc.errno not in _TRANSIENT_ERRNOS
-        reason = exc.strerror or str(exc)
-    else:
-        reason = str(exc)
-        fatal = "full" not in reason  # sqlite says "database or disk is full" for ENOSPC
+    fatal = not is_transient(exc)
+    reason = (exc.strerror or str(exc)) if isinstance(exc, OSError) else str(exc)
     fix = ("make the results directory writable by the service's user (or give another `out`) and start the "
            "service again" if fatal else "free space on the results disk; the record is sent again")
     return StoreWriteError(f"{what} failed: {reason}; {fix}", fatal)
