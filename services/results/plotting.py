@@ -8,12 +8,17 @@ interrupted are found by a rescan of the marks at the next start, and so are tho
 queue. Plots that a full disk refused keep their mark too: they are tried again every ``retry_s`` and as
 soon as a record is stored (space is back then), never given up; only a plot that fails for another reason
 (a dataset it cannot draw) is given up, the record staying without it.
+
+The workers end with the service, however it ends: each watches its parent's end of the pipe it was started
+through, which closes only when the parent process is gone (a ``kill -9`` runs no clean-up that could stop
+the pool).
 """
 
 from __future__ import annotations
 
 import logging
 import multiprocessing
+import multiprocessing.connection
 import os
 import queue
 import threading
@@ -27,6 +32,21 @@ from services.results.store import ResultStore, draw_plots, is_transient
 from services.results.unit_folder import UnitFolder
 
 log = logging.getLogger("linecal.results")
+
+
+def _watch_parent() -> None:
+    """Run in each plot worker as it starts: end the worker as soon as the service's process is gone. (Not
+    ``prctl(PR_SET_PDEATHSIG)``: that fires when the *thread* that started the worker ends, which may be any
+    thread that submitted a plot.)"""
+    parent = multiprocessing.parent_process()
+    if parent is None:
+        return
+
+    def watch() -> None:
+        multiprocessing.connection.wait([parent.sentinel])
+        os._exit(1)  # nobody is left to take a result; no clean-up of the pool's is owed to a dead parent
+
+    threading.Thread(target=watch, name="parent watch", daemon=True).start()
 
 
 def _plot_worker_pid() -> int:
@@ -57,7 +77,8 @@ class Plotter:
         self.pids: set[int] = set()
         self._slots = threading.BoundedSemaphore(2 * processes)
         # spawn, not fork: the service runs Zenoh's threads
-        self._pool = ProcessPoolExecutor(max_workers=processes, mp_context=multiprocessing.get_context("spawn"))
+        self._pool = ProcessPoolExecutor(max_workers=processes, mp_context=multiprocessing.get_context("spawn"),
+                                         initializer=_watch_parent)
         for _ in range(processes):
             self._pool.submit(_plot_worker_pid).add_done_callback(self._note_pid)
         if self.store.pending_plots():

@@ -1,10 +1,15 @@
-"""The results service's plots on a bad day: plots that a full disk refused are drawn once there is space
-again."""
+"""The results service's plots on a bad day: plots that a full disk refused are drawn once there is space again,
+and the plot worker processes never outlive the service (a ``kill -9`` of it included)."""
 
 from __future__ import annotations
 
 import os
+import select
+import signal
+import subprocess
+import sys
 from collections.abc import Callable, Iterator
+from contextlib import suppress
 from pathlib import Path
 
 import pytest
@@ -50,3 +55,54 @@ def test_plots_a_full_disk_refused_are_drawn_once_there_is_space_again(
         assert service.counters["units_plotted"] == 1
     finally:
         service.close()
+
+
+def _children(pid: int) -> list[int]:
+    """The processes whose parent is ``pid`` (from /proc)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+        except OSError:  # gone meanwhile
+            continue
+        if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+            found.append(int(entry.name))
+    return found
+
+
+@pytest.mark.skipif(not hasattr(os, "pidfd_open"), reason="needs os.pidfd_open (Linux 5.3+)")
+def test_the_plot_workers_die_with_a_killed_service(tmp_path: Path, router: str) -> None:
+    proc = subprocess.Popen([sys.executable, "-m", "linecal", "results", "--out", str(tmp_path / "out"),
+                             "--connect", router], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            if "results service ready" in line:
+                break
+        else:
+            pytest.fail(f"the results service ended before it was ready (exit {proc.wait()})")
+        children = _children(proc.pid)
+        assert children, "the service started no plot workers"
+        # a pidfd names one process, whatever number it had: it is readable once that process has ended
+        pidfds = [os.pidfd_open(pid) for pid in children]
+        try:
+            proc.send_signal(signal.SIGKILL)
+            proc.wait(timeout=30)
+            alive = list(pidfds)
+            while alive:
+                ended, _, _ = select.select(alive, [], [], 30)
+                if not ended:
+                    break
+                alive = [fd for fd in alive if fd not in ended]
+            assert not alive, f"{len(alive)} of the service's {len(children)} child process(es) outlived it"
+        finally:
+            for fd in pidfds:
+                with suppress(ProcessLookupError):
+                    signal.pidfd_send_signal(fd, signal.SIGKILL)  # none left behind for the next test
+                os.close(fd)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
