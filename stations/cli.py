@@ -52,7 +52,8 @@ def register(sub: Any) -> None:
                          "from --serials-file, whichever comes first; without it a start command is refused "
                          "(abort, home and jog are always answered)")
     st.add_argument("--state-dir", type=Path, metavar="DIR",
-                    help="write the station's files (the simulator's truth file) under DIR")
+                    help="write the station's files under DIR: its retained runs (DIR/station-retention, instead "
+                         "of the file's [retention] dir) and the simulator's truth file")
     st.set_defaults(handler=_run_station)
 
     cm = sub.add_parser("command", help="send a command to a station over the bus: start, abort, home, jog",
@@ -101,9 +102,8 @@ def register(sub: Any) -> None:
 
 def _run_station(args: argparse.Namespace) -> int:
     from shared.batch import parse_serial_args
-    from stations.config import load_station
+    from stations.config import load_station, with_state_dir
     from stations.operation import Batches, operate
-    from stations.simserve import with_state_dir
 
     config = load_station(args.config)
     slots = [s.slot for s in config.slots]

@@ -99,5 +99,21 @@ class StationConfig(Frozen):
         return default_routine() if self.routine_file is None else load_routine(self.routine_file)
 
 
+#: The folder under a ``--state-dir`` that holds the station's retained runs.
+RETENTION_FOLDER = "station-retention"
+
+
+def with_state_dir(config: StationConfig, state_dir: Path) -> StationConfig:
+    """The files a station writes go under ``state_dir``: its retained runs (``<state_dir>/station-retention``)
+    and the simulator's truth file."""
+    retention = config.retention.model_copy(update={"dir": state_dir / RETENTION_FOLDER})
+    config = config.model_copy(update={"retention": retention})
+    sim = config.simulator
+    if sim is None or sim.truth_out is None:
+        return config
+    return config.model_copy(update={"simulator": sim.model_copy(update={"truth_out": state_dir / sim.truth_out.name})})
+
+
 def load_station(path: Path) -> StationConfig:
-    return load_toml(path, StationConfig, ("routine_file", "product_file"), nested={"simulator": ("truth_out",)})
+    return load_toml(path, StationConfig, ("routine_file", "product_file"),
+                     nested={"simulator": ("truth_out",), "retention": ("dir",)})

@@ -42,7 +42,8 @@ class StationLink:
         self.keys = keys
         self._session = session
         self.station = station
-        self.retention = RunRetention(retention, self._on_drop)
+        #: From disk, if the station keeps its runs there: what it held when it stopped.
+        self.retention = RunRetention(retention, self._on_drop, station)
         self._queries: queue.Queue[zenoh.Query | None] = queue.Queue(maxsize=QUERY_QUEUE)
         self._replayer = threading.Thread(target=self._serve_queries, name=f"station {station} runs", daemon=True)
         self._replayer.start()
@@ -59,7 +60,7 @@ class StationLink:
                 congestion_control=zenoh.CongestionControl.DROP)
             self._token = session.liveliness().declare_token(keys.station(station, "alive"))
             # The solver's word on this station's runs: a run is only done once it is filed (or failed).
-            self._reports: dict[str, RunReport] = {}
+            self._reports: dict[str, RunReport] = self._kept_reports()
             self._reported = threading.Condition()
             self._report_sub = session.declare_subscriber(keys.solver_reports, self._on_report)
             self._notices = session.declare_publisher(
@@ -70,15 +71,27 @@ class StationLink:
         except zenoh.ZError as exc:
             raise BusError(f"station {station}: cannot declare its publishers: {exc}") from exc
 
+    def _kept_reports(self) -> dict[str, RunReport]:
+        """The ``fitted`` reports kept on disk with runs whose verification a restart interrupted."""
+        out: dict[str, RunReport] = {}
+        for run in self.retention.interrupted():
+            if run.report is not None:
+                with suppress(ValueError):  # a report it cannot read is none: the solver sends it again
+                    out[run.run_id] = RunReport.model_validate_json(run.report)
+        return out
+
     def _on_report(self, sample: zenoh.Sample) -> None:
+        payload = sample.payload.to_bytes()
         try:
-            report = RunReport.model_validate_json(sample.payload.to_bytes())
+            report = RunReport.model_validate_json(payload)
         except ValueError:
             return  # not ours to judge; the solver's own status counts its messages
         if report.station != self.station:
             return
         if report.final:
             self.retention.release(report.run_id)
+        else:  # its parameters, kept for a verification that a restart would interrupt
+            self.retention.note_report(report.run_id, payload)
         with self._reported:
             self._reports[report.run_id] = report
             while len(self._reports) > 64:  # only the latest runs are waited for
@@ -122,7 +135,9 @@ class StationLink:
         base = self.keys.station_runs(self.station)
         if key == base or key.endswith("/runs"):
             listing = RetainedRuns(station=self.station, runs=self.retention.listing())
-            query.reply(base, listing.model_dump_json().encode(), encoding=zenoh.Encoding(ENCODING_JSON))
+            # defaults left out: a solver from before ``state`` and ``reason`` reads the listing of ordinary runs
+            query.reply(base, listing.model_dump_json(exclude_defaults=True).encode(),
+                        encoding=zenoh.Encoding(ENCODING_JSON))
             return
         run_id = key.rsplit("/", 1)[-1]
         messages = self.retention.messages(run_id)
@@ -153,11 +168,13 @@ class StationLink:
         """Publish (and retain) a run event. ``ends_run=False``: a ``RunCompleted`` after which the run's
         verification follows (its ``RunVerified`` ends the run)."""
         ends = isinstance(event, RunAborted | RunVerified) or (isinstance(event, RunCompleted) and ends_run)
-        self._publish(event.run_id, "events", event.model_dump_json().encode(), ends_run=ends)
+        self._publish(event.run_id, "events", event.model_dump_json().encode(), ends_run=ends,
+                      verify_next=isinstance(event, RunCompleted) and not ends_run)
 
-    def _publish(self, run_id: str, kind: MessageKind, payload: bytes, ends_run: bool = False) -> None:
-        # kept first: a message the bus failed to carry can still be fetched
-        self.retention.add(run_id, kind, payload, ends_run=ends_run)
+    def _publish(self, run_id: str, kind: MessageKind, payload: bytes, ends_run: bool = False,
+                 verify_next: bool = False) -> None:
+        # kept first (on disk too, with a retention dir): a message the bus failed to carry can still be fetched
+        self.retention.add(run_id, kind, payload, ends_run=ends_run, verify_next=verify_next)
         self._put(self._samples if kind == "samples" else self._events, payload)
 
     def state(self, state: GimbalState) -> None:
@@ -190,3 +207,4 @@ class StationLink:
         with suppress(queue.Full):
             self._queries.put(None, timeout=5)
         self._replayer.join(timeout=5)
+        self.retention.close()

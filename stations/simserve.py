@@ -10,19 +10,11 @@ from pathlib import Path
 
 from shared.atomic import write_text_atomic
 from shared.errors import ConfigError
-from stations.config import StationConfig
+from stations.config import StationConfig, with_state_dir
 from stations.sim.pty_server import PtyServer
 from stations.sim.world import SimWorld
 
 log = logging.getLogger("linecal.sim")
-
-
-def with_state_dir(config: StationConfig, state_dir: Path) -> StationConfig:
-    """The files a station writes (the simulator's truth file) go under ``state_dir``."""
-    sim = config.simulator
-    if sim is None or sim.truth_out is None:
-        return config
-    return config.model_copy(update={"simulator": sim.model_copy(update={"truth_out": state_dir / sim.truth_out.name})})
 
 
 def sim_world(cfg: StationConfig, keep_truth: bool = True) -> SimWorld:

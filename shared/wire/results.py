@@ -90,16 +90,39 @@ class RunReport(Frozen):
         return self.status != "fitted"
 
 
+#: What a station says it does with a retained run (``RetainedRun.state``):
+#:
+#: - ``""``: nothing to add: its routine is running, or it has ended (``complete``);
+#: - ``"verifying"``: the routine is done and the station holds the run's verification phase: it waits for the
+#:   solver's ``fitted`` report, or writes and verifies the units. A solver holding the run's records for that
+#:   verification keeps them, and sends its ``fitted`` report again if it sent one (a station started again
+#:   during the wait has not heard it);
+#: - ``"abandoned"``: the station no longer holds the run: it was started again during the run and gave it up
+#:   (``reason`` says why). Its end is published and retained: a ``run_aborted`` for a run stopped during its
+#:   routine, a ``run_verified`` naming the reason in every slot for one stopped in its verification, whose
+#:   units a solver can file as not verified at once instead of waiting for its ``verify_timeout_s``.
+#:
+#: A listing of a station from before these fields has neither (the defaults), and a station leaves both out
+#: where they are the defaults, so a solver from before them reads its listing as long as no run is verifying
+#: or abandoned.
+RetainedState = Literal["", "verifying", "abandoned"]
+
+
 class RetainedRun(Frozen):
     run_id: str
-    #: The station published the run's end (``run_completed`` or ``run_aborted``): nothing more will come.
+    #: The station published the run's end (``run_completed``, ``run_aborted`` or ``run_verified``): nothing
+    #: more will come.
     complete: bool
     messages: int
     size_bytes: int
+    state: RetainedState = ""
+    #: Why the station gave the run up (``state`` ``abandoned``); "" otherwise.
+    reason: str = ""
 
 
 class RetainedRuns(Frozen):
-    """A station's answer on ``station/<sid>/runs``: the runs it keeps until their final report, oldest first."""
+    """A station's answer on ``station/<sid>/runs``: the runs it keeps until their final report, oldest first.
+    A station started again answers for the runs it kept on disk (``[retention] dir``) as well."""
 
     station: str
     runs: list[RetainedRun] = []

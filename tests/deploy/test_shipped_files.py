@@ -25,7 +25,9 @@ def test_station_files() -> None:
         cfg = load_station(DEPLOY / name)
         assert check_routine(cfg.routine(), cfg.gimbal).problems == []
         assert cfg.product_file is not None and load_product(cfg.product_file).name
-    assert load_station(DEPLOY / "station.toml").simulator is None
+    real = load_station(DEPLOY / "station.toml")
+    assert real.simulator is None
+    assert real.retention.dir == Path("/var/lib/linecal/station-retention")  # a station started again holds its runs
 
 
 def test_service_files() -> None:

@@ -52,11 +52,10 @@ def make_writable(where: Path) -> None:
 def fill(disk: Path) -> Path:
     """Write a file taking every byte the disk has left; remove it to free the space again."""
     path = disk / "fill"
-    with open(path, "wb") as f:
+    with open(path, "wb", buffering=0) as f:  # unbuffered: nothing is left to flush, and fail, at its close
         try:
             while True:
                 f.write(b"\0" * 65536)
-                f.flush()
         except OSError:
             pass
     return path

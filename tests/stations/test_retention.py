@@ -1,15 +1,18 @@
-"""A station keeps every message of its runs until their final report, bounded, and answers for them."""
+"""A station keeps every message of its runs until their final report, bounded, and answers for them; with a
+retention folder on disk as well, so that a station started again holds them still."""
 
 from __future__ import annotations
 
 import json
 import queue
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import pytest
 import zenoh
 
+from shared.errors import ConfigError, DataError
 from shared.records import Verdict
 from shared.wire.keys import LineKeys
 from shared.wire.messages import RunAborted, RunCompleted
@@ -17,6 +20,8 @@ from shared.wire.results import RetainedRuns, RetentionNotice, RunReport, UnitRe
 from shared.wire.samples import SampleBlockHeader, decode_block
 from stations.link import StationLink
 from stations.retention import RetentionConfig, RunRetention
+from stations.retention_format import RecordKind, encode_header, encode_preamble, encode_record
+from tests.faults.mounts import fill, tmpfs
 
 
 def _fill(r: RunRetention, run_id: str, n: int, size: int = 100) -> None:
@@ -130,3 +135,118 @@ def test_the_default_bounds_are_four_runs_and_64_mib() -> None:
     assert drops == ["r0"]  # 60 MiB: kept
     r.add("b3", "samples", big)
     assert drops == ["r0", "b0"]  # 80 MiB > 64 MiB, though only four runs
+
+
+# -- on disk ------------------------------------------------------------------------------------------------
+def _on_disk(tmp_path: Path, **bounds: int) -> RetentionConfig:
+    return RetentionConfig(dir=tmp_path / "retention", **bounds)
+
+
+def _run_file(tmp_path: Path, run_id: str, station: str = "st1") -> Path:
+    return tmp_path / "retention" / station / f"{run_id}.run"
+
+
+def test_runs_kept_on_disk_are_held_again_by_the_station_started_again(tmp_path: Path) -> None:
+    r = RunRetention(_on_disk(tmp_path), station="st1")
+    r.add("r1", "events", b"start")
+    r.add("r1", "samples", b"block0")
+    r.add("r1", "events", b"end", ends_run=True)
+    r.add("r2", "events", b"start")
+    r.add("r2", "events", b"completed", verify_next=True)
+    r.note_report("r2", b'{"fitted": 1}')
+    r.close()  # as a kill leaves it: every record is on disk when add returns
+    again = RunRetention(_on_disk(tmp_path), station="st1")
+    assert again.listing() == r.listing()
+    assert [(x.run_id, x.complete, x.state) for x in again.listing()] == [("r1", True, ""), ("r2", False, "verifying")]
+    assert again.messages("r1") == [("events", b"start"), ("samples", b"block0"), ("events", b"end")]
+    assert [(i.run_id, i.verifying, i.report) for i in again.interrupted()] == [("r2", True, b'{"fitted": 1}')]
+    assert again.size_bytes == r.size_bytes
+    assert again.release("r1") and not _run_file(tmp_path, "r1").exists()
+    again.add("r3", "events", b"start")  # a new run comes after the ones it found
+    assert [x.run_id for x in RunRetention(_on_disk(tmp_path), station="st1").listing()] == ["r2", "r3"]
+
+
+def test_a_torn_tail_is_cut_at_the_last_whole_record_saying_so(tmp_path: Path,
+                                                               caplog: pytest.LogCaptureFixture) -> None:
+    r = RunRetention(_on_disk(tmp_path), station="st1")
+    r.add("r1", "events", b"start")
+    r.add("r1", "samples", b"x" * 100)
+    r.close()
+    path = _run_file(tmp_path, "r1")
+    whole = path.stat().st_size
+    with open(path, "ab") as f:  # a record the kill cut in the middle
+        f.write(encode_record(RecordKind.SAMPLES, b"y" * 100)[:60])
+    again = RunRetention(_on_disk(tmp_path), station="st1")
+    assert "run r1: cut the torn tail of its retained file" in caplog.text and "60 bytes after byte" in caplog.text
+    assert path.stat().st_size == whole
+    assert again.messages("r1") == [("events", b"start"), ("samples", b"x" * 100)]
+    again.add("r1", "events", b"end", ends_run=True)  # appended after the cut, whole
+    assert RunRetention(_on_disk(tmp_path), station="st1").messages("r1") == [
+        ("events", b"start"), ("samples", b"x" * 100), ("events", b"end")]
+
+
+def test_the_bounds_hold_on_disk_and_a_dropped_run_leaves_no_file(tmp_path: Path) -> None:
+    drops: list[str] = []
+    r = RunRetention(_on_disk(tmp_path, max_runs=2), lambda rid, *_: drops.append(rid), station="st1")
+    for rid in ("r1", "r2", "r3"):
+        _fill(r, rid, 2)
+    assert drops == ["r1"] and not _run_file(tmp_path, "r1").exists() and _run_file(tmp_path, "r3").exists()
+    r.close()
+    # started again with a lower bound: the oldest run goes at once, announced as any drop
+    again = RunRetention(_on_disk(tmp_path, max_runs=1), lambda rid, *_: drops.append(rid), station="st1")
+    assert drops == ["r1", "r2"] and [x.run_id for x in again.listing()] == ["r3"]
+    assert sorted(p.name for p in (tmp_path / "retention" / "st1").iterdir()) == ["r3.run"]
+
+
+def test_a_run_the_station_gave_up_says_so_after_a_restart(tmp_path: Path) -> None:
+    r = RunRetention(_on_disk(tmp_path), station="st1")
+    r.add("r1", "events", b"start")
+    r.abandon("r1", "the station was started again")
+    r.add("r1", "events", b"aborted", ends_run=True)
+    r.close()
+    again = RunRetention(_on_disk(tmp_path), station="st1")
+    [run] = again.listing()
+    assert (run.state, run.reason, run.complete) == ("abandoned", "the station was started again", True)
+    assert again.interrupted() == []
+
+
+def test_files_it_cannot_read_as_its_own_are_refused_at_start(tmp_path: Path) -> None:
+    folder = tmp_path / "retention" / "st1"
+    folder.mkdir(parents=True)
+    (folder / "r1.run").write_bytes(encode_preamble(9) + encode_record(RecordKind.HEADER, b"{}"))
+    with pytest.raises(DataError, match="retention format version 9; this linecal reads version 1"):
+        RunRetention(_on_disk(tmp_path), station="st1")
+    (folder / "r1.run").write_bytes(encode_header("st2", "r1", 0))
+    with pytest.raises(DataError, match="holds run 'r1' of station 'st2', not a run of station 'st1'"):
+        RunRetention(_on_disk(tmp_path), station="st1")
+    (folder / "r1.run").unlink()
+    (folder / ".r2.run.k3j2.tmp").write_bytes(b"LC")  # a run file being made when the station stopped
+    assert RunRetention(_on_disk(tmp_path), station="st1").listing() == []
+    assert not list(folder.iterdir())
+
+
+def test_a_retention_folder_it_cannot_write_is_refused_in_one_sentence(tmp_path: Path) -> None:
+    (tmp_path / "retention").write_text("a file where the folder should be")
+    with pytest.raises(ConfigError, match=r"retention folder .*st1 is not writable: .*\[retention\] dir"):
+        RunRetention(_on_disk(tmp_path), station="st1")
+
+
+def test_a_full_disk_keeps_the_run_in_memory_and_says_so(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    with tmpfs(tmp_path / "retention", 256 * 1024):
+        r = RunRetention(_on_disk(tmp_path), station="st1")
+        r.add("r1", "events", b"start")
+        filled = fill(tmp_path / "retention")
+        r.add("r1", "samples", b"z" * 65536)
+        assert "the run is kept in memory only" in caplog.text and "No space left on device" in caplog.text
+        assert not _run_file(tmp_path, "r1").exists()  # a file with a hole would replay as the run
+        r.add("r1", "events", b"end", ends_run=True)
+        assert r.messages("r1") == [("events", b"start"), ("samples", b"z" * 65536), ("events", b"end")]
+        filled.unlink()
+        r.close()
+
+
+def test_an_older_stations_listing_reads_and_ordinary_runs_are_listed_as_before() -> None:
+    old = RetainedRuns.model_validate_json(
+        '{"station": "st1", "runs": [{"run_id": "r1", "complete": true, "messages": 3, "size_bytes": 9}]}')
+    assert old.runs[0].state == "" and old.runs[0].reason == ""
+    assert '"state"' not in old.model_dump_json(exclude_defaults=True)

@@ -49,6 +49,7 @@ def test_bad_batch_files_are_kept_and_a_signal_ends_the_wait(tmp_path: Path, rou
     finally:
         station.stop()
     assert (tmp_path / "state" / "sim-01-truth.json").exists()  # --state-dir holds what the station writes
+    assert (tmp_path / "state" / "station-retention" / "sim-01").is_dir()  # its retained runs' folder too
 
 
 def test_configuration_errors_are_one_line_naming_file_and_field(tmp_path: Path,
