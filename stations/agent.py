@@ -294,11 +294,51 @@ class StationAgent:
             self.motion.follow_to_rest()
             return RunOutcome(run_id, False, reason)
         finally:
-            with self._run_lock:
-                ctx.run_id = None
-            ctx.active = {}
-            with suppress(LinecalError):  # a viewer sees the station idle again (the bus may be gone)
-                self.publish_idle()
+            self._end()
+
+    def resume_verification(self, serials: dict[int, str], run_id: str) -> RunOutcome:
+        """Take up the verification phase of run ``run_id``, which the station was stopped in (its routine was
+        done), for its units ``serials``, still in their slots: wait for the fit (kept with the run, or sent
+        again by the solver), write and verify as the run would have. Whatever keeps it from starting (a device
+        down, the routine without its ``[verify]``) is said in the run's ``RunVerified``, as a phase cut short."""
+        verify = self.routine.verify
+        with self._motion:
+            try:
+                self._begin(serials, run_id)
+                self.state.publish_still("resuming the verification")
+                self.ctx.check()
+                if verify is None:
+                    raise LinecalError(f"the routine of station {self.config.station} has no [verify] any more")
+                self.devices.wait_devices(sorted(serials))
+                self._await_first_samples(run_id)
+                try:
+                    self.gimbal.configure()
+                except DeviceError as exc:
+                    self.ctx.check()
+                    self.devices.servos_failed(str(exc))
+                    raise
+            except LinecalError as exc:
+                reason = f"the verification could not be taken up again after the station's restart: {exc}"
+                log.error("run %s: %s", run_id, reason)
+                self.verification.unverified(run_id, serials, reason)
+                self._end()
+                return RunOutcome(run_id, True, reason)
+            log.info("run %s: verification taken up again after the station's restart: units %s", run_id,
+                     ", ".join(serials[s] for s in sorted(serials)))
+            try:
+                unverified = self.verification.run(run_id, serials, verify)
+                self.state.publish(Pose(), Pose(), False, "done", force=True)
+            finally:
+                self._end()
+            return RunOutcome(run_id, True, unverified)
+
+    def _end(self) -> None:
+        """The station is idle again after a run."""
+        with self._run_lock:
+            self.ctx.run_id = None
+        self.ctx.active = {}
+        with suppress(LinecalError):  # a viewer sees the station idle again (the bus may be gone)
+            self.publish_idle()
 
     def close(self) -> None:
         self.ctx.closing.set()

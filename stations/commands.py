@@ -270,11 +270,15 @@ class StationCommands:
         self._interrupted = True
         self._wake.set()
 
-    def run(self, index: int, batch: QueuedBatch) -> RunOutcome:
-        """Run ``batch`` as batch number ``index`` of the station; the station is idle again afterwards."""
+    def run(self, index: int, batch: QueuedBatch, resume: bool = False) -> RunOutcome:
+        """Run ``batch`` as batch number ``index`` of the station (``resume``: take up the verification of its
+        run, which a restart stopped); the station is idle again afterwards."""
         log.info("station %s: batch %s from the %s", self.sid, batch.run_id, batch.source)
         try:
-            outcome = self.station.run(index, batch.serials, batch.run_id)
+            if resume and batch.serials is not None:
+                outcome = self.station.resume(batch.serials, batch.run_id)
+            else:
+                outcome = self.station.run(index, batch.serials, batch.run_id)
         finally:
             with self._lock:
                 if self._current == batch.run_id:

@@ -53,11 +53,22 @@ class Station:
         if self.world is not None and run_index > 0:
             self.world.new_units(run_index)  # the next batch of simulated units is in the slots
         if serials is None:
-            if self.world is None:
+            serials = self.simulated_serials(run_index)
+            if serials is None:
                 raise LinecalError("no unit serials given; pass one per slot (--serial SLOT=SERIAL)")
-            serials = {s.slot: f"SIM-{self.config.station}-{run_index:03d}-{s.slot}" for s in self.config.slots}
         self.serials = dict(serials)
         return self.agent.run(serials, run_id)
+
+    def simulated_serials(self, run_index: int) -> dict[int, str] | None:
+        """The serials of a simulated station's batch number ``run_index`` (None without a simulator)."""
+        if self.world is None:
+            return None
+        return {s.slot: f"SIM-{self.config.station}-{run_index:03d}-{s.slot}" for s in self.config.slots}
+
+    def resume(self, serials: dict[int, str], run_id: str) -> RunOutcome:
+        """Take up the verification of run ``run_id``, stopped by a restart, for its units ``serials``."""
+        self.serials = dict(serials)
+        return self.agent.resume_verification(serials, run_id)
 
     def close(self) -> None:
         if self.closed:

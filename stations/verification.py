@@ -109,6 +109,19 @@ class Verification:
             self._motion.follow_to_rest()
         return f"verification cut short: {reason}" if reason else ""
 
+    def unverified(self, run_id: str, serials: dict[int, str], reason: str) -> None:
+        """``RunVerified`` for a phase that never began (the station was started again during it and gives it
+        up, or cannot take it up): every slot says ``reason``, so the solver fails its unit's verification with
+        it. A bus that cannot carry it is logged: the event is retained, for the solver to fetch."""
+        writer = self.writer
+        output: Literal["unit", "raw"] = "unit" if writer is not None else "raw"
+        slots = [SlotVerification(slot=slot, unit_serial=serials[slot], output=output, reason=reason,
+                                  writer=writer.describe() if writer else "") for slot in sorted(serials)]
+        try:
+            self._link.event(RunVerified(run_id=run_id, ended_at=utc_now(), slots=slots, reason=reason))
+        except LinecalError as exc:
+            log.error("could not publish the verification of run %s: %s", run_id, exc)
+
     def raw_output(self, serials: dict[int, str]) -> None:
         """Before the fit, every unit back to raw output (the product writer's ``raw_entry_point``): a unit
         tested again still holds the calibration written last time. A unit that will not is a failed device:

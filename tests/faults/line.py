@@ -116,8 +116,9 @@ class Line:
         if sim_extra:
             text = text.replace("[simulator]\n", f"[simulator]\n{sim_extra}\n")
         path.write_text(text)
+        # --state-dir as a station PC has its state directory: its retained runs survive a kill
         proc = self._start(Proc("station", "--config", str(path), "--runs", str(runs), "--report-timeout-s",
-                                str(REPORT_TIMEOUT_S), name=name))
+                                str(REPORT_TIMEOUT_S), "--state-dir", str(self.tmp / "state"), name=name))
         self.stations.setdefault(name, []).append(proc)
         return proc
 

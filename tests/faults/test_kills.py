@@ -10,7 +10,7 @@ from shared.bus import BusConfig, open_session
 from shared.wire.keys import LineKeys
 from shared.wire.messages import GimbalState
 from tests.deploy.procs import Proc
-from tests.faults.line import STARTED, Line, Outcome
+from tests.faults.line import RUN_TIMEOUT_S, STARTED, Line, Outcome
 
 Record = Callable[[Outcome], Outcome]
 KEYS = LineKeys("line-a")
@@ -46,6 +46,25 @@ def test_a_station_killed_mid_run_and_restarted(line: Line, record: Record) -> N
                                   note="the killed run is reported not fitted by the solver"))
     _check(outcome)
     assert outcome.expected == 3 and outcome.filed == 2 and outcome.aborted == 1
+
+
+def test_a_station_killed_after_its_routine_and_restarted(line: Line, record: Record) -> None:
+    line.start_server()
+    victim = line.station("sim-01", 1)
+    other = line.station("sim-02", 2)
+    run_id = victim.wait_for(r"run \S+ completed", timeout_s=RUN_TIMEOUT_S).split("run ", 1)[1].split()[0]
+    victim.kill9()  # in its verification: waiting for the fit, or writing and verifying the units
+    again = line.restart(victim)
+    # started with the run's units in their slots (the simulator's first batch): it takes the verification up
+    again.wait_for(rf"run {run_id}: verification taken up again")
+    assert again.exit_code(300) == 0, "\n".join(again.lines[-20:])
+    assert other.exit_code(300) == 0, "\n".join(other.lines[-20:])
+    line.close()
+    outcome = record(line.account("station killed after its routine, restarted", others=["sim-02"],
+                                  note="the station started again takes the run's verification up again and "
+                                       "the solver sends its fit again"))
+    _check(outcome)
+    assert outcome.expected == outcome.filed == 2, outcome
 
 
 def test_the_results_service_killed_mid_run_and_restarted(line: Line, record: Record) -> None:
