@@ -2,7 +2,8 @@
 its final report (``stations.retention``). The adopter asks every station for the runs it retains (at start,
 when a solver leaves or a station comes back, and every ``adopt_interval_s``); it fetches the ones this
 solver owns and knows nothing of and replays them into the intake, the routine not running again, and sends
-again a final report that a station missed."""
+again a final report that a station missed, and the ``fitted`` report of a run it holds for the verification
+that the station lists as ``verifying`` (a station started again during the wait for the fit missed it)."""
 
 from __future__ import annotations
 
@@ -92,6 +93,9 @@ class Adopter:
                     self._counters.count("reports_repeated")
                     self._publish(final)
                     continue
+                if state is RunState.HELD and run.state == "verifying":
+                    self._fit_again(key)
+                    continue
                 if state in (RunState.HELD, RunState.FILING) or self._ledger.fetched(key) or not self._owns(*key):
                     continue
                 if intake.assembler.knows(*key) and key not in intake.partial:
@@ -107,6 +111,17 @@ class Adopter:
                     log.info("run %s of station %s fetched from the station (%d messages%s)", run.run_id,
                              listing.station, len(messages), "" if run.complete else ", in progress")
         return fetched
+
+    def _fit_again(self, key: tuple[str, str]) -> None:
+        """The held run's ``fitted`` report once more, for its station's verification: the station holds it
+        (``verifying``) and has its parameters only from that report, which it may have missed."""
+        units = self._ledger.held_units(key)
+        if units is None:  # released meanwhile
+            return
+        self._counters.count("reports_repeated")
+        log.info("run %s of station %s: the station is verifying it; its fit is sent again", key[1], key[0])
+        self._publish(RunReport(station=key[0], run_id=key[1], status="fitted", units=units,
+                                worker=self.config.worker))
 
     def _fetch(self, station: str, run_id: str) -> list[tuple[str, bytes]] | None:
         """Every message of a retained run in the station's order, or None if the replay is incomplete."""

@@ -113,6 +113,13 @@ class RunLedger:
         with self._lock:
             return self._finals.get(key)
 
+    def held_units(self, key: RunKey) -> list[UnitReport] | None:
+        """The unit reports of a held run, as its ``fitted`` report gave them (the parameters to write); None
+        if the run is not held."""
+        with self._lock:
+            held = self._held.get(key)
+            return list(held.units.values()) if held is not None else None
+
     def held_runs(self) -> list[str]:
         with self._lock:
             return sorted(rid for _, rid in self._held)

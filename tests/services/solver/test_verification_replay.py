@@ -46,9 +46,10 @@ def _counts(rng: np.random.Generator, R: np.ndarray, rate_dps: np.ndarray) -> np
     return np.concatenate(raw) + rng.normal(scale=[3, 3, 3, 2, 2, 2, 1, 1, 1])
 
 
-def _run_messages(pub: StationLink) -> None:
+def _run_messages(pub: StationLink, verified: bool = True) -> None:
     """The report's grid (45 poses) and three 180 deg rotations, made through the true calibration, then
-    the verification the station measured after the solver's first fit."""
+    the verification the station measured after the solver's first fit (``verified``; else the station is
+    still to verify the run)."""
     rng = np.random.default_rng(3)
     segments: list[tuple[SegmentKind, int, Pose, np.ndarray, str | None]] = []
     for roll in range(-180, 181, 45):
@@ -90,9 +91,11 @@ def _run_messages(pub: StationLink) -> None:
                           ranges=[SlotRange(slot=0, first_seq=seq0, end_seq=seq0 + n)], t_first_s=seq0 / RATE_HZ,
                           t_end_s=(seq0 + n) / RATE_HZ, expected_s=n / RATE_HZ))
         seq0 += n + 10  # the move to the next segment is not logged
-    pub.event(RunCompleted(run_id=RUN, ended_at="t1", segments=len(segments), blocks={0: len(segments)}))
-    slot = _slot().model_copy(update={"unit_serial": "W1"})
-    pub.event(RunVerified(run_id=RUN, ended_at="t2", slots=[slot]))  # type: ignore[arg-type]
+    pub.event(RunCompleted(run_id=RUN, ended_at="t1", segments=len(segments), blocks={0: len(segments)}),
+              ends_run=False)
+    if verified:
+        slot = _slot().model_copy(update={"unit_serial": "W1"})
+        pub.event(RunVerified(run_id=RUN, ended_at="t2", slots=[slot]))  # type: ignore[arg-type]
 
 
 def test_a_restarted_solver_fetches_the_run_with_its_verification_and_files_it(
