@@ -107,11 +107,21 @@ def station_folder(retention_dir: Path, station: str) -> Path:
     return folder
 
 
+def _cut(path: Path, end: int) -> None:
+    """Truncate ``path`` to its first ``end`` bytes, durably."""
+    os.truncate(path, end)
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
 def load_folder(folder: Path, station: str) -> list[LoadedRun]:
     """Every run file of the station's folder, oldest first, torn tails cut off (each cut logged). A file of
     another format, version, station or run is refused (``DataError``), never cut."""
     for tmp in sorted(folder.glob(f".*{_TEMP_SUFFIX}")) + sorted(folder.glob(".write-probe-*")):
-        log.warning("removing %s: a run file the station was making when it stopped (it holds no message)", tmp)
+        log.warning("removing %s: left by the station stopped while it made it (it holds no message)", tmp)
         tmp.unlink(missing_ok=True)
     runs: list[LoadedRun] = []
     for path in sorted(folder.glob(f"*{RUN_SUFFIX}")):
@@ -122,8 +132,7 @@ def load_folder(folder: Path, station: str) -> list[LoadedRun]:
         decoded = decode_file(data, str(path))
         if decoded.header is None:  # no whole header: no message was ever kept in it
             log.warning("removing %s: it holds no whole header (%s)", path, decoded.torn)
-            path.unlink()
-            _fsync_dir(folder)
+            path.unlink(missing_ok=True)
             continue
         head = decoded.header
         if head.station != station or f"{head.run_id}{RUN_SUFFIX}" != path.name:
@@ -133,11 +142,11 @@ def load_folder(folder: Path, station: str) -> list[LoadedRun]:
             log.warning("run %s: cut the torn tail of its retained file %s (%d bytes after byte %d: %s), written "
                         "when the station stopped; the run keeps its %d whole records", head.run_id, path,
                         len(data) - decoded.end, decoded.end, decoded.torn, len(decoded.records))
-            os.truncate(path, decoded.end)
-            fd = os.open(path, os.O_RDONLY)
-            try:
-                os.fsync(fd)
-            finally:
-                os.close(fd)
-        runs.append(LoadedRun(head, decoded.records, RunFile(path)))
+        try:
+            if decoded.torn:
+                _cut(path, decoded.end)
+            runs.append(LoadedRun(head, decoded.records, RunFile(path)))
+        except OSError as exc:
+            raise DataError(f"cannot open the retained run {path} for writing: {exc.strerror}; the station's "
+                            "retention folder must be writable by the station's user") from exc
     return sorted(runs, key=lambda r: r.header.order)

@@ -41,9 +41,12 @@ def test_a_station_killed_mid_run_and_restarted(line: Line, record: Record) -> N
     assert other.exit_code(300) == 0, "\n".join(other.lines[-20:])
     assert line.solver is not None
     line.solver.wait_for(r"run sim-01-\S+ (of station \S+ )?not fitted")  # the killed run, said by the solver
+    # and by the station started again, which finds it on its disk
+    again.wait_for(r"run sim-01-\S+ aborted: the station was started again during the run's routine")
     line.close()
     outcome = record(line.account("station killed", others=["sim-02"],
-                                  note="the killed run is reported not fitted by the solver"))
+                                  note="the killed run is reported not fitted by the solver, and aborted by the "
+                                       "station started again"))
     _check(outcome)
     assert outcome.expected == 3 and outcome.filed == 2 and outcome.aborted == 1
 
