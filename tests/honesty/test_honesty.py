@@ -36,8 +36,11 @@ def test_gyro_gain_on_the_demos_16_units_rms_and_spread(world: World) -> None:
 
 
 @pytest.mark.xfail(strict=True, reason="the demo's 16 units give 43 of 48 gyro gains within 2u (89.6 %), one short "
-                   "of 90 %; over the 160 units 94.2 %, sd(error/u) 1.08: the gyro's u is a few per cent short of a "
-                   "cause not yet found (each of its terms holds against its own source)")
+                   "of 90 %; over the 160 units 94.2 %, sd(error/u) 1.08. Split against each rotation's true turn "
+                   "(the potentiometer curves): the measured angle's error over its u spreads with sd 1.04, the "
+                   "rest (the integral and eq. 8's bias) 1.04, and the two correlate by +0.09 (measured angle high "
+                   "where the integral is low), which a servo still settling in a window cannot give: a shared "
+                   "cause not yet found")
 def test_gyro_gain_on_the_demos_16_units_within_2u(world: World) -> None:
     """The demo's 8 gimbals x 2: >= 90 % of the gyro gains within 2u."""
     failures = [f for f in gyro_demo_failures(gyro_demo_rows(world.demo)) if "within 2u" in f]
