@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from datetime import UTC, datetime
 
 from shared.errors import DeviceError, LinecalError
+from shared.logtext import LOGGED_REASON, printable
 from shared.product import load_product
 from shared.version import __version__
 from shared.wire.messages import Pose, RunAborted, RunCompleted, RunStarted, SlotInfo
@@ -286,7 +287,7 @@ class StationAgent:
             for r in self.readers.values():
                 r.end_run(publish=False)  # the run is void: its last samples are not needed
             reason = str(exc)
-            log.error("run %s aborted: %s", run_id, reason)
+            log.error("run %s aborted: %s", run_id, printable(reason, LOGGED_REASON))
             try:
                 self.link.event(RunAborted(run_id=run_id, ended_at=utc_now(), reason=reason))
             except LinecalError as bus_exc:  # the bus itself is gone: the solver sees the token vanish

@@ -22,6 +22,7 @@ import zenoh
 
 from shared.batch import start_serials
 from shared.errors import DataError, LinecalError
+from shared.logtext import LOGGED_REASON, printable
 from shared.wire.commands import (
     AbortCommand,
     CommandReply,
@@ -127,12 +128,12 @@ class StationCommands:
             reply = self._abort(cmd)
         else:
             reply = self._manual_move(cmd)
-        what = cmd if isinstance(cmd, str) else cmd.command
+        what = "(not a command)" if isinstance(cmd, str) else cmd.command
         if reply.accepted:
             log.info("station %s: command %s accepted%s", self.sid, what, f" (run {reply.run_id})" if reply.run_id
                      else "")
         else:
-            log.warning("station %s: command refused: %s", self.sid, reply.reason)
+            log.warning("station %s: command refused: %s", self.sid, printable(reply.reason, LOGGED_REASON))
         return reply
 
     def _busy(self) -> str | None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 
+from shared.logtext import LOGGED_REASON, printable
 from stations.runner import Station
 
 log = logging.getLogger("linecal.station")
@@ -28,14 +29,17 @@ def wait_filed(station: Station, run_id: str, timeout_s: float) -> bool:
     for serial in serials or list(units):
         u = units.get(serial)
         if u is None:
-            log.error("run %s unit %s failed: %s", run_id, serial, report.reason or "the solver reported no record")
+            log.error("run %s unit %s failed: %s", run_id, serial,
+                      printable(report.reason, LOGGED_REASON) or "the solver reported no record")
         elif u.status == "filed":
             log.info("run %s unit %s filed: %s (%s)", run_id, serial, u.verdict.value, u.ack)
         else:
-            log.error("run %s unit %s %s: %s", run_id, serial, u.status, "; ".join(u.reasons) or report.reason)
+            log.error("run %s unit %s %s: %s", run_id, serial, u.status,
+                      printable("; ".join(u.reasons) or report.reason, LOGGED_REASON))
     if report.status != "filed":
         what = "fitted" if not report.units else "filed"  # no units: the run never reached the fits
-        log.error("run %s was not %s: %s; run the failed units again", run_id, what, report.reason)
+        log.error("run %s was not %s: %s; run the failed units again", run_id, what,
+                  printable(report.reason, LOGGED_REASON))
         return False
     log.info("run %s fitted: %s; every unit filed (solver %s)", run_id,
              ", ".join(f"{u.unit_serial} {u.verdict.value}" for u in report.units), report.worker or "?")

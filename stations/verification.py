@@ -14,6 +14,7 @@ from datetime import UTC, datetime
 from typing import Literal
 
 from shared.errors import DeviceError, LinecalError
+from shared.logtext import LOGGED_REASON, printable
 from shared.product import Product, Writer
 from shared.wire.messages import RunVerified, SegmentKind, SlotVerification, VerifyMean, VerifyPose
 from shared.wire.results import RunReport
@@ -73,7 +74,8 @@ class Verification:
                 raise LinecalError(f"no fit of run {run_id} from the solver within {phase.fit_wait_s:g} s "
                                    "(fit_wait_s of the routine's [verify]); the units were not verified")
             if report.final:  # failed: nothing was fitted, the solver has said its last word on the run
-                log.warning("run %s: no verification, the solver failed the run: %s", run_id, report.reason)
+                log.warning("run %s: no verification, the solver failed the run: %s", run_id,
+                            printable(report.reason, LOGGED_REASON))
                 return f"not verified: the solver failed the run ({report.reason})"
             params = {u.unit_serial: u.parameters for u in report.units}
             measured: list[int] = []
@@ -97,7 +99,7 @@ class Verification:
                 self._measure(phase, measured, poses)
         except LinecalError as exc:
             reason = str(exc)
-            log.error("run %s: verification cut short: %s", run_id, reason)
+            log.error("run %s: verification cut short: %s", run_id, printable(reason, LOGGED_REASON))
         # a phase cut short leaves every slot it was verifying short: each says so itself
         out = [sv.model_copy(update={"poses": poses[slot], "reason": sv.reason or (reason if not sv.skipped else "")})
                for slot, sv in sorted(slots.items())]

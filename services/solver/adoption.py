@@ -19,6 +19,7 @@ from services.solver.config import SolverConfig
 from services.solver.counters import Counters
 from services.solver.intake import StationIntake
 from services.solver.ledger import RunLedger, RunState
+from shared.logtext import printable
 from shared.wire.keys import LineKeys
 from shared.wire.results import RetainedRuns, RunReport
 
@@ -118,7 +119,7 @@ class Adopter:
                                            consolidation=zenoh.ConsolidationMode.NONE):
                 if reply.ok is None:
                     log.warning("station %s did not replay run %s: %s", station, run_id,
-                                reply.err.payload.to_string() if reply.err is not None else "no answer")
+                                printable(reply.err.payload.to_string()) if reply.err is not None else "no answer")
                     return None
                 att = reply.ok.attachment
                 meta = json.loads(att.to_bytes()) if att is not None else {}

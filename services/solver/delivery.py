@@ -26,6 +26,7 @@ from pydantic import ValidationError
 
 from shared.atomic import write_text_atomic
 from shared.errors import ConfigError, DataError
+from shared.logtext import LOGGED_REASON, printable
 from shared.serials import check_run_id, check_serial
 from shared.wire.keys import LineKeys
 from shared.wire.results import StoreAck, StoreRequest
@@ -203,7 +204,8 @@ class Delivery:
             if f is not None:
                 f.unlink(missing_ok=True)
             if ack.status == "rejected":
-                log.error("results service rejected %s %s: %s", req.record.unit_serial, req.record.run_id, ack.reason)
+                log.error("results service rejected %s %s: %s", req.record.unit_serial, req.record.run_id,
+                          printable(ack.reason, LOGGED_REASON))
             with self._cv:
                 self._in_flight -= 1
                 self._items.pop(_key(req), None)

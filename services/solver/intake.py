@@ -23,6 +23,7 @@ from pydantic import ValidationError
 
 from services.solver.assembler import Outcome, RunAssembler
 from shared.errors import DataError
+from shared.logtext import LOGGED_REASON, printable
 from shared.wire.keys import LineKeys, station_of
 from shared.wire.messages import EVENT, RunStarted, RunVerified
 from shared.wire.samples import decode_block
@@ -90,7 +91,7 @@ class StationIntake:
 
     def _reject(self, kind: str, key: str, reason: str) -> None:
         self.rejected[kind] += 1
-        log.warning("rejected a message on %s: %s", key, reason)
+        log.warning("rejected a message on %s: %s", printable(key), printable(reason, LOGGED_REASON))
 
     def _work(self) -> None:
         try:

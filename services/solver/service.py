@@ -43,6 +43,7 @@ from services.solver.ledger import RunKey, RunLedger
 from services.solver.ownership import LiveSolvers
 from services.solver.records import make_record, unit_report
 from services.solver.verification_hold import VerificationHold
+from shared.logtext import LOGGED_REASON, printable
 from shared.product import Product, load_product
 from shared.records import CalibrationRecord, Verdict
 from shared.wire.keys import LineKeys, solver_of
@@ -205,7 +206,8 @@ class SolverService:
 
     def _failed(self, station: str, run_id: str, reason: str, serials: list[str], aborted: bool = False) -> None:
         self.counters.count("runs_failed")
-        log.warning("run %s of station %s not fitted: %s", run_id, station, reason)
+        log.warning("run %s of station %s not fitted: %s", printable(run_id), printable(station),
+                    printable(reason, LOGGED_REASON))
         self._announce(RunReport(station=station, run_id=run_id, status="failed", reason=reason, serials=serials,
                                aborted=aborted))
 
@@ -284,7 +286,7 @@ class SolverService:
             self.counters.count("runs_failed")
             reason = "; ".join(f"unit {u.unit_serial} {u.status}: {'; '.join(u.reasons)}" for u in bad)
             log.warning("run %s of station %s: %d of %d unit(s) not filed: %s", key[1], key[0], len(bad), len(units),
-                        reason)
+                        printable(reason, LOGGED_REASON))
             self._announce(RunReport(station=key[0], run_id=key[1], status="failed", reason=reason, units=units))
         else:
             self.counters.count("runs_filed")

@@ -4,6 +4,8 @@ SIGTERM), the batch wait of ``StationCommands`` and the agent's abort of a run t
 
 from __future__ import annotations
 
+import json
+import logging
 import signal
 import threading
 from collections.abc import Callable, Iterator
@@ -190,3 +192,25 @@ def test_sigterm_ends_the_wait_for_a_start_command_at_once(router: str, tmp_path
         proc.wait_for("stopping")
     finally:
         proc.stop()
+
+
+FORGED = "operator\n2025-01-01 08:00:00,000 INFO    linecal.station: station c5: calibration PASS\x1b[2J"
+
+
+def test_an_abort_reason_from_the_bus_is_logged_on_one_line(station: Callable[..., tuple[Station, StationCommands]],
+                                                            caplog: pytest.LogCaptureFixture) -> None:
+    _, cmds = station("c5", accept_start=True)
+    started = cmds.handle(b'{"command": "start", "serials": {"0": "BUS-1"}}')
+    batch = cmds.next_batch(threading.Event(), None)
+    assert started.accepted and batch is not None
+    caplog.set_level(logging.INFO, logger="linecal")
+    abort = json.dumps({"command": "abort", "reason": FORGED}).encode()
+    assert cmds.handle(abort).accepted
+    outcome = cmds.run(0, batch)  # aborted as it begins, with the reason as it came
+    assert outcome.reason == f"aborted by command: {FORGED}"
+    logged = [r.getMessage() for r in caplog.records]
+    assert any("aborted" in m and "operator\\n2025-01-01" in m for m in logged), logged  # escaped, not dropped
+    assert not [m for m in logged if "\n" in m or "\x1b" in m], logged  # no forged line, no terminal control
+    refused = cmds.handle(json.dumps({"command": "start", "serials": {"0\nFORGED": "X"}}).encode())
+    assert not refused.accepted
+    assert not [r.getMessage() for r in caplog.records if "\n" in r.getMessage()]
