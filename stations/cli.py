@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import re
 import sys
 from pathlib import Path
 from typing import Any
@@ -64,6 +65,8 @@ def register(sub: Any) -> None:
     cm.add_argument("--line", required=True, help="line name")
     cm.add_argument("--station", required=True, help="station id")
     cm.add_argument("--timeout-s", type=float, default=5.0, help="how long to wait for the answer (default 5)")
+    cm.add_argument("--user", help="your name, sent with the command for the station's log (default: your login "
+                                   "name)")
     cacts = cm.add_subparsers(dest="action", required=True, metavar="ACTION")
     c_start = cacts.add_parser("start", help="start a batch: the unit serial of each slot (SLOT= for an empty slot)")
     c_start.add_argument("serials", nargs="+", metavar="SLOT=SERIAL")
@@ -137,11 +140,26 @@ def _run_station(args: argparse.Namespace) -> int:
     return 1 if done.failures else 0
 
 
+def _login_name() -> str | None:
+    """The login name of whoever runs the command, if it is a user name of the command contract."""
+    import getpass
+
+    from shared.wire.commands import USER_NAME_PATTERN
+
+    try:
+        name = getpass.getuser()
+    except (OSError, KeyError):  # no name for this uid (a container)
+        return None
+    return name if re.fullmatch(USER_NAME_PATTERN, name) else None
+
+
 def _run_command(args: argparse.Namespace) -> int:
     from shared.batch import parse_start_items
     from shared.bus import BusConfig
     from shared.client import open_client
     from shared.wire.commands import (
+        USER_NAME_PATTERN,
+        USER_NAME_RULE,
         AbortCommand,
         HomeCommand,
         JogCommand,
@@ -150,15 +168,18 @@ def _run_command(args: argparse.Namespace) -> int:
         send_command,
     )
 
+    user = args.user if args.user is not None else _login_name()
+    if user is not None and not re.fullmatch(USER_NAME_PATTERN, user):
+        raise ConfigError(f"--user {user!r} is not a user name: expected {USER_NAME_RULE}")
     command: StartCommand | AbortCommand | HomeCommand | JogCommand
     if args.action == "start":
-        command = StartCommand(serials=parse_start_items(args.serials))
+        command = StartCommand(serials=parse_start_items(args.serials), user=user)
     elif args.action == "abort":
-        command = AbortCommand(reason=args.reason)
+        command = AbortCommand(reason=args.reason, user=user)
     elif args.action == "home":
-        command = HomeCommand()
+        command = HomeCommand(user=user)
     else:
-        command = JogCommand(pan_deg=args.pan, roll_deg=args.roll, tilt_deg=args.tilt)
+        command = JogCommand(pan_deg=args.pan, roll_deg=args.roll, tilt_deg=args.tilt, user=user)
     if not args.connect and args.zenoh_config is None:
         raise ConfigError("say where the bus is: --connect ENDPOINT (e.g. tcp/10.0.0.1:7447) or --zenoh-config FILE")
     if args.timeout_s <= 0:

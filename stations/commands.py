@@ -129,11 +129,13 @@ class StationCommands:
         else:
             reply = self._manual_move(cmd)
         what = "(not a command)" if isinstance(cmd, str) else cmd.command
+        sender = "" if isinstance(cmd, str) else cmd.sender()  # the user name's rule keeps it on one line
         if reply.accepted:
-            log.info("station %s: command %s accepted%s", self.sid, what, f" (run {reply.run_id})" if reply.run_id
-                     else "")
+            log.info("station %s: command %s%s accepted%s", self.sid, what, sender,
+                     f" (run {reply.run_id})" if reply.run_id else "")
         else:
-            log.warning("station %s: command refused: %s", self.sid, printable(reply.reason, LOGGED_REASON))
+            log.warning("station %s: command %s%s refused: %s", self.sid, what, sender,
+                        printable(reply.reason, LOGGED_REASON))
         return reply
 
     def _busy(self) -> str | None:
@@ -177,7 +179,7 @@ class StationCommands:
                 return CommandReply(accepted=False, reason=f"no batch is running on station {self.sid}: nothing to "
                                                            "abort")
             # also a batch accepted but not begun: it then aborts as it begins
-            self.agent.abort(f"aborted by command: {cmd.reason}", run_id)
+            self.agent.abort(f"aborted by command{cmd.sender()}: {cmd.reason}", run_id)
         return CommandReply(accepted=True, run_id=run_id)
 
     def _manual_move(self, cmd: HomeCommand | JogCommand) -> CommandReply:

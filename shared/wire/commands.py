@@ -8,6 +8,10 @@ payload is one JSON object with a ``command`` discriminator::
     {"command": "home"}                                                Go Home (only when idle)
     {"command": "jog", "pan_deg": 10, "roll_deg": 0, "tilt_deg": -5}   absolute target angles (only when idle)
 
+Every command may name its sender, ``"user": "alice"`` (the console's account, ``linecal command --user``):
+1-64 ASCII letters, digits, ``.``, ``_``, ``@`` or ``-``, starting with a letter or digit. The station logs
+it with the command and an abort's reason names it; a command without it (an older sender) is taken as before.
+
 The station answers every query with one JSON reply::
 
     {"accepted": true|false, "reason": "...", "run_id": "..."}
@@ -44,8 +48,22 @@ from shared.frozen import Frozen
 from shared.wire.keys import LineKeys
 from shared.wire.messages import ENCODING_JSON, Pose
 
+#: A sender's name: what ``user`` of a command may hold (the console's account names follow it too).
+USER_NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._@-]{0,63}$"
+USER_NAME_RULE = "1-64 ASCII letters, digits, '.', '_', '@' or '-', starting with a letter or digit"
 
-class StartCommand(Frozen):
+
+class CommandBase(Frozen):
+    """What every command carries besides its own fields: who sent it, if the sender says."""
+
+    user: str | None = Field(default=None, pattern=USER_NAME_PATTERN)
+
+    def sender(self) -> str:
+        """``from <user>`` for a log line or a reason, ``""`` without a user."""
+        return f" from {self.user}" if self.user else ""
+
+
+class StartCommand(CommandBase):
     """Run the routine once for the units given; a slot missing or given ``""`` is empty."""
 
     command: Literal["start"] = "start"
@@ -53,20 +71,20 @@ class StartCommand(Frozen):
     serials: dict[str, str]
 
 
-class AbortCommand(Frozen):
+class AbortCommand(CommandBase):
     """Abort the batch that runs (or is about to run); its run ends ``run_aborted`` with the reason."""
 
     command: Literal["abort"] = "abort"
     reason: str = Field(default="operator", max_length=500)
 
 
-class HomeCommand(Frozen):
+class HomeCommand(CommandBase):
     """Send the Maestro's Go Home (every channel to its home position), only when no batch runs."""
 
     command: Literal["home"] = "home"
 
 
-class JogCommand(Frozen):
+class JogCommand(CommandBase):
     """Move the idle gimbal to these absolute angles (deg)."""
 
     command: Literal["jog"] = "jog"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import struct
 
 import numpy as np
@@ -63,3 +64,17 @@ def test_keys_and_names() -> None:
     for bad in ("", "a/b", "*", "..", "../x", "x y", "$a"):
         with pytest.raises(ConfigError):
             keys.results_latest(bad)
+
+
+def test_a_command_may_name_its_sender_and_one_without_is_taken_as_before() -> None:
+    from shared.wire.commands import AbortCommand, HomeCommand, StartCommand, parse_command
+
+    old = parse_command(b'{"command": "home"}')
+    assert isinstance(old, HomeCommand) and old.user is None and old.sender() == ""
+    cmd = parse_command(b'{"command": "abort", "reason": "jammed", "user": "alice.b@line-a"}')
+    assert isinstance(cmd, AbortCommand) and cmd.user == "alice.b@line-a" and cmd.sender() == " from alice.b@line-a"
+    start = StartCommand(serials={"0": "SN-1"}, user="bob")
+    assert parse_command(start.model_dump_json().encode()) == start
+    for bad in ("alice\nINFO forged", "", " alice", "a" * 65, "-alice", "al/ice"):
+        refused = parse_command(json.dumps({"command": "home", "user": bad}).encode())
+        assert isinstance(refused, str) and "user" in refused, bad

@@ -163,8 +163,8 @@ def test_linecal_station_takes_batches_from_commands_and_the_batch_file(
         run_id = capsys.readouterr().out.strip().rsplit(" ", 1)[-1]
         assert run_id.startswith("p1-")
         proc.wait_for("no solver on the bus")  # this bus has no solver: the run waits for one
-        assert main(_command(router, "p1", "abort", "--reason", "fixture loose")) == 0
-        proc.wait_for(rf"run {run_id} aborted: aborted by command: fixture loose")
+        assert main(_command(router, "p1", "--user", "dave", "abort", "--reason", "fixture loose")) == 0
+        proc.wait_for(rf"run {run_id} aborted: aborted by command from dave: fixture loose")
         batch.write_text("0=FILE-1\n")
         proc.wait_for("batch p1-.* from the next-batch")
         assert main(_command(router, "p1", "start", "0=BUS-2")) == EXIT_REFUSED
@@ -204,13 +204,25 @@ def test_an_abort_reason_from_the_bus_is_logged_on_one_line(station: Callable[..
     batch = cmds.next_batch(threading.Event(), None)
     assert started.accepted and batch is not None
     caplog.set_level(logging.INFO, logger="linecal")
-    abort = json.dumps({"command": "abort", "reason": FORGED}).encode()
+    abort = json.dumps({"command": "abort", "reason": FORGED, "user": "alice"}).encode()
     assert cmds.handle(abort).accepted
-    outcome = cmds.run(0, batch)  # aborted as it begins, with the reason as it came
-    assert outcome.reason == f"aborted by command: {FORGED}"
+    outcome = cmds.run(0, batch)  # aborted as it begins, with the reason as it came and who sent it
+    assert outcome.reason == f"aborted by command from alice: {FORGED}"
     logged = [r.getMessage() for r in caplog.records]
     assert any("aborted" in m and "operator\\n2025-01-01" in m for m in logged), logged  # escaped, not dropped
     assert not [m for m in logged if "\n" in m or "\x1b" in m], logged  # no forged line, no terminal control
     refused = cmds.handle(json.dumps({"command": "start", "serials": {"0\nFORGED": "X"}}).encode())
     assert not refused.accepted
     assert not [r.getMessage() for r in caplog.records if "\n" in r.getMessage()]
+
+
+def test_the_station_logs_who_sent_a_command(router: str, station: Callable[..., tuple[Station, StationCommands]],
+                                             caplog: pytest.LogCaptureFixture) -> None:
+    station("c6")
+    caplog.set_level(logging.INFO, logger="linecal.station")
+    assert main(_command(router, "c6", "--user", "carol", "home")) == 0
+    assert main(_command(router, "c6", "--user", "carol", "abort")) == EXIT_REFUSED  # nothing runs
+    logged = [r.getMessage() for r in caplog.records if r.name == "linecal.station"]
+    assert "station c6: command home from carol accepted" in logged
+    assert any(m.startswith("station c6: command abort from carol refused: no batch is running") for m in logged)
+    assert main(_command(router, "c6", "--user", "carol\nx", "home")) == 2  # not a user name: refused here
