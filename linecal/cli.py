@@ -28,6 +28,7 @@ _COMMAND_MODULES = (
     "linecal.demo_cli",
     "linecal.deploy_cli",
     "linecal.console.cli",
+    "linecal.audit_cli",
 )
 
 

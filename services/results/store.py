@@ -39,6 +39,8 @@ __all__ = ["INDEX_FILE", "PLOTS_PENDING", "PLOT_FILE_MODE", "RECORD_FILE", "UNIT
            "draw_plots"]
 
 INDEX_FILE = "index.sqlite"
+#: Serials one ``passed`` look-up takes (SQLite's bound parameters are limited; a batch has at most 64 slots).
+MAX_QUERY_SERIALS = 256
 #: Errors of the disk that may pass without anyone touching the service (space freed): the store goes on.
 _TRANSIENT_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EINTR, errno.EAGAIN, errno.EIO})
 
@@ -314,6 +316,20 @@ class ResultStore:
                 raise StoreClosedError("the results store is closed")
             rows = self._db.execute(q + " ORDER BY ended_at, unit_serial", args).fetchall()
         return [IndexRow(*r) for r in rows]
+
+    def passed(self, serials: builtins.list[str]) -> set[str]:
+        """Which of ``serials`` have a PASS on file: one query for them all (at most ``MAX_QUERY_SERIALS``)."""
+        if len(serials) > MAX_QUERY_SERIALS:
+            raise DataError(f"{len(serials)} serials in one look-up; expected at most {MAX_QUERY_SERIALS}")
+        if not serials:
+            return set()
+        marks = ", ".join("?" * len(serials))
+        with self._lock:
+            if self.closed:
+                raise StoreClosedError("the results store is closed")
+            rows = self._db.execute(f"SELECT DISTINCT unit_serial FROM calibrations WHERE verdict = 'PASS' AND "
+                                    f"unit_serial IN ({marks})", serials).fetchall()
+        return {r[0] for r in rows}
 
     def latest(self, serial: str) -> CalibrationRecord | None:
         found = self.latest_file(serial)

@@ -71,3 +71,19 @@ def test_a_long_run_id_from_a_long_station_name_is_stored(tmp_path: Path) -> Non
     run_id = "s" * 64 + "-20250101T000000-abcdef"  # a 64-character station name is allowed
     written, path = ResultStore(tmp_path).store(_record(run_id=run_id), {})
     assert written and path.name == run_id
+
+
+def test_which_serials_passed_is_one_query(tmp_path: Path) -> None:
+    from shared.records import Verdict
+
+    store = ResultStore(tmp_path)
+    for serial, run_id, verdict in (("U1", "r1", Verdict.FAIL), ("U1", "r2", Verdict.PASS), ("U2", "r1", Verdict.FAIL)):
+        store.store(_record().model_copy(update={"unit_serial": serial, "run_id": run_id, "verdict": verdict}), {})
+    queries: list[str] = []
+    store._db.set_trace_callback(queries.append)
+    assert store.passed(["U1", "U2", "U3"]) == {"U1"}
+    assert len([q for q in queries if q.startswith("SELECT")]) == 1
+    assert store.passed([]) == set()
+    with pytest.raises(DataError, match="at most 256"):
+        store.passed([f"U{i}" for i in range(257)])
+    store.close()
