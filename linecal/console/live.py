@@ -2,6 +2,12 @@
 (its units from the station's ``run_started`` event: a station's state names no serials), the solver's
 reports, the solver's and the results service's liveliness.
 
+A station is who the key says, not what a message claims: a state, event or liveliness token is taken for the
+station of the key it came on (``station/<sid>/...``; on a secure line only that station may put there), a
+message naming another station is logged (escaped) and dropped, and so is anything of a station outside the
+line's list when the console has one (``stations`` of its file). Without a list the console follows at most
+``MAX_STATIONS`` station ids.
+
 Zenoh calls the handlers on its own threads; every change goes under one lock and bumps ``version``, which
 the server-sent event streams watch. A snapshot is plain JSON data, the same for every browser.
 """
@@ -19,12 +25,15 @@ from typing import Any
 
 import zenoh
 
-from shared.errors import BusError
-from shared.wire.keys import LineKeys, station_of
+from shared.errors import BusError, ConfigError
+from shared.logtext import printable
+from shared.wire.keys import LineKeys, check_chunk, station_of
 from shared.wire.messages import EVENT, GimbalState, RunStarted
 from shared.wire.results import RunReport
 
 log = logging.getLogger("linecal.console")
+#: Station ids a console without a station list follows at most; any further one is ignored (and said once).
+MAX_STATIONS = 256
 
 
 @dataclass
@@ -81,6 +90,11 @@ class LineView:
         self._changed = threading.Condition(self._lock)
         self.version = 0
         self.stations: dict[str, StationView] = {}
+        #: The line's stations (None: whoever is on the bus, up to ``MAX_STATIONS``).
+        self.allowed = frozenset(stations) if stations is not None else None
+        #: Messages dropped: of a station outside the list, or naming another station than their key's.
+        self.dropped = 0
+        self._said_full = False
         self.solvers_alive: set[str] = set()
         self.results_alive = False
         for sid in stations or []:
@@ -108,6 +122,37 @@ class LineView:
                 log.exception("console: cannot handle a message on %s", sample.key_expr)
         return run
 
+    def _known(self, sid: str | None, what: str, key: str, claimed: str | None = None) -> str | None:
+        """The station a message is taken for (its key's), or None to drop it (under ``_lock``): not a station
+        id, outside the line's list, another station than the key's, or one too many without a list."""
+        if sid is None:
+            self.dropped += 1
+            return None
+        if claimed is not None and claimed != sid:
+            self.dropped += 1
+            log.warning("console: dropped a %s on %s that names station %s: a station speaks only for itself",
+                        what, printable(key, 200), printable(claimed, 64))
+            return None
+        try:
+            check_chunk(sid, "station id")
+        except ConfigError:
+            self.dropped += 1
+            return None
+        if self.allowed is not None:
+            if sid in self.allowed:
+                return sid
+            self.dropped += 1
+            log.debug("console: ignored a %s of station %s, not one of the line's", what, sid)
+            return None
+        if sid not in self.stations and len(self.stations) >= MAX_STATIONS:
+            self.dropped += 1
+            if not self._said_full:
+                self._said_full = True
+                log.warning("console: already %d stations on line %s; ignoring %s and any further one (give the "
+                            "console its `stations` list)", MAX_STATIONS, self.line, sid)
+            return None
+        return sid
+
     def _station(self, sid: str) -> StationView:
         view = self.stations.get(sid)
         if view is None:
@@ -127,8 +172,12 @@ class LineView:
             st = GimbalState.model_validate_json(sample.payload.to_bytes())
         except ValueError:
             return
+        key = str(sample.key_expr)
         with self._lock:
-            view = self._station(st.station)
+            sid = self._known(station_of(key), "state", key, st.station)
+            if sid is None:
+                return
+            view = self._station(sid)
             view.state = st
             if view.alive is None:
                 view.alive = True
@@ -153,8 +202,12 @@ class LineView:
         if not isinstance(ev, RunStarted):
             return  # segments and ends: the state and the solver's report say the rest
         serials = {s.slot: s.unit_serial for s in ev.slots}
+        key = str(sample.key_expr)
         with self._lock:
-            view = self._station(ev.station)
+            sid = self._known(station_of(key), "run_started event", key, ev.station)
+            if sid is None:
+                return
+            view = self._station(sid)
             view.started = (ev.run_id, serials)
             if view.run_id == ev.run_id:
                 for i, serial in serials.items():
@@ -174,7 +227,11 @@ class LineView:
         except ValueError:
             return
         with self._lock:
-            view = self._station(rep.station)
+            # the solver's report names the station (only the solver may publish reports on a secure line)
+            sid = self._known(rep.station, "report", str(sample.key_expr))
+            if sid is None:
+                return
+            view = self._station(sid)
             if view.run_id not in (None, rep.run_id) and view.run_status in ("starting", "running"):
                 return  # a late report of an older run: the card shows the current batch
             if view.run_id is not None and view.run_id != rep.run_id:
@@ -213,10 +270,11 @@ class LineView:
             self._bump(view)
 
     def _on_station_alive(self, sample: zenoh.Sample) -> None:
-        sid = station_of(str(sample.key_expr))
-        if sid is None:
-            return
+        key = str(sample.key_expr)
         with self._lock:
+            sid = self._known(station_of(key), "liveliness token", key)
+            if sid is None:
+                return
             view = self._station(sid)
             view.alive = sample.kind != zenoh.SampleKind.DELETE
             self._bump(view)

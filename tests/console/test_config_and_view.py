@@ -241,3 +241,55 @@ def test_a_copied_file_names_its_missing_zenoh_file_and_takes_one_given(tmp_path
     given = DEPLOY / "zenoh-client.json5"
     cfg = console_config(_args("--config", str(copy), "--host", "::1", "--no-auth", "--zenoh-config", str(given)))
     assert cfg.bus.config_file == given.resolve() and cfg.host == "::1"
+
+
+def _state(sid: str, run_id: str | None = None) -> str:
+    return GimbalState(station=sid, run_id=run_id, target=Pose(), reported=Pose(), moving=False, step=0, steps=45,
+                       progress=0.0, phase="idle" if run_id is None else "static", t_s=0.0).model_dump_json()
+
+
+def test_a_station_is_the_key_it_speaks_on_and_only_the_lines_stations_count(
+        client: Callable[[], zenoh.Session], caplog: pytest.LogCaptureFixture) -> None:
+    view = LineView(client(), LINE, ["g1", "g2"], slots_per_station=2)
+    keys = LineKeys(LINE)
+    pub = client()
+    wait = _waiter(view, "g1")
+    # g1 publishes a state naming g2 (a fake run on g2's card), then states naming 50 stations nobody has
+    pub.put(keys.station("g1", "state"), _state("g2", "g2-run-fake"))
+    for i in range(50):
+        pub.put(keys.station("g1", "state"), _state(f"phantom-{i}", f"phantom-{i}-run"))
+    pub.put(keys.station("g1", "state"), _state("g1\nINFO forged line", "x"))
+    pub.put(keys.station("g1", "events"), _started("g2", "g2-run-fake", {0: "FAKE-1"}).model_dump_json())
+    pub.put(keys.station("g9", "state"), _state("g9", "g9-run-1"))  # not a station of this line
+    token = pub.liveliness().declare_token(keys.station("g9", "alive"))
+    pub.put(keys.station("g1", "state"), _state("g1", "g1-run-1"))  # g1 about itself: taken
+    card = wait(lambda c: c["run_id"] == "g1-run-1")
+    snap = view.snapshot()
+    assert [s["station"] for s in snap["stations"]] == ["g1", "g2"]
+    g2 = next(s for s in snap["stations"] if s["station"] == "g2")
+    assert g2["run_id"] is None and g2["state"] is None and g2["run_status"] == "idle"
+    assert card["run_status"] == "running" and view.dropped >= 53
+    dropped = [m for m in caplog.messages if "dropped a" in m]
+    assert any("names station 'g2'" in m or "names station g2" in m for m in dropped)
+    assert not [m for m in caplog.messages if "\n" in m]  # the forged name is escaped
+    token.undeclare()
+    view.close()
+
+
+def test_without_a_station_list_the_key_wins_and_the_count_is_bounded(
+        client: Callable[[], zenoh.Session], monkeypatch: pytest.MonkeyPatch) -> None:
+    import linecal.console.live as live
+
+    monkeypatch.setattr(live, "MAX_STATIONS", 3)
+    view = LineView(client(), LINE, None, slots_per_station=2)
+    keys = LineKeys(LINE)
+    pub = client()
+    pub.put(keys.station("s1", "state"), _state("s2", "s2-run-fake"))  # names another: dropped
+    for sid in ("s1", "s2", "s3", "s4", "s5"):
+        pub.put(keys.station(sid, "state"), _state(sid))
+    pub.put(keys.station("s1", "state"), _state("s1", "s1-run-1"))
+    _waiter(view, "s1")(lambda c: c["run_id"] == "s1-run-1")
+    assert [s["station"] for s in view.snapshot()["stations"]] == ["s1", "s2", "s3"]
+    s2 = next(s for s in view.snapshot()["stations"] if s["station"] == "s2")
+    assert s2["run_id"] is None
+    view.close()
