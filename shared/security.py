@@ -18,6 +18,11 @@ What each identity may do (``B`` = ``linecal/v1/<line>``):
 * results: the only identity that may declare the ``B/results/*`` queryables and the results alive token.
 * console: subscribe to station states and solver reports; query ``B/results/latest/*`` and the solver status.
 
+The console's web server gets a certificate of its own from the same CA (``console-https.pem`` and its key,
+server authentication, named for the hosts operators type in their browsers): browsers that trust the line's
+``ca.pem`` open the console over HTTPS without a warning. ``issue_console_certificate`` makes another one
+later from a kept CA (new host names, or one about to expire).
+
 Certificates are made with the ``openssl`` command (present on every Linux line server), so the package needs
 no extra dependency. The rules were checked on eclipse-zenoh 1.10 (Python router session and ``zenohd``
 take the same router file).
@@ -26,6 +31,7 @@ take the same router file).
 from __future__ import annotations
 
 import base64
+import ipaddress
 import json
 import os
 import secrets
@@ -47,6 +53,9 @@ CA_CERT_FILE = "ca.pem"
 CA_KEY_FILE = "ca.key"
 #: Days a generated certificate stays valid (CA and leaf alike); rerun ``linecal deploy certs`` before then.
 DEFAULT_VALID_DAYS = 3650
+#: The console's HTTPS certificate and key (``tls_cert_file``, ``tls_key_file`` of console.toml).
+CONSOLE_CERT_FILE = "console-https.pem"
+CONSOLE_KEY_FILE = "console-https.key"
 #: Bytes of randomness in a generated password (256 bits).
 PASSWORD_BYTES = 32
 
@@ -224,6 +233,46 @@ def _make_leaf(work: Path, name: str, common_name: str, usage: str, sans: Sequen
              "-out", f"{name}.pem", cwd=work)
 
 
+def _san(host: str) -> str:
+    """A subjectAltName entry for a host name or an IPv4/IPv6 address (checked: one plain name)."""
+    try:
+        return f"IP:{ipaddress.ip_address(host)}"
+    except ValueError:
+        check_chunk(host, "host name")
+        return f"DNS:{host}"
+
+
+def _console_leaf(work: Path, hosts: Sequence[str], days: int) -> None:
+    """The console's HTTPS certificate in ``work`` (which holds the CA), for ``hosts`` and loopback."""
+    if not hosts:
+        raise ConfigError("the console's certificate needs the host name operators open it under, e.g. "
+                          "--console-host linecal-server")
+    sans = list(dict.fromkeys([*(_san(h) for h in hosts), "DNS:localhost", "IP:127.0.0.1"]))
+    _make_leaf(work, "console-https", hosts[0], "serverAuth", sans, days)
+
+
+def issue_console_certificate(ca_dir: Path, hosts: Sequence[str], valid_days: int = DEFAULT_VALID_DAYS,
+                              out: Path | None = None) -> tuple[Path, Path]:
+    """Issue the console's HTTPS certificate from the line's CA kept in ``ca_dir`` (``ca.pem``, ``ca.key``) into
+    ``out`` (default ``ca_dir``): returns the certificate (0644) and its key (0600)."""
+    ca_cert, ca_key = ca_dir / CA_CERT_FILE, ca_dir / CA_KEY_FILE
+    if not (ca_cert.is_file() and ca_key.is_file()):
+        raise ConfigError(f"{ca_dir} holds no line CA ({CA_CERT_FILE} and {CA_KEY_FILE}); give the directory "
+                          "`linecal deploy certs --out` wrote, where the CA's key is kept")
+    if valid_days < 1:
+        raise ConfigError(f"certificates must be valid for at least 1 day, not {valid_days}")
+    target = out if out is not None else ca_dir
+    target.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=target, prefix=".work-") as tmp:
+        work = Path(tmp)
+        shutil.copyfile(ca_cert, work / CA_CERT_FILE)
+        shutil.copyfile(ca_key, work / CA_KEY_FILE)
+        _console_leaf(work, hosts, valid_days)
+        _write(target / CONSOLE_CERT_FILE, (work / "console-https.pem").read_text(), secret=False)
+        _write(target / CONSOLE_KEY_FILE, (work / "console-https.key").read_text(), secret=True)
+    return target / CONSOLE_CERT_FILE, target / CONSOLE_KEY_FILE
+
+
 def _b64(path: Path) -> str:
     return base64.b64encode(path.read_bytes()).decode("ascii")
 
@@ -248,15 +297,19 @@ class LineSecurity:
     ca_file: Path
     client_files: dict[str, Path]
     passwords: dict[str, str]
+    console_cert: Path
+    console_key: Path
 
 
 def make_line_security(line: str, stations: Sequence[str], out: Path, *, router_host: str = "linecal-server",
                        install_dir: Path | None = None, port: int = 7447,
-                       valid_days: int = DEFAULT_VALID_DAYS) -> LineSecurity:
+                       valid_days: int = DEFAULT_VALID_DAYS,
+                       console_hosts: Sequence[str] | None = None) -> LineSecurity:
     """Make the line's CA, certificates, passwords and Zenoh files in ``out`` (created; must hold no earlier
     CA: credentials are never overwritten by accident). ``install_dir`` is where the router will read
     ``users.txt`` (default: ``out`` itself); ``router_host`` is the name clients connect to, which the
-    router's certificate carries besides localhost and 127.0.0.1."""
+    router's certificate carries besides localhost and 127.0.0.1; ``console_hosts`` the names the console's
+    HTTPS certificate carries (default: ``router_host``, the line server)."""
     check_chunk(line, "line name")
     identities = line_identities(stations)
     if valid_days < 1:
@@ -278,6 +331,9 @@ def make_line_security(line: str, stations: Sequence[str], out: Path, *, router_
         _make_leaf(work, "router", "linecal-router", "serverAuth", sans, valid_days)
         for who in identities:
             _make_leaf(work, who.name, who.name, "clientAuth", [], valid_days)
+        _console_leaf(work, list(console_hosts) if console_hosts else [router_host], valid_days)
+        _write(out / CONSOLE_CERT_FILE, (work / "console-https.pem").read_text(), secret=False)
+        _write(out / CONSOLE_KEY_FILE, (work / "console-https.key").read_text(), secret=True)
         ca_b64 = _b64(work / CA_CERT_FILE)
         _write(out / CA_CERT_FILE, (work / CA_CERT_FILE).read_text(), secret=False)
         _write(out / CA_KEY_FILE, (work / CA_KEY_FILE).read_text(), secret=True)
@@ -319,7 +375,8 @@ def make_line_security(line: str, stations: Sequence[str], out: Path, *, router_
             clients[who.name] = out / who.client_file
             _write(clients[who.name], _json5(f"Zenoh client of {who.role} {who.name!r} on line {line!r} "
                                              "([bus] config_file). Secret: keep it 0600.", conf), secret=True)
-    return LineSecurity(out, router_file, dictionary, out / CA_CERT_FILE, clients, passwords)
+    return LineSecurity(out, router_file, dictionary, out / CA_CERT_FILE, clients, passwords,
+                        out / CONSOLE_CERT_FILE, out / CONSOLE_KEY_FILE)
 
 
 def _json5(comment: str, doc: dict[str, Any]) -> str:

@@ -211,3 +211,32 @@ def test_deploy_certs_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     assert client["transport"]["auth"]["usrpwd"]["user"] == "g2"
     # credentials are never overwritten by a second run
     assert main(["deploy", "certs", "--line", LINE, "--stations", "g1", "--out", str(out)]) == 2
+
+
+def test_the_console_gets_an_https_certificate_from_the_lines_ca(tmp_path: Path,
+                                                                capsys: pytest.CaptureFixture[str]) -> None:
+    import subprocess
+
+    out = tmp_path / "creds"
+    assert main(["deploy", "certs", "--line", LINE, "--stations", "g1", "--out", str(out), "--host", "linecal-server",
+                 "--console-host", "console.line-a.example", "--console-host", "10.0.0.5"]) == 0
+    said = capsys.readouterr().out
+    assert "console HTTPS:" in said and "console-https.pem" in said
+    cert, key = out / "console-https.pem", out / "console-https.key"
+    assert stat.S_IMODE(key.stat().st_mode) == 0o600 and stat.S_IMODE(cert.stat().st_mode) == 0o644
+
+    def text(path: Path) -> str:
+        return subprocess.run(["openssl", "x509", "-in", str(path), "-noout", "-text"], capture_output=True,
+                              text=True, check=True).stdout
+    shown = text(cert)
+    assert "DNS:console.line-a.example" in shown and "IP Address:10.0.0.5" in shown and "DNS:localhost" in shown
+    assert "TLS Web Server Authentication" in shown
+    verified = subprocess.run(["openssl", "verify", "-CAfile", str(out / "ca.pem"), str(cert)], capture_output=True,
+                              text=True)
+    assert verified.returncode == 0, verified.stderr
+    # later, from the kept CA: other names
+    assert main(["deploy", "console-cert", "--ca-dir", str(out), "--console-host", "linecal-server",
+                 "--out", str(tmp_path / "again")]) == 0
+    assert "DNS:linecal-server" in text(tmp_path / "again" / "console-https.pem")
+    assert main(["deploy", "console-cert", "--ca-dir", str(tmp_path), "--console-host", "x"]) == 2
+    assert "holds no line CA" in capsys.readouterr().err
