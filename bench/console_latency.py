@@ -63,7 +63,7 @@ def main() -> None:
         out = Path(tmp) / "results"
         line = InProcessLine(out, serve=True, plots=False)
         console = Console(ConsoleConfig(line=line.line, port=0, bus=BusConfig(connect=[line.endpoint]),
-                                        results_dir=out), [STATION])
+                                        results_dir=out, stations=[STATION]), None)  # loopback, no logins
         try:
             url = console.start()
             line.add_station(STATION, slots=2, time_scale=args.time_scale, seed=7)

@@ -22,6 +22,8 @@ import numpy as np
 FAULTS = ("servo-short", "moved-pose", "rate-error", "mounted-rotated", "lag", "cal-write-corrupt")
 #: The station the demo's fault goes into, and the slot of a fault of one unit.
 FAULTY_STATION = "gimbal-01"
+#: The one-time account of ``linecal demo --console`` (its password is new every run).
+DEMO_USER = "demo"
 FAULTY_SLOT = 0
 
 Unit = tuple[str, int]  # (station, slot)
@@ -185,9 +187,13 @@ def _run_demo(args: argparse.Namespace) -> int:
 def _serve_console(args: argparse.Namespace) -> int:
     """The in-process line in serve mode with the console on, until Ctrl-C (or SIGTERM)."""
     import logging
+    import secrets
+
+    from argon2 import PasswordHasher
 
     from linecal.console.config import ConsoleConfig
     from linecal.console.server import Console
+    from linecal.console.users import Accounts, Role, new_account
     from linecal.inprocess import InProcessLine
     from shared.bus import BusConfig
     from shared.signals import stop_on_signals
@@ -200,8 +206,12 @@ def _serve_console(args: argparse.Namespace) -> int:
     try:
         names = [f"gimbal-{i + 1:02d}" for i in range(args.stations)]
         # the console first: a station publishes its idle state once, when it starts taking commands
+        # a one-time engineer's account, in memory only: gone with this run, printed below
+        accounts = Accounts({DEMO_USER: new_account(DEMO_USER, Role.ENGINEER, password := secrets.token_urlsafe(12),
+                                                    PasswordHasher())}, hasher=PasswordHasher())
         console = Console(ConsoleConfig(line=line.line, port=args.console_port, bus=BusConfig(connect=[line.endpoint]),
-                                        results_dir=args.out.resolve(), slots_per_station=args.slots), names)
+                                        results_dir=args.out.resolve(), slots_per_station=args.slots,
+                                        stations=names), accounts)
         url = console.start()
         for i, n in enumerate(names):
             faults = [fault_named(args.fault, FAULTY_SLOT)] if args.fault and n == FAULTY_STATION else []
@@ -209,6 +219,8 @@ def _serve_console(args: argparse.Namespace) -> int:
         print(f"linecal demo: {args.stations} simulated station(s) x {args.slots} IMU(s) waiting for batches, "
               f"results in {args.out}", flush=True)
         print(f"console: {url}  (Ctrl-C stops the line)", flush=True)
+        print(f"log in as: {DEMO_USER} {password}  (a one-time engineer's account of this run, on loopback only)",
+              flush=True)
         print(f"router: {line.endpoint}  (line {line.line}); from another shell, e.g.:", flush=True)
         print(f"  linecal command --connect {line.endpoint} --line {line.line} --station {names[0]} home", flush=True)
         stop.wait()

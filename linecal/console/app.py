@@ -1,62 +1,56 @@
 """The console's web application (Starlette): pages, JSON endpoints, server-sent events, results files.
 
-Every route sits behind the credentials of the configuration (none on a loopback-only console without any).
-State-changing requests (station commands) must carry the ``X-Linecal-Console`` header, which a page of
-another site cannot send without the browser asking first, so a logged-in browser cannot be made to start
-or abort a run from elsewhere.
+Every request goes through ``guard.Guard`` (its host, its origin, its size; the security headers) and then
+``auth.Auth`` (its session, or the login page). What a request may do is its account's role's
+(``users.PERMISSIONS``): a viewer looks, an operator also starts and aborts, an engineer also homes, jogs and
+reads the audit trail. Each command, export, login and logout is written to the audit trail with who, from
+where, to what and how it ended; each command carries its sender's name to the station. State-changing
+requests must also carry the ``X-Linecal-Console`` header, which another site's page cannot send without the
+browser asking first. Nothing here blocks the event loop: store look-ups, files, password checks, audit
+rows and bus commands run in threads.
 """
 
 from __future__ import annotations
 
 import asyncio
-import base64
-import csv
-import hmac
-import io
+import html
 import json
+import time
 from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import asdict
-from datetime import date
 from pathlib import Path
 from typing import Any, Protocol
 
 from starlette.applications import Starlette
-from starlette.datastructures import QueryParams
 from starlette.middleware import Middleware
 from starlette.requests import Request
-from starlette.responses import (
-    FileResponse,
-    HTMLResponse,
-    JSONResponse,
-    PlainTextResponse,
-    RedirectResponse,
-    Response,
-    StreamingResponse,
-)
+from starlette.responses import FileResponse, HTMLResponse, JSONResponse, PlainTextResponse, Response, StreamingResponse
 from starlette.routing import Mount, Route
 from starlette.staticfiles import StaticFiles
-from starlette.types import ASGIApp, Receive, Scope, Send
 
+from linecal.console.audit_view import audit_routes
+from linecal.console.auth import Auth, Login, principal
 from linecal.console.config import ConsoleConfig
+from linecal.console.guard import Guard
 from linecal.console.live import LineView
+from linecal.console.queries import StoreAccess, rows_csv, select_rows, start_slots, validate_batch, yields
+from linecal.console.sessions import LoginLimiter, Sessions
+from linecal.console.trail import ConsoleAudit, Principal
+from linecal.console.users import PERMISSIONS, Accounts, may
 from services.results.export import ExportFormat, export, export_name
-from services.results.store import IndexRow, ResultStore
 from services.results.unit_folder import FILE_NAME, UnitFolder
-from shared.batch import Entry, batch_problems
 from shared.errors import ConfigError, DataError, LinecalError
 from shared.serials import SERIAL_RULE, is_valid_serial, shown
 from shared.version import __version__
 from shared.wire.keys import check_chunk
 
 STATIC = Path(__file__).parent / "static"
-COOKIE = "linecal_console"
 #: Header every state-changing request must carry (see the module's docstring).
 ACTION_HEADER = "x-linecal-console"
-#: A file name the file routes serve: one plain name, no directory part, not hidden.
-VERDICTS = ("PASS", "FAIL", "ERROR", "UNRATED")
 #: How often an event stream looks for a change (s), and sends a comment so proxies keep it open.
 SSE_POLL_S = 0.2
 SSE_KEEPALIVE_S = 10.0
+COMMANDS = ("start", "abort", "home", "jog")
 
 CommandSender = Callable[[str, dict[str, Any], float], dict[str, Any]]
 
@@ -65,177 +59,84 @@ class Stopping(Protocol):
     def is_set(self) -> bool: ...
 
 
-class StoreAccess:
-    """The results directory, opened read-only on first use: the console may start before the results
-    service has made it, and must never create it."""
-
-    def __init__(self, out: Path) -> None:
-        self.out = out
-        self._store: ResultStore | None = None
-
-    def get(self) -> ResultStore:
-        if self._store is None:
-            self._store = ResultStore(self.out, create=False)
-        return self._store
-
-    def close(self) -> None:
-        if self._store is not None:
-            self._store.close()
-
-
-def _unauthorized(basic: bool) -> Response:
-    headers = {"WWW-Authenticate": 'Basic realm="linecal console"'} if basic else {}
-    return PlainTextResponse("401: this console needs its credentials (the token, or the user and password of "
-                             "its configuration)", status_code=401, headers=headers)
-
-
-class Auth:
-    """ASGI middleware: a bearer token (header, cookie, or once ``?token=`` which sets the cookie) or HTTP
-    basic credentials. Without credentials configured everything passes (loopback only, see config)."""
-
-    def __init__(self, app: ASGIApp, cfg: ConsoleConfig) -> None:
-        self.app = app
-        self.cfg = cfg
-
-    def _ok(self, request: Request) -> bool:
-        cfg = self.cfg
-        header = request.headers.get("authorization", "")
-        if cfg.token is not None:
-            given = header.removeprefix("Bearer ") if header.startswith("Bearer ") else request.cookies.get(COOKIE)
-            if given is not None and hmac.compare_digest(given.encode(), cfg.token.encode()):
-                return True
-        if cfg.user is not None and cfg.password is not None and header.startswith("Basic "):
-            try:
-                user, _, password = base64.b64decode(header[6:], validate=True).decode().partition(":")
-            except (ValueError, UnicodeDecodeError):
-                return False
-            return hmac.compare_digest(user.encode(), cfg.user.encode()) & hmac.compare_digest(
-                password.encode(), cfg.password.encode())
-        return False
-
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or not self.cfg.has_credentials:
-            await self.app(scope, receive, send)
-            return
-        request = Request(scope)
-        token = request.query_params.get("token")
-        if token is not None and self.cfg.token is not None and hmac.compare_digest(
-                token.encode(), self.cfg.token.encode()):
-            rest = QueryParams([(k, v) for k, v in request.query_params.multi_items() if k != "token"])
-            url = request.url.path + (f"?{rest}" if str(rest) else "")
-            response: Response = RedirectResponse(url, status_code=303)
-            response.set_cookie(COOKIE, token, httponly=True, samesite="strict")
-            await response(scope, receive, send)
-            return
-        if not self._ok(request):
-            await _unauthorized(self.cfg.user is not None)(scope, receive, send)
-            return
-        await self.app(scope, receive, send)
-
-
-def validate_batch(serials: list[str], store: ResultStore | None) -> dict[str, Any]:
-    """Per slot: ``ok`` (a valid serial or an empty slot), ``error`` (why not, by the batch rule of
-    ``shared.batch``), ``retest`` (a PASS of this serial is on file). The batch is ``ok`` when every slot is and
-    at least one holds a unit."""
-    batch = batch_problems([Entry(str(i), raw.strip()) for i, raw in enumerate(serials)], None)
-    slots: list[dict[str, Any]] = []
-    for i, raw in enumerate(serials):
-        serial = raw.strip()
-        error = batch.problems.get(i, "")
-        retest = bool(serial and not error and store is not None
-                      and any(r.verdict == "PASS" for r in store.list(serial)))
-        slots.append({"slot": i, "serial": serial, "empty": serial == "", "ok": not error, "error": error,
-                      "retest": retest})
-    ok = not batch.problems and bool(batch.serials)
-    problem = "" if ok or batch.problems else "no serial given: scan at least one unit"
-    return {"ok": ok, "slots": slots, "error": problem}
-
-
-def _date_arg(params: QueryParams, name: str) -> str | None:
-    value = params.get(name) or None
-    if value is not None:
-        try:
-            date.fromisoformat(value)
-        except ValueError as exc:
-            raise DataError(f"{name}={shown(value)} is not a date; expected YYYY-MM-DD") from exc
-    return value
-
-
-def select_rows(store: ResultStore, params: QueryParams) -> list[IndexRow]:
-    """The index rows matching ``serial`` (substring, any case), ``station``, ``from``/``to`` (dates of
-    ``ended_at``, inclusive) and ``verdict``; newest first."""
-    serial = (params.get("serial") or "").strip().lower()
-    station = params.get("station") or ""
-    verdict = params.get("verdict") or ""
-    if verdict and verdict not in VERDICTS:
-        raise DataError(f"verdict={shown(verdict)} is not a verdict; expected one of {', '.join(VERDICTS)}")
-    start, end = _date_arg(params, "from"), _date_arg(params, "to")
-    rows = [r for r in store.list()
-            if (not serial or serial in r.unit_serial.lower()) and (not station or r.station == station)
-            and (not verdict or r.verdict == verdict) and (start is None or r.ended_at[:10] >= start)
-            and (end is None or r.ended_at[:10] <= end)]
-    return rows[::-1]
-
-
-def yields(rows: list[IndexRow]) -> dict[str, list[dict[str, Any]]]:
-    """PASS count over all calibrations of the selection, per station and per day (of ``ended_at``)."""
-    def group(key: Callable[[IndexRow], str]) -> list[dict[str, Any]]:
-        out: dict[str, list[int]] = {}
-        for r in rows:
-            n = out.setdefault(key(r), [0, 0])
-            n[0] += r.verdict == "PASS"
-            n[1] += 1
-        return [{"key": k, "passed": p, "total": t, "yield": p / t} for k, (p, t) in sorted(out.items())]
-    return {"station": group(lambda r: r.station), "day": group(lambda r: r.ended_at[:10])}
-
-
-CSV_COLUMNS = ("unit_serial", "run_id", "station", "line", "verdict", "ended_at", "path")
-
-
-def rows_csv(rows: list[IndexRow]) -> str:
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(CSV_COLUMNS)
-    for r in rows:
-        w.writerow([getattr(r, c) for c in CSV_COLUMNS])
-    return buf.getvalue()
-
-
-def _error(status: int, message: str) -> JSONResponse:
+def error(status: int, message: str) -> JSONResponse:
     return JSONResponse({"error": message}, status_code=status)
 
 
-def _json_errors(handler: Callable[[Request], Awaitable[Response]]) -> Callable[[Request], Awaitable[Response]]:
+def json_errors(handler: Callable[[Request], Awaitable[Response]]) -> Callable[[Request], Awaitable[Response]]:
     async def run(request: Request) -> Response:
         try:
             return await handler(request)
         except (DataError, ConfigError) as exc:
-            return _error(400, str(exc))
+            return error(400, str(exc))
         except LinecalError as exc:
-            return _error(503, str(exc))
+            return error(503, str(exc))
     return run
 
 
-def create_app(cfg: ConsoleConfig, view: LineView, send_command: CommandSender,
-               stopping: Stopping | None = None) -> Starlette:
-    """The application. ``send_command(station, payload, timeout_s)`` returns the station's reply;
-    ``stopping`` (an event) ends the event streams when the server shuts down."""
-    store = StoreAccess(cfg.results_dir)
+async def body_json(request: Request) -> Any:
+    try:
+        return json.loads(await request.body())
+    except ValueError as exc:
+        raise DataError("the request body is not JSON") from exc
 
+
+def denied(who: Principal, action: str) -> JSONResponse:
+    return error(403, f"{who.user} is {who.role.value}: a {who.role.value} may not {action}; ask an engineer for "
+                      "an account with that role")
+
+
+def _command_payload(body: dict[str, Any], ordered: list[str] | None, who: Principal) -> tuple[dict[str, Any], str]:
+    """What goes to the station (the sender's name set here, never taken from the page) and the audit's detail."""
+    payload = {k: v for k, v in body.items() if k != "user"}
+    if ordered is not None:
+        payload["serials"] = {str(i): s for i, s in enumerate(ordered)}
+        detail = " ".join(f"{i}={s}" for i, s in enumerate(ordered) if s)
+    elif body["command"] == "abort":
+        detail = str(body.get("reason", "operator"))
+    elif body["command"] == "jog":
+        detail = ", ".join(f"{k} {body.get(k, 0)}" for k in ("pan_deg", "roll_deg", "tilt_deg"))
+    else:
+        detail = ""
+    payload["user"] = who.user
+    return payload, detail
+
+
+def create_app(cfg: ConsoleConfig, view: LineView, send_command: CommandSender, *, audit: ConsoleAudit,
+               accounts: Accounts | None, stopping: Stopping | None = None,
+               clock: Callable[[], float] = time.monotonic) -> Starlette:
+    """The application. ``send_command(station, payload, timeout_s)`` returns the station's reply; ``accounts``
+    None serves without logins (loopback only, see ``config.check_exposure``); ``stopping`` (an event) ends the
+    event streams when the server shuts down; ``clock`` times sessions and login back-off."""
+    store = StoreAccess(cfg.results_dir)
+    sessions = Sessions(cfg.login, clock)
+    login = Login(accounts, sessions, LoginLimiter(cfg.login, clock), audit, STATIC / "login.html", cfg.tls)
+    stations = frozenset(cfg.stations) if cfg.stations is not None else None
     template = (STATIC / "page.html").read_text(encoding="utf-8")
 
-    def page(name: str) -> Callable[[Request], Awaitable[Response]]:
-        """Every page is the one shell (header, navigation, live-connection notice) running its own module."""
-        html = template.replace("{page}", name).replace("{title}", name.capitalize())
-
+    def page(name: str, permission: str = "view") -> Callable[[Request], Awaitable[Response]]:
+        """Every page is the one shell (header, navigation, who is logged in) running its own module."""
         async def serve(request: Request) -> Response:
-            return HTMLResponse(html, headers={"Cache-Control": "no-store"})
+            who = principal(request)
+            if not may(who.role, permission):
+                return HTMLResponse(f"<p>403: a {html.escape(who.role.value)} may not see this page.</p>", 403)
+            text = (template.replace("{page}", name).replace("{title}", name.capitalize())
+                    .replace("{user}", html.escape(who.user)).replace("{role}", who.role.value)
+                    .replace("{permissions}", " ".join(sorted(PERMISSIONS[who.role])))
+                    .replace("{audit_hidden}", "" if may(who.role, "audit") else "hidden")
+                    .replace("{logout_hidden}", "" if accounts is not None else "hidden"))
+            return HTMLResponse(text, headers={"Cache-Control": "no-store"})
         return serve
 
     async def favicon(request: Request) -> Response:
         # browsers ask every page for /favicon.ico; an SVG answers it (they read the type, not the name)
         return FileResponse(STATIC / "favicon.svg", media_type="image/svg+xml",
                             headers={"Cache-Control": "max-age=86400"})
+
+    async def me(request: Request) -> Response:
+        who = principal(request)
+        return JSONResponse({"user": who.user, "role": who.role.value,
+                             "permissions": sorted(PERMISSIONS[who.role])})
 
     async def line(request: Request) -> Response:
         return JSONResponse(view.snapshot())
@@ -260,72 +161,73 @@ def create_app(cfg: ConsoleConfig, view: LineView, send_command: CommandSender,
         return StreamingResponse(stream(), media_type="text/event-stream",
                                  headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"})
 
-    async def _body(request: Request) -> Any:
-        try:
-            return await request.json()
-        except ValueError as exc:
-            raise DataError("the request body is not JSON") from exc
-
-    def _open_store() -> ResultStore | None:
-        try:
-            return store.get()
-        except DataError:
-            return None  # no results directory yet: nothing is on file
-
-    @_json_errors
+    @json_errors
     async def validate(request: Request) -> Response:
-        body = await _body(request)
+        body = await body_json(request)
         serials = body.get("serials") if isinstance(body, dict) else None
         if not isinstance(serials, list) or not all(isinstance(s, str) for s in serials):
             raise DataError('expected {"serials": ["SN-1", "", ...]}, one string per slot ("" for an empty slot)')
-        return JSONResponse(validate_batch(serials, _open_store()))
+        return JSONResponse(await asyncio.to_thread(lambda: validate_batch(serials, store.maybe())))
 
-    @_json_errors
     async def command(request: Request) -> Response:
-        if request.headers.get(ACTION_HEADER) != "1":
-            return _error(403, f"a station command needs the {ACTION_HEADER} header (sent by the console's pages)")
-        sid = check_chunk(request.path_params["sid"], "station id")
-        body = await _body(request)
-        if not isinstance(body, dict) or body.get("command") not in ("start", "abort", "home", "jog"):
-            raise DataError('expected {"command": "start" | "abort" | "home" | "jog", ...}')
-        serials: dict[int, str] = {}
-        if body["command"] == "start":
-            given = body.get("serials")
-            if not isinstance(given, dict) or not all(isinstance(v, str) for v in given.values()):
-                raise DataError('a start needs "serials": {"0": "SN-1", "1": ""} ("" for an empty slot)')
-            try:
-                serials = {int(k): v.strip() for k, v in given.items()}
-            except ValueError as exc:
-                raise DataError("slot numbers must be integers") from exc
-            ordered = [serials.get(i, "") for i in range(max(serials, default=-1) + 1)]
-            checked = validate_batch(ordered, None)
-            if not checked["ok"]:
-                problems = [f"slot {s['slot']}: {s['error']}" for s in checked["slots"] if s["error"]]
-                raise DataError("; ".join(problems) or checked["error"])
-            body = {"command": "start", "serials": {str(k): v for k, v in serials.items()}}
-        reply = await asyncio.to_thread(send_command, sid, body, cfg.command_timeout_s)
-        if body["command"] == "start" and reply.get("accepted"):
-            view.batch_started(sid, {k: v for k, v in serials.items()}, str(reply.get("run_id", "")))
+        who = principal(request)
+        sid = request.path_params["sid"]
+        body: Any = None
+        try:
+            if request.headers.get(ACTION_HEADER) != "1":
+                return error(403, f"a station command needs the {ACTION_HEADER} header (sent by the console's pages)")
+            check_chunk(sid, "station id")
+            if stations is not None and sid not in stations:
+                return error(404, f"{sid} is not a station of line {cfg.line} (the console's `stations`)")
+            body = await body_json(request)
+            if not isinstance(body, dict) or body.get("command") not in COMMANDS:
+                raise DataError('expected {"command": "start" | "abort" | "home" | "jog", ...}')
+            name = body["command"]
+            if not may(who.role, name):
+                await audit.record(who, action=name, target=sid, outcome="denied", detail=f"role {who.role.value}")
+                return denied(who, name)
+            ordered = start_slots(body.get("serials"), view.slots_of(sid)) if name == "start" else None
+            if ordered is not None:
+                checked = validate_batch(ordered, None)  # at most a station's slots: cheap, no store
+                if not checked["ok"]:
+                    problems = [f"slot {s['slot']}: {s['error']}" for s in checked["slots"] if s["error"]]
+                    raise DataError("; ".join(problems) or checked["error"])
+        except (DataError, ConfigError) as exc:
+            if isinstance(body, dict) and body.get("command") in COMMANDS:
+                await audit.record(who, action=body["command"], target=sid, outcome="invalid", detail=str(exc))
+            return error(400, str(exc))
+        payload, detail = _command_payload(body, ordered, who)
+        try:
+            reply = await asyncio.to_thread(send_command, sid, payload, cfg.command_timeout_s)
+        except DataError as exc:  # not a command of the contract (a field the station would refuse)
+            await audit.record(who, action=name, target=sid, outcome="invalid", detail=str(exc))
+            return error(400, str(exc))
+        accepted = bool(reply.get("accepted"))
+        said = detail if accepted else "; ".join(x for x in (detail, str(reply.get("reason", ""))) if x)
+        run = f" run {reply['run_id']}" if reply.get("run_id") else ""
+        await audit.record(who, action=name, target=f"{sid}{run}", outcome="ok" if accepted else "refused", detail=said)
+        if ordered is not None and accepted:
+            view.batch_started(sid, {i: s for i, s in enumerate(ordered)}, str(reply.get("run_id", "")))
         return JSONResponse(reply)
 
-    @_json_errors
+    @json_errors
     async def results(request: Request) -> Response:
-        rows = select_rows(store.get(), request.query_params)
+        params = dict(request.query_params)
+        rows = await asyncio.to_thread(lambda: select_rows(store.get(), params))
         return JSONResponse({"rows": [asdict(r) for r in rows], "yield": yields(rows)})
 
-    @_json_errors
+    @json_errors
     async def results_csv(request: Request) -> Response:
-        rows = select_rows(store.get(), request.query_params)
-        return Response(rows_csv(rows), media_type="text/csv; charset=utf-8",
+        params = dict(request.query_params)
+        text = await asyncio.to_thread(lambda: rows_csv(select_rows(store.get(), params)))
+        await audit.record(principal(request), action="export", target="results.csv", outcome="ok",
+                           detail=str(request.query_params))
+        return Response(text, media_type="text/csv; charset=utf-8",
                         headers={"Content-Disposition": 'attachment; filename="linecal-results.csv"'})
 
-    @_json_errors
-    async def unit(request: Request) -> Response:
-        serial = request.path_params["serial"]
-        if not is_valid_serial(serial):
-            return _error(404, f"{shown(serial)} is not a unit serial ({SERIAL_RULE})")
+    def _history(serial: str) -> list[dict[str, Any]]:
         st = store.get()
-        history = []
+        out = []
         for row in st.list(serial)[::-1]:
             folder = UnitFolder.of(st.out, row.unit_serial, row.run_id)
             try:
@@ -333,10 +235,18 @@ def create_app(cfg: ConsoleConfig, view: LineView, send_command: CommandSender,
                 files = folder.files()
             except OSError as exc:
                 raise DataError(f"the index names {row.path} but its record cannot be read: {exc.strerror}") from exc
-            history.append({"row": asdict(row), "record": record.model_dump(mode="json"),
-                            "failed_checks": record.failed_checks(), "files": files})
+            out.append({"row": asdict(row), "record": record.model_dump(mode="json"),
+                        "failed_checks": record.failed_checks(), "files": files})
+        return out
+
+    @json_errors
+    async def unit(request: Request) -> Response:
+        serial = request.path_params["serial"]
+        if not is_valid_serial(serial):
+            return error(404, f"{shown(serial)} is not a unit serial ({SERIAL_RULE})")
+        history = await asyncio.to_thread(_history, serial)
         if not history:
-            return _error(404, f"no calibration of {serial} is on file")
+            return error(404, f"no calibration of {serial} is on file")
         return JSONResponse({"serial": serial, "history": history})
 
     async def unit_file(request: Request) -> Response:
@@ -344,15 +254,18 @@ def create_app(cfg: ConsoleConfig, view: LineView, send_command: CommandSender,
         if not (FILE_NAME.fullmatch(name) and is_valid_serial(serial) and FILE_NAME.fullmatch(run_id)):
             return PlainTextResponse("404: no such file", status_code=404)
         try:
-            out = store.get().out
+            out = (await asyncio.to_thread(store.get)).out
             folder = UnitFolder.of(out, serial, run_id)
         except DataError as exc:
             return PlainTextResponse(f"503: {exc}", status_code=503)
-        path = folder.file(name)  # nothing outside a unit's folder
+        path = await asyncio.to_thread(folder.file, name)  # nothing outside a unit's folder
         if path is None:
             return PlainTextResponse("404: no such file", status_code=404)
-        headers = {"Content-Disposition": f'attachment; filename="{serial}-{run_id}-{name}"'} \
-            if request.query_params.get("download") else None
+        headers = None
+        if request.query_params.get("download"):
+            headers = {"Content-Disposition": f'attachment; filename="{serial}-{run_id}-{name}"'}
+            await audit.record(principal(request), action="export", target=f"{serial}/{run_id}/{name}", outcome="ok",
+                               detail="download")
         return FileResponse(path, headers=headers)
 
     async def unit_export(request: Request) -> Response:
@@ -365,23 +278,32 @@ def create_app(cfg: ConsoleConfig, view: LineView, send_command: CommandSender,
                                      status_code=400)
         if not (is_valid_serial(serial) and FILE_NAME.fullmatch(run_id)):
             return PlainTextResponse("404: no such calibration", status_code=404)
-        try:
+
+        def read() -> Any:
             folder = UnitFolder.of(store.get().out, serial, run_id)
-            if not folder.exists():
-                return PlainTextResponse("404: no such calibration", status_code=404)
-            record = folder.record()
+            return folder.record() if folder.exists() else None
+        try:
+            record = await asyncio.to_thread(read)
         except (DataError, OSError, ValueError) as exc:
             return PlainTextResponse(f"503: {exc}", status_code=503)
-        name = export_name(record, fmt)
+        if record is None:
+            return PlainTextResponse("404: no such calibration", status_code=404)
+        await audit.record(principal(request), action="export", target=f"{serial}/{run_id}", outcome="ok",
+                           detail=f"format {fmt.value}")
         return Response(export(record, fmt, __version__), media_type="text/plain; charset=utf-8",
-                        headers={"Content-Disposition": f'attachment; filename="{name}"'})
+                        headers={"Content-Disposition": f'attachment; filename="{export_name(record, fmt)}"'})
 
     routes = [
         Route("/", page("line")),
         Route("/results", page("results")),
         Route("/unit/{serial}", page("unit")),
         Route("/station/{sid}", page("station")),
+        Route("/audit", page("audit", "audit")),
+        Route("/login", login.page),
+        Route("/login", login.submit, methods=["POST"]),
+        Route("/logout", login.logout, methods=["POST"]),
         Route("/favicon.ico", favicon),
+        Route("/api/me", me),
         Route("/api/line", line),
         Route("/api/events", events),
         Route("/api/validate", validate, methods=["POST"]),
@@ -389,10 +311,13 @@ def create_app(cfg: ConsoleConfig, view: LineView, send_command: CommandSender,
         Route("/api/results", results),
         Route("/api/results.csv", results_csv),
         Route("/api/unit/{serial}", unit),
+        *audit_routes(audit.trail),
         Route("/files/{serial}/{run_id}/{name}", unit_file),
         Route("/export/{serial}/{run_id}", unit_export),
         Mount("/static", StaticFiles(directory=STATIC), name="static"),
     ]
-    app = Starlette(routes=routes, middleware=[Middleware(Auth, cfg=cfg)])
+    app = Starlette(routes=routes, middleware=[Middleware(Guard, cfg=cfg),
+                                               Middleware(Auth, sessions=sessions, accounts=accounts)])
     app.state.store = store
+    app.state.sessions = sessions
     return app

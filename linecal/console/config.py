@@ -1,68 +1,113 @@
-"""The console's configuration file (``deploy/console.toml``) and the rule that keeps it off the network
-without credentials."""
+"""The console's configuration file (``deploy/console.toml``) and the rules that keep it off the network
+without accounts and without TLS."""
 
 from __future__ import annotations
 
 import ipaddress
 import socket
+import tomllib
 from pathlib import Path
+from typing import Any
 
-from pydantic import Field, model_validator
+from pydantic import Field, ValidationError, model_validator
 
+from services.results.audit import AUDIT_FILE
 from shared.bus import BusConfig
 from shared.errors import ConfigError
-from shared.fileconfig import load_toml
+from shared.fileconfig import describe_validation_error, resolve_relative
 from shared.frozen import Frozen
 from shared.wire.keys import check_chunk
+
+#: The accounts file's name when the console's file names none: beside the console's file.
+USERS_FILE = "console-users.json"
+#: Keys of the shared credential the console took before accounts: refused, saying how to move on.
+_SHARED_CREDENTIAL_KEYS = ("token", "token_file", "user", "password")
+#: Slots a start or a validation may name at most (a station's file allows 64).
+MAX_SLOTS = 64
+
+
+class LoginPolicy(Frozen):
+    """How the console answers repeated failed logins, and how long a session lives."""
+
+    #: Failed logins (from one address, or for one account) after which each next attempt must wait.
+    backoff_after: int = Field(default=3, ge=1)
+    #: The first wait (s); it doubles with every further failure, up to ``backoff_max_s``.
+    backoff_first_s: float = Field(default=1.0, gt=0)
+    backoff_max_s: float = Field(default=60.0, gt=0)
+    #: Failed logins after which the address or account is locked out for ``lockout_s``.
+    lockout_after: int = Field(default=10, ge=2)
+    lockout_s: float = Field(default=900.0, gt=0)
+    #: A session unused this long ends (s); one never lasts longer than ``session_max_s``.
+    session_idle_s: float = Field(default=1800.0, gt=0)
+    session_max_s: float = Field(default=43200.0, gt=0)
+
+    @model_validator(mode="after")
+    def _check(self) -> LoginPolicy:
+        if self.lockout_after <= self.backoff_after:
+            raise ValueError(f"lockout_after ({self.lockout_after}) must be more than backoff_after "
+                             f"({self.backoff_after}): the back-off comes first")
+        return self
 
 
 class ConsoleConfig(Frozen):
     line: str
-    #: Address and port the web server binds; a non-loopback host needs ``token`` or ``user``/``password``.
+    #: Address and port the web server binds. Off loopback the console needs its accounts and TLS.
     host: str = "127.0.0.1"
     port: int = Field(default=8080, ge=0, le=65535)
     bus: BusConfig = BusConfig()
-    #: The results service's ``out`` directory, read only (the console never creates it).
+    #: The results service's ``out`` directory: the index is read only; the audit trail is written beside it.
     results_dir: Path
-    #: A shared secret sent as ``Authorization: Bearer <token>`` (or once as ``?token=``, kept in a cookie).
-    token: str | None = Field(default=None, min_length=16)
-    #: A file holding the token (first line), so the configuration file itself holds no secret.
-    token_file: Path | None = None
-    #: HTTP basic credentials, both or neither.
-    user: str | None = None
-    password: str | None = Field(default=None, min_length=8)
+    #: The accounts (``linecal console user add``), mode 0600; default ``console-users.json`` beside this file.
+    users_file: Path | None = None
+    #: The audit trail (SQLite); default ``audit.sqlite`` in ``results_dir``, beside the results index.
+    audit_file: Path | None = None
+    #: The console's TLS certificate and key (PEM; ``linecal deploy certs`` makes them), both or neither.
+    tls_cert_file: Path | None = None
+    tls_key_file: Path | None = None
+    #: Host names and addresses browsers may reach the console under (the Host and Origin headers); default:
+    #: the bound address, or this machine's names and addresses when bound to every address.
+    allowed_hosts: list[str] | None = None
+    #: The line's stations: the console shows these only and ignores any other station id on the bus.
+    stations: list[str] | None = None
+    #: Bytes a request body may have (a batch, a login): larger ones are refused before they are read whole.
+    max_request_bytes: int = Field(default=65536, ge=1024, le=16 * 1024 * 1024)
+    login: LoginPolicy = LoginPolicy()
     #: Slots shown per station before its first run says how many it has.
-    slots_per_station: int = Field(default=2, ge=1, le=64)
+    slots_per_station: int = Field(default=2, ge=1, le=MAX_SLOTS)
     #: Seconds a station command may take to be answered.
     command_timeout_s: float = Field(default=5.0, gt=0)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _no_shared_credential(cls, data: Any) -> Any:
+        if isinstance(data, dict):
+            given = [k for k in _SHARED_CREDENTIAL_KEYS if k in data]
+            if given:
+                raise ValueError(
+                    f"{' and '.join(given)}: the console no longer takes a shared token or password; give every "
+                    "person an account instead (`linecal console user add NAME --role operator --config "
+                    "console.toml`, kept hashed in the users file beside it), then remove "
+                    f"{', '.join(given)} from the file (and delete the old token file)")
+        return data
 
     @model_validator(mode="after")
     def _check(self) -> ConsoleConfig:
         check_chunk(self.line, "line name")
-        if (self.user is None) != (self.password is None):
-            raise ValueError("give both user and password, or neither")
-        if self.token is not None and self.token_file is not None:
-            raise ValueError("give token or token_file, not both")
+        if (self.tls_cert_file is None) != (self.tls_key_file is None):
+            raise ValueError("give both tls_cert_file and tls_key_file, or neither")
+        for sid in self.stations or []:
+            check_chunk(sid, "station id")
+        if self.stations is not None and len(set(self.stations)) != len(self.stations):
+            raise ValueError("stations names a station twice; give each once")
         return self
 
     @property
-    def has_credentials(self) -> bool:
-        return self.token is not None or self.token_file is not None or self.user is not None
+    def tls(self) -> bool:
+        return self.tls_cert_file is not None
 
-    def with_token_file_read(self) -> ConsoleConfig:
-        """This configuration with ``token`` read from ``token_file`` (unchanged without one)."""
-        if self.token_file is None:
-            return self
-        try:
-            lines = self.token_file.read_text(encoding="utf-8").splitlines()
-        except OSError as exc:
-            raise ConfigError(f"cannot read the console's token file {self.token_file}: {exc.strerror}; create it "
-                              "with one random line of 16+ characters (`openssl rand -hex 32`), mode 0600") from exc
-        token = lines[0].strip() if lines else ""
-        if len(token) < 16:
-            raise ConfigError(f"the console's token file {self.token_file} holds {len(token)} characters on its first "
-                              "line; expected a token of 16 or more (e.g. `openssl rand -hex 32`)")
-        return self.model_copy(update={"token": token, "token_file": None})
+    @property
+    def audit_path(self) -> Path:
+        return self.audit_file if self.audit_file is not None else self.results_dir / AUDIT_FILE
 
 
 def is_loopback(host: str) -> bool:
@@ -80,14 +125,36 @@ def is_loopback(host: str) -> bool:
     return bool(infos) and all(ipaddress.ip_address(str(i[4][0]).split("%")[0]).is_loopback for i in infos)
 
 
-def check_exposure(cfg: ConsoleConfig) -> None:
-    """Refuse to serve a non-loopback address without credentials: anyone on the network could start runs."""
-    if not cfg.has_credentials and not is_loopback(cfg.host):
+def check_exposure(cfg: ConsoleConfig, accounts: bool) -> None:
+    """Refuse to serve a non-loopback address without accounts (anyone on that network could start and abort
+    runs) or without TLS (passwords and session cookies would cross it in clear text)."""
+    if is_loopback(cfg.host):
+        return
+    where = f"{cfg.host}:{cfg.port}"
+    if not accounts:
         raise ConfigError(
-            f"refusing to serve the console on {cfg.host}:{cfg.port} without credentials: anyone on that network "
-            "could start and abort runs; set `token` (16+ characters) or `user` and `password` in the file, "
-            "or bind host = \"127.0.0.1\"")
+            f"refusing to serve the console on {where} without accounts: anyone on that network could start and "
+            "abort runs; make one per person (`linecal console user add NAME --role operator --config "
+            "console.toml`), or bind host = \"127.0.0.1\"")
+    if not cfg.tls:
+        raise ConfigError(
+            f"refusing to serve the console on {where} over plain HTTP: passwords and session cookies would cross "
+            "the network readable; set tls_cert_file and tls_key_file (`linecal deploy certs` issues them from the "
+            "line's CA), or bind host = \"127.0.0.1\"")
 
 
 def load_console(path: Path) -> ConsoleConfig:
-    return load_toml(path, ConsoleConfig, ("results_dir", "token_file"))
+    """The console's file, its relative paths read from its own folder; ``users_file`` defaults to
+    ``console-users.json`` beside it."""
+    try:
+        doc = tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise ConfigError(f"cannot read {path}: {exc.strerror}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path} is not valid TOML: {exc}") from exc
+    doc.setdefault("users_file", USERS_FILE)
+    resolve_relative(doc, path.parent, ("results_dir", "users_file", "audit_file", "tls_cert_file", "tls_key_file"))
+    try:
+        return ConsoleConfig.model_validate(doc)
+    except ValidationError as exc:
+        raise ConfigError(f"{path} is invalid: {describe_validation_error(exc)}") from exc

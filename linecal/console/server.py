@@ -21,6 +21,9 @@ from pydantic import ValidationError
 from linecal.console.app import create_app
 from linecal.console.config import ConsoleConfig, check_exposure
 from linecal.console.live import LineView
+from linecal.console.trail import ConsoleAudit
+from linecal.console.users import Accounts
+from services.results.audit import AuditTrail
 from shared.bus import open_session
 from shared.errors import BusError, ConfigError, DataError
 from shared.wire.commands import COMMAND, CommandReply, send_command
@@ -59,28 +62,44 @@ class _Server(uvicorn.Server):
             self.on_started()
 
 
-class Console:
-    """The console on its own Zenoh client session. ``port`` is the bound one once started (0 in the file:
-    any free port)."""
+def _check_tls_files(cfg: ConsoleConfig) -> None:
+    for what, path in (("certificate", cfg.tls_cert_file), ("key", cfg.tls_key_file)):
+        if path is not None and not path.is_file():
+            raise ConfigError(f"the console's TLS {what} {path} does not exist; `linecal deploy certs` writes "
+                              "console-https.pem and console-https.key, install them and name them in "
+                              "tls_cert_file and tls_key_file")
 
-    def __init__(self, cfg: ConsoleConfig, stations: list[str] | None = None) -> None:
-        check_exposure(cfg)
-        cfg = cfg.with_token_file_read()
+
+class Console:
+    """The console on its own Zenoh client session. ``accounts`` None: no logins (loopback only). ``port`` is
+    the bound one once started (0 in the file: any free port)."""
+
+    def __init__(self, cfg: ConsoleConfig, accounts: Accounts | None) -> None:
+        check_exposure(cfg, accounts is not None)
+        _check_tls_files(cfg)
         self.cfg = cfg
         self.keys = LineKeys(cfg.line)
+        self.trail = AuditTrail(cfg.audit_path)  # before the bus: a console that cannot audit does not serve
         log.info("console of line %s joining the bus (%s); it waits for the router", cfg.line,
                  ", ".join(cfg.bus.connect) or "configuration file")
-        self.session = open_session(cfg.bus)
         try:
-            self.view = LineView(self.session, cfg.line, stations, cfg.slots_per_station)
+            self.session = open_session(cfg.bus)
+        except BaseException:
+            self.trail.close()
+            raise
+        try:
+            self.view = LineView(self.session, cfg.line, cfg.stations, cfg.slots_per_station)
         except BusError:
             self.session.close()
+            self.trail.close()
             raise
         self.stopping = threading.Event()
-        self.app = create_app(cfg, self.view, self.send_command, self.stopping)
+        self.app = create_app(cfg, self.view, self.send_command, audit=ConsoleAudit(self.trail), accounts=accounts,
+                              stopping=self.stopping)
         self.server = _Server(uvicorn.Config(
             self.app, host=cfg.host, port=cfg.port, log_level="warning", access_log=False,
-            timeout_graceful_shutdown=SHUTDOWN_GRACE_S, lifespan="off"))
+            timeout_graceful_shutdown=SHUTDOWN_GRACE_S, lifespan="off", server_header=False,
+            ssl_certfile=cfg.tls_cert_file, ssl_keyfile=cfg.tls_key_file))
         self._thread: threading.Thread | None = None
 
     def send_command(self, station: str, payload: dict[str, Any], timeout_s: float) -> dict[str, Any]:
@@ -96,7 +115,7 @@ class Console:
     @property
     def url(self) -> str:
         host = self.cfg.host if ":" not in self.cfg.host else f"[{self.cfg.host}]"
-        return f"http://{host}:{self.port}/"
+        return f"{'https' if self.cfg.tls else 'http'}://{host}:{self.port}/"
 
     def start(self, timeout_s: float = 30.0) -> str:
         """Serve in a thread; returns the URL once the socket listens."""
@@ -129,3 +148,4 @@ class Console:
         with suppress(zenoh.ZError):
             self.session.close()
         self.app.state.store.close()
+        self.trail.close()

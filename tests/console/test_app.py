@@ -1,72 +1,182 @@
-"""The console's application against a real results store and a real line view: credentials, path safety,
-search and CSV export, batch validation, station commands."""
+"""The console's application against a real results store and a real line view: logins and sessions, path
+safety, search and CSV export, batch validation, station commands."""
 
 from __future__ import annotations
 
-import base64
 import csv
 import io
+import logging
 from collections.abc import Callable
 from pathlib import Path
+from urllib.parse import quote
 
 import pytest
 from starlette.testclient import TestClient
 
 from linecal import __version__
+from linecal.console.auth import COOKIE
+from linecal.console.config import ConsoleConfig
 from linecal.console.live import LineView
+from linecal.console.users import Accounts, Role
+from services.results.audit import AuditTrail
 from services.results.export import ExportFormat, export
 from shared.records import load_record
-from tests.console.conftest import TOKEN, Commands
+from tests.console.conftest import BASE_URL, CHEAP, USERS, Clock, Commands, login
 
 ACTION = {"X-Linecal-Console": "1"}
 
 
-def test_without_credentials_on_loopback_everything_is_open(make_client: Callable[..., TestClient]) -> None:
-    c = make_client()
+def test_without_accounts_on_loopback_everything_is_open_as_user_local(make_client: Callable[..., TestClient],
+                                                                        trail: AuditTrail) -> None:
+    c = make_client(auth=False)
     assert c.get("/api/line").status_code == 200
     assert c.get("/").status_code == 200 and "linecal console" in c.get("/").text
+    assert c.get("/api/me").json()["user"] == "local"
+    assert c.get("/login", follow_redirects=False).headers["location"] == "/"
+    assert c.get("/export/SN-1/g1-run-2?format=json").status_code == 200
+    assert [(r.user, r.action) for r in trail.entries()] == [("local", "export")]  # still audited
 
 
-@pytest.mark.parametrize("path", ["/", "/api/line", "/api/results", "/api/results.csv", "/static/line.js",
+@pytest.mark.parametrize("path", ["/", "/results", "/unit/SN-1", "/station/g1", "/audit"])
+def test_a_page_without_a_session_goes_to_the_login_page_and_back(make_client: Callable[..., TestClient],
+                                                                  path: str) -> None:
+    c = make_client()
+    r = c.get(path + "?x=1", follow_redirects=False)
+    assert r.status_code == 303 and r.headers["location"] == f"/login?next={quote(path + '?x=1', safe='')}"
+    assert 'name="next" value="' + path + '?x=1"' in c.get(r.headers["location"]).text
+    done = login(c, "emil", next_url=path + "?x=1")
+    assert done.status_code == 303 and done.headers["location"] == path + "?x=1"
+    assert c.get(path).status_code == 200
+
+
+@pytest.mark.parametrize("path", ["/api/line", "/api/results", "/api/results.csv", "/static/line.js",
                                   "/files/SN-1/g1-run-2/calibration.json", "/api/unit/SN-1", "/api/events",
-                                  "/export/SN-1/g1-run-2?format=c-header"])
-def test_token_is_required_on_every_route(make_client: Callable[..., TestClient], path: str) -> None:
-    c = make_client(token=TOKEN)
+                                  "/export/SN-1/g1-run-2?format=c-header", "/api/me", "/api/audit"])
+def test_a_session_is_required_on_every_route(make_client: Callable[..., TestClient], path: str) -> None:
+    c = make_client()
     assert c.get(path).status_code == 401
-    assert c.get(path, headers={"Authorization": f"Bearer {TOKEN}x"}).status_code == 401
-    assert c.get(path, headers={"Authorization": f"Bearer {TOKEN[:-1]}"}).status_code == 401
-    if path != "/api/events":  # an endless stream; its refusal is what matters
-        assert c.get(path, headers={"Authorization": f"Bearer {TOKEN}"}).status_code == 200
-
-
-def test_token_in_the_url_once_becomes_a_cookie(make_client: Callable[..., TestClient]) -> None:
-    c = make_client(token=TOKEN)
-    r = c.get(f"/results?token={TOKEN}&verdict=PASS", follow_redirects=False)
-    assert r.status_code == 303 and r.headers["location"] == "/results?verdict=PASS"  # the token leaves the URL
-    assert "httponly" in r.headers["set-cookie"].lower()
-    assert c.get("/api/line").status_code == 200  # the cookie now authenticates
+    c.cookies.set(COOKIE, "not-a-session-of-this-console")
+    assert c.get(path).status_code == 401
     c.cookies.clear()
-    assert c.get("/api/line").status_code == 401
-    assert c.get("/api/line?token=wrong-token-wrong-token", follow_redirects=False).status_code == 401
+    login(c, "emil")
+    if path != "/api/events":  # an endless stream; its refusal is what matters
+        assert c.get(path).status_code == 200
+    for public in ("/login", "/static/style.css", "/favicon.ico"):
+        assert make_client().get(public).status_code == 200
 
 
-def test_basic_credentials(make_client: Callable[..., TestClient]) -> None:
-    c = make_client(user="operator", password="line-a-secret")
+def test_the_cookie_is_a_random_session_id_httponly_strict_and_logout_ends_it(
+        make_client: Callable[..., TestClient], accounts: Accounts) -> None:
+    c = make_client()
+    r = login(c, "olga")
+    cookie = r.headers["set-cookie"]
+    token = c.cookies[COOKIE]
+    assert "httponly" in cookie.lower() and "samesite=strict" in cookie.lower() and "secure" not in cookie.lower()
+    assert len(token) >= 40 and USERS["olga"][1] not in token and accounts.get("olga").password_hash not in cookie
+    other = make_client()
+    login(other, "olga")
+    assert other.cookies[COOKIE] != token  # a new id per login
+    assert c.get("/api/me").json() == {"user": "olga", "role": "operator", "permissions": ["abort", "start", "view"]}
+    out = c.post("/logout", follow_redirects=False)
+    assert out.status_code == 303 and out.headers["location"] == "/login"
+    c.cookies.set(COOKIE, token)  # the id kept after logging out opens nothing
+    assert c.get("/api/me").status_code == 401
+    assert other.get("/api/me").status_code == 200  # the other session goes on
 
-    def basic(user: str, password: str) -> dict[str, str]:
-        return {"Authorization": "Basic " + base64.b64encode(f"{user}:{password}".encode()).decode()}
 
-    r = c.get("/api/line")
-    assert r.status_code == 401 and r.headers["www-authenticate"].startswith("Basic")
-    assert c.get("/api/line", headers=basic("operator", "line-a-secret")).status_code == 200
-    assert c.get("/api/line", headers=basic("operator", "line-a-secreT")).status_code == 401
-    assert c.get("/api/line", headers=basic("operatoR", "line-a-secret")).status_code == 401
-    assert c.get("/api/line", headers={"Authorization": "Basic !!!"}).status_code == 401
+def test_a_session_ends_when_idle_or_too_old(make_client: Callable[..., TestClient], clock: Clock) -> None:
+    c = make_client("olga")
+    idle = ConsoleConfig.model_fields["login"].default.session_idle_s
+    clock.advance(idle - 1)
+    assert c.get("/api/me").status_code == 200  # used: its idle time starts again
+    clock.advance(idle - 1)
+    assert c.get("/api/me").status_code == 200
+    clock.advance(idle + 1)
+    assert c.get("/api/me").status_code == 401
+    r = c.get("/results", follow_redirects=False)
+    assert r.headers["location"].startswith("/login?next=")
+    c = make_client("olga")
+    policy = ConsoleConfig.model_fields["login"].default
+    for _ in range(int(policy.session_max_s // (idle / 2)) + 1):
+        clock.advance(idle / 2)
+        c.get("/api/me")
+    assert c.get("/api/me").status_code == 401  # however busy, it ends after session_max_s
+
+
+def test_a_removed_account_or_new_password_ends_its_sessions(make_client: Callable[..., TestClient],
+                                                             tmp_path: Path, results_dir: Path, view: LineView,
+                                                             commands: Commands, trail: AuditTrail,
+                                                             clock: Clock) -> None:
+    from linecal.console.app import create_app
+    from linecal.console.trail import ConsoleAudit
+    from linecal.console.users import read_accounts, write_accounts
+    from tests.console.conftest import console_config, make_accounts
+
+    path = tmp_path / "console-users.json"
+    accounts = make_accounts()
+    write_accounts(path, {n: accounts.get(n) for n in USERS})  # type: ignore[misc]
+    on_file = Accounts.load(path, CHEAP, clock)  # the file is looked at again once a second of this clock
+    app = create_app(console_config(results_dir), view, commands, audit=ConsoleAudit(trail), accounts=on_file,
+                     clock=clock)
+    with TestClient(app, base_url=BASE_URL) as olga, TestClient(app, base_url=BASE_URL) as emil:
+        login(olga, "olga")
+        login(emil, "emil")
+        kept = read_accounts(path)
+        kept["emil"] = kept["emil"].model_copy(update={"role": Role.OPERATOR})  # demoted
+        del kept["olga"]
+        write_accounts(path, kept)
+        clock.advance(2)
+        assert olga.get("/api/me").status_code == 401
+        assert emil.get("/api/me").json()["role"] == "operator"
+        assert login(olga, "olga").status_code == 401
+
+
+def test_failed_logins_back_off_then_lock_out_and_each_is_logged_with_its_address(
+        make_client: Callable[..., TestClient], clock: Clock, trail: AuditTrail,
+        caplog: pytest.LogCaptureFixture) -> None:
+    caplog.set_level(logging.INFO, logger="linecal.console")
+    c = make_client()
+    policy = ConsoleConfig.model_fields["login"].default
+    codes = []
+    for _ in range(300):  # a password guesser, as fast as it can
+        codes.append(login(c, "olga", "guess-guess-guess").status_code)
+    assert codes[: policy.backoff_after] == [401] * policy.backoff_after
+    assert set(codes[policy.backoff_after:]) == {429}  # held back: the password is not even checked
+    r = login(c, "olga")
+    assert r.status_code == 429 and int(r.headers["retry-after"]) > 0 and "try again in" in r.text
+    failed = [m for m in caplog.messages if "login failed" in m]
+    assert len(failed) == policy.backoff_after and all("from testclient" in m for m in failed), failed
+    held = [m for m in caplog.messages if "login throttled" in m]
+    assert len(held) == 1  # the attempts held back are said once, not 297 times
+    # waiting as told lets the guesser try again, until the lock-out
+    for _ in range(policy.lockout_after - policy.backoff_after):
+        clock.advance(policy.backoff_max_s)
+        assert login(c, "olga", "guess-guess-guess").status_code == 401
+    clock.advance(policy.backoff_max_s)
+    locked = login(c, "olga")  # even the right password: the account is locked out
+    assert locked.status_code == 429 and "locked" in [r.outcome for r in trail.entries()][-1]
+    clock.advance(policy.lockout_s + 1)
+    assert login(c, "olga").status_code == 303  # the lock-out ends by itself
+    rows = trail.entries(action="login")
+    assert rows[-1].outcome == "ok" and {r.source for r in rows} == {"testclient"}
+    assert [r.outcome for r in rows].count("failed") == policy.lockout_after
+    assert "wrong password" in rows[0].detail
+    assert "298 attempt(s) held back before it" in rows[policy.backoff_after + 1].detail  # 297 guesses and olga
+
+
+def test_an_unknown_user_fails_the_same_way_and_the_name_is_logged_escaped(
+        make_client: Callable[..., TestClient], trail: AuditTrail, caplog: pytest.LogCaptureFixture) -> None:
+    caplog.set_level(logging.INFO, logger="linecal.console")
+    c = make_client()
+    r = login(c, "olga\nINFO forged", "whatever-it-is-12")
+    assert r.status_code == 401 and "Wrong user name or password" in r.text
+    assert not [m for m in caplog.messages if "\n" in m]
+    assert trail.entries()[-1].detail.startswith("no such account")
 
 
 def test_file_routes_serve_only_files_of_a_unit_directory(make_client: Callable[..., TestClient], results_dir: Path,
                                                           tmp_path: Path) -> None:
-    c = make_client()
+    c = make_client("vera")
     good = c.get("/files/SN-1/g1-run-2/calibration.json")
     assert good.status_code == 200
     assert good.content == (results_dir / "SN-1" / "g1-run-2" / "calibration.json").read_bytes()
@@ -94,7 +204,7 @@ def _csv(c: TestClient, query: str) -> list[dict[str, str]]:
 
 
 def test_csv_export_is_the_selection(make_client: Callable[..., TestClient]) -> None:
-    c = make_client()
+    c = make_client("vera")
     rows = _csv(c, "")
     assert [(r["unit_serial"], r["run_id"]) for r in rows] == [  # newest first
         ("SN-3", "g2-run-1"), ("SN-2", "g2-run-1"), ("SN-1", "g1-run-2"), ("SN-1", "g1-run-1")]
@@ -111,7 +221,7 @@ def test_csv_export_is_the_selection(make_client: Callable[..., TestClient]) -> 
 
 
 def test_yield_per_station_and_day(make_client: Callable[..., TestClient]) -> None:
-    data = make_client().get("/api/results").json()
+    data = make_client("vera").get("/api/results").json()
     assert data["yield"]["station"] == [{"key": "g1", "passed": 1, "total": 2, "yield": 0.5},
                                         {"key": "g2", "passed": 1, "total": 2, "yield": 0.5}]
     assert [(d["key"], d["passed"], d["total"]) for d in data["yield"]["day"]] == [
@@ -119,7 +229,7 @@ def test_yield_per_station_and_day(make_client: Callable[..., TestClient]) -> No
 
 
 def test_validation_endpoint(make_client: Callable[..., TestClient]) -> None:
-    c = make_client()
+    c = make_client("vera")
 
     def check(*serials: str) -> dict[str, object]:
         r = c.post("/api/validate", json={"serials": list(serials)})
@@ -145,7 +255,7 @@ def test_validation_endpoint(make_client: Callable[..., TestClient]) -> None:
 
 def test_start_is_validated_before_anything_is_sent(make_client: Callable[..., TestClient], commands: Commands,
                                                     view: LineView) -> None:
-    c = make_client()
+    c = make_client("emil")
     url = "/api/station/g1/command"
     start = {"command": "start", "serials": {"0": "NEW-1", "1": "bad serial"}}
     assert c.post(url, json=start).status_code == 403  # without the console's header
@@ -158,7 +268,7 @@ def test_start_is_validated_before_anything_is_sent(make_client: Callable[..., T
     assert commands.sent == []
     ok = c.post(url, json={"command": "start", "serials": {"0": " NEW-1 ", "1": ""}}, headers=ACTION)
     assert ok.json() == commands.reply
-    assert commands.sent == [("g1", {"command": "start", "serials": {"0": "NEW-1", "1": ""}})]
+    assert commands.sent == [("g1", {"command": "start", "serials": {"0": "NEW-1", "1": ""}, "user": "emil"})]
     card = view.snapshot()["stations"][0]
     assert card["run_status"] == "starting" and card["run_id"] == "g1-run-3"
     assert [s["serial"] for s in card["slots"]] == ["NEW-1", ""]
@@ -167,11 +277,13 @@ def test_start_is_validated_before_anything_is_sent(make_client: Callable[..., T
     assert [s["serial"] for s in view.snapshot()["stations"][0]["slots"]] == ["NEW-1", ""]  # a refusal changes nothing
     jog = {"command": "jog", "pan_deg": 10, "roll_deg": 0, "tilt_deg": -5}
     assert c.post(url, json=jog, headers=ACTION).status_code == 200
-    assert commands.sent[-1] == ("g1", jog)
+    assert commands.sent[-1] == ("g1", {**jog, "user": "emil"})
+    c.post(url, json={**jog, "user": "olga"}, headers=ACTION)  # the page cannot name another sender
+    assert commands.sent[-1] == ("g1", {**jog, "user": "emil"})
 
 
 def test_unit_history_latest_first(make_client: Callable[..., TestClient]) -> None:
-    c = make_client()
+    c = make_client("vera")
     data = c.get("/api/unit/SN-1").json()
     assert [h["row"]["run_id"] for h in data["history"]] == ["g1-run-2", "g1-run-1"]
     latest = data["history"][0]
@@ -181,15 +293,19 @@ def test_unit_history_latest_first(make_client: Callable[..., TestClient]) -> No
     assert c.get("/api/unit/..").status_code == 404
 
 
-def test_event_stream_sends_the_line_snapshot(results_dir: Path, view: LineView, commands: Commands) -> None:
+def test_event_stream_sends_the_line_snapshot(results_dir: Path, view: LineView, commands: Commands,
+                                              trail: AuditTrail) -> None:
     import json
     import threading
 
     from linecal.console.app import create_app
+    from linecal.console.trail import ConsoleAudit
     from tests.console.conftest import console_config
 
     stopping = threading.Event()
-    with TestClient(create_app(console_config(results_dir), view, commands, stopping)) as c, \
+    app = create_app(console_config(results_dir), view, commands, audit=ConsoleAudit(trail), accounts=None,
+                     stopping=stopping)
+    with TestClient(app, base_url=BASE_URL) as c, \
             c.stream("GET", "/api/events") as r:
         assert r.headers["content-type"].startswith("text/event-stream")
         for text in r.iter_lines():
@@ -201,19 +317,20 @@ def test_event_stream_sends_the_line_snapshot(results_dir: Path, view: LineView,
     assert snap["solver"] == {"alive": False, "workers": []}
 
 
-def test_favicon_is_an_svg_behind_the_credentials(make_client: Callable[..., TestClient]) -> None:
-    c = make_client(token=TOKEN)
-    assert c.get("/favicon.ico").status_code == 401
-    r = c.get("/favicon.ico", headers={"Authorization": f"Bearer {TOKEN}"})
+def test_favicon_is_an_svg_on_every_page_and_the_login_page(make_client: Callable[..., TestClient]) -> None:
+    c = make_client()
+    r = c.get("/favicon.ico")  # the login page shows it too
     assert r.status_code == 200 and r.headers["content-type"].startswith("image/svg+xml")
     assert r.content.startswith(b"<svg") and len(r.content) < 1024  # small, and no 404 on every page
+    assert '<link rel="icon" href="/favicon.ico"' in c.get("/login").text
+    login(c, "vera")
     for page in ("/", "/results", "/unit/SN-1", "/station/g1"):
-        assert '<link rel="icon" href="/favicon.ico"' in c.get(page, headers={"Authorization": f"Bearer {TOKEN}"}).text
+        assert '<link rel="icon" href="/favicon.ico"' in c.get(page).text
 
 
 def test_a_units_calibration_is_exported_for_firmware(make_client: Callable[..., TestClient],
                                                       results_dir: Path) -> None:
-    c = make_client()
+    c = make_client("vera")
     record = load_record((results_dir / "SN-1" / "g1-run-2" / "calibration.json").read_text())
     for fmt, suffix in (("c-header", ".h"), ("json", ".json"), ("csv", ".csv")):
         r = c.get(f"/export/SN-1/g1-run-2?format={fmt}")
@@ -223,3 +340,38 @@ def test_a_units_calibration_is_exported_for_firmware(make_client: Callable[...,
     assert c.get("/export/SN-1/g1-run-2?format=pdf").status_code == 400
     for path in ["/export/SN-1/no-such-run", "/export/SN-1/..%2F..", "/export/..%2Findex.sqlite/g1-run-2"]:
         assert c.get(path).status_code == 404, path
+
+
+def test_a_start_naming_a_slot_the_station_has_not_is_refused_before_anything_is_built(
+        make_client: Callable[..., TestClient], commands: Commands, monkeypatch: pytest.MonkeyPatch) -> None:
+    import linecal.console.app as app_module
+
+    seen: list[int] = []
+    real = app_module.validate_batch
+
+    def watched(serials: list[str], store: object) -> dict[str, object]:
+        seen.append(len(serials))
+        return real(serials, store)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(app_module, "validate_batch", watched)
+    c = make_client("olga")
+    for slot in ("20000000", "2", "-1", "1e3", "0x1", "9" * 5000):
+        r = c.post("/api/station/g1/command", json={"command": "start", "serials": {slot: "SN-1"}}, headers=ACTION)
+        assert r.status_code == 400 and "is not a slot of this station: it has slots 0-1" in r.json()["error"], slot
+    assert seen == [] and commands.sent == []  # refused before any list of slots was made
+    r = c.post("/api/station/g1/command", json={"command": "start", "serials": {"1": "SN-9"}}, headers=ACTION)
+    assert r.status_code == 200 and seen == [2]
+    assert commands.sent[-1][1]["serials"] == {"0": "", "1": "SN-9"}
+
+
+def test_validation_takes_at_most_a_stations_slots_and_asks_the_index_once(
+        make_client: Callable[..., TestClient]) -> None:
+    c = make_client("vera")
+    assert c.post("/api/validate", json={"serials": ["A"]}).status_code == 200  # the store is open from here on
+    queries: list[str] = []
+    c.app.state.store.get()._db.set_trace_callback(queries.append)  # type: ignore[attr-defined]
+    res = c.post("/api/validate", json={"serials": ["SN-1", "SN-2", "SN-3", "NEW-1", "", "bad serial"]}).json()
+    assert [s["retest"] for s in res["slots"]] == [True, True, False, False, False, False]
+    assert len([q for q in queries if q.lstrip().upper().startswith("SELECT")]) == 1
+    r = c.post("/api/validate", json={"serials": [f"SN-{i}" for i in range(65)]})
+    assert r.status_code == 400 and "at most 64" in r.json()["error"]

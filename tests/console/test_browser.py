@@ -1,5 +1,6 @@
 """The console in a real browser (Debian's chromium through Playwright) against the in-process line in serve
-mode: real simulated stations, solver and results service, the console on its own bus session.
+mode: real simulated stations, solver and results service, the console on its own bus session, logged in
+through its login page (accounts of tests/console/conftest.py).
 
 Not in ``make test`` (marked ``browser``): ``make test-browser`` runs them. Every wait is a Playwright
 expectation with a generous timeout (the machine may be busy); screenshots of each page go to
@@ -9,8 +10,10 @@ build/screenshots/.
 from __future__ import annotations
 
 import csv
+import http.server
 import io
 import re
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -24,6 +27,7 @@ from linecal.inprocess import InProcessLine
 from shared.bus import BusConfig
 from shared.wire.commands import AbortCommand, StartCommand
 from tests.conftest import free_endpoint
+from tests.console.conftest import USERS, make_accounts
 
 pytestmark = pytest.mark.browser
 
@@ -46,7 +50,7 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[InProcess
     try:
         # the console first: a station publishes its idle state once, when it starts taking commands
         console = Console(ConsoleConfig(line=line.line, port=0, bus=BusConfig(connect=[line.endpoint]),
-                                        results_dir=out), list(STATIONS))
+                                        results_dir=out, stations=list(STATIONS)), make_accounts())
         url = console.start()
         for i, (sid, scale) in enumerate(STATIONS.items()):
             line.add_station(sid, slots=2, time_scale=scale, seed=100 + i)
@@ -66,18 +70,43 @@ def browser() -> Iterator[Any]:
         b.close()
 
 
+def log_in(page: Any, url: str, user: str, password: str | None = None) -> None:
+    """Through the login form, as an operator does: the console's own page, the account's password."""
+    page.goto(f"{url}login")
+    page.locator('[data-field="user"]').fill(user)
+    page.locator('[data-field="password"]').fill(password if password is not None else USERS[user][1])
+    page.locator('[data-role="login-submit"]').click()
+
+
 @pytest.fixture
-def page(browser: Any, served: tuple[InProcessLine, str]) -> Iterator[Any]:
+def anonymous(browser: Any, served: tuple[InProcessLine, str]) -> Iterator[Any]:
+    """A page of a browser that has not logged in; it fails the test on a script error, a request for what is not
+    there, or anything the pages do that their Content-Security-Policy refuses."""
     context = browser.new_context(viewport={"width": 1500, "height": 950}, accept_downloads=True)
     pg = context.new_page()
     errors: list[str] = []
     missing: list[str] = []
+    refused: list[str] = []
     pg.on("pageerror", lambda e: errors.append(str(e)))
     pg.on("response", lambda r: missing.append(r.url) if r.status == 404 else None)
+    _, url = served
+    # the console's own pages only: a framing page of another site is refused by the console's policy on purpose
+    pg.on("console", lambda m: refused.append(m.text) if "Content Security Policy" in m.text
+          and pg.url.startswith(url) else None)
     yield pg
     context.close()
     assert errors == [], f"the page raised: {errors}"
     assert missing == [], f"the pages asked for what is not there (a favicon?): {missing}"
+    assert refused == [], f"the console's own pages broke its Content-Security-Policy: {refused}"
+
+
+@pytest.fixture
+def page(anonymous: Any, served: tuple[InProcessLine, str]) -> Any:
+    """A page logged in as an engineer (who may do everything the tests do)."""
+    _, url = served
+    log_in(anonymous, url, "emil")
+    expect(anonymous.locator('[data-role="who"]')).to_have_text("emil (engineer)", timeout=30_000)
+    return anonymous
 
 
 def shot(page: Any, name: str) -> None:
@@ -159,7 +188,7 @@ def test_a_batch_scanned_in_passes_and_is_on_file(page: Any, served: tuple[InPro
     # found in the results search, and exported
     page.goto(f"{url}results")
     page.locator('[data-filter="serial"]').fill("BR-000")
-    page.locator('button[type="submit"]').click()
+    page.locator('form.filters button[type="submit"]').click()
     expect(page.locator('[data-role="rows"] tr[data-serial]')).to_have_count(2, timeout=30_000)
     expect(page.locator('[data-role="rows"] tr[data-serial="BR-0002"]')).to_contain_text("PASS")
     shot(page, "results")
@@ -297,3 +326,86 @@ def test_start_follows_the_fields_as_typed(page: Any, served: tuple[InProcessLin
     expect(c.locator('[data-role="slot-msg"][data-slot="1"]')).to_contain_text("not a valid unit serial",
                                                                                timeout=30_000)
     assert line.commands["gimbal-03"].outcomes.empty()
+
+
+def test_the_login_page_lets_in_whoever_gives_a_password_and_logout_ends_it(
+        anonymous: Any, served: tuple[InProcessLine, str]) -> None:
+    _, url = served
+    page = anonymous
+    page.goto(f"{url}results?verdict=PASS")
+    expect(page).to_have_url(re.compile(r"/login\?next="), timeout=30_000)  # no session: the login page
+    expect(page.locator('[data-role="login"]')).to_be_visible()
+    shot(page, "login")
+    page.locator('[data-field="user"]').fill("olga")
+    page.locator('[data-field="password"]').fill("not-her-password")
+    page.locator('[data-role="login-submit"]').click()
+    expect(page.locator('[data-role="login-message"]')).to_have_text("Wrong user name or password.", timeout=30_000)
+    expect(page.locator('[data-field="user"]')).to_have_value("olga")  # kept; the password is not
+    assert page.context.cookies() == []
+    page.locator('[data-field="password"]').fill(USERS["olga"][1])
+    page.locator('[data-role="login-submit"]').click()
+    expect(page).to_have_url(f"{url}results?verdict=PASS", timeout=30_000)  # back where it was going
+    expect(page.locator('[data-role="who"]')).to_have_text("olga (operator)")
+    expect(page.locator('[data-nav="audit"]')).to_be_hidden()  # an operator does not read the trail
+    [cookie] = page.context.cookies()
+    assert cookie["httpOnly"] and cookie["sameSite"] == "Strict" and len(cookie["value"]) >= 40
+    assert page.evaluate("document.cookie") == ""  # no script of any page can read the session
+    page.locator('[data-role="logout"]').click()
+    expect(page).to_have_url(f"{url}login", timeout=30_000)
+    page.goto(url)
+    expect(page).to_have_url(re.compile(r"/login\?next="), timeout=30_000)  # the session is gone
+
+
+def test_a_viewer_sees_the_line_but_cannot_start_or_move_anything(
+        anonymous: Any, served: tuple[InProcessLine, str]) -> None:
+    line, url = served
+    page = anonymous
+    log_in(page, url, "vera")
+    expect(page.locator('[data-role="who"]')).to_have_text("vera (viewer)", timeout=30_000)
+    c = card(page, "gimbal-03")
+    expect(c.locator('[data-role="alive"]')).to_have_text("ALIVE", timeout=30_000)
+    scan(page, "gimbal-03", "VW-0001", "VW-0002")
+    expect(c.locator('[data-role="slot-msg"][data-slot="0"]')).to_have_text("", timeout=30_000)
+    expect(c.locator('[data-role="start"]')).to_be_disabled()
+    # the server says no as well, whatever a page sends
+    r = page.request.post(f"{url}api/station/gimbal-03/command", data={"command": "home"},
+                          headers={"X-Linecal-Console": "1"})
+    assert r.status == 403 and "viewer" in r.json()["error"]
+    page.goto(f"{url}station/gimbal-03")
+    expect(page.locator('[data-role="status"]')).to_contain_text("only an engineer", timeout=30_000)
+    expect(page.locator('[data-role="home"]')).to_be_disabled()
+    expect(page.locator('[data-role="jog"]')).to_be_disabled()
+    assert line.commands["gimbal-03"].outcomes.empty()
+
+
+def test_another_site_cannot_frame_the_console(anonymous: Any, served: tuple[InProcessLine, str]) -> None:
+    _, url = served
+    page = anonymous
+    # a page of another site (another origin on this machine, so that no rule of the browser about local
+    # addresses stands in for the console's own), which puts the console in a frame to make a click on it
+    # look like its own
+    body = f'<h1>win a prize</h1><iframe id="console" src="{url}login"></iframe>'.encode()
+
+    class Other(http.server.BaseHTTPRequestHandler):
+        def do_GET(self) -> None:
+            self.send_response(200)
+            self.send_header("Content-Type", "text/html")
+            self.end_headers()
+            self.wfile.write(body)
+
+        def log_message(self, *args: object) -> None:
+            pass
+
+    other = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Other)
+    threading.Thread(target=other.serve_forever, daemon=True).start()
+    try:
+        with page.expect_event("framenavigated", predicate=lambda f: f.parent_frame is not None,
+                               timeout=30_000) as nav:
+            page.goto(f"http://localhost:{other.server_port}/")
+        # the browser refused to show the console in the frame: its error page stands there instead
+        assert nav.value.url.startswith("chrome-error://"), nav.value.url
+    finally:
+        other.shutdown()
+        other.server_close()
+    expect(page.frame_locator("#console").locator('[data-role="login"]')).to_have_count(0)
+    expect(page.locator("h1")).to_have_text("win a prize")

@@ -1,5 +1,5 @@
-"""The console's file and its refusal to serve a network without credentials; the line view from real
-messages on a real bus."""
+"""The console's file and its refusal to serve a network without accounts or TLS; the line view from real
+messages on a real bus, each taken for the station of the key it came on."""
 
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ from shared.records import Verdict
 from shared.wire.keys import LineKeys
 from shared.wire.messages import GimbalState, Pose, RunStarted, SlotInfo
 from shared.wire.results import RunReport, UnitReport
-from tests.console.conftest import LINE, TOKEN, console_config
+from tests.console.conftest import LINE, console_config
 
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy"
 
@@ -31,55 +31,65 @@ def _write(tmp_path: Path, host: str, extra: str = "") -> Path:
     return path
 
 
-def test_non_loopback_without_credentials_is_refused_in_one_line(tmp_path: Path,
-                                                                 capsys: pytest.CaptureFixture[str]) -> None:
+TLS = 'tls_cert_file = "console-https.pem"\ntls_key_file = "console-https.key"'
+
+
+def test_off_loopback_without_tls_or_accounts_is_refused_in_one_line(tmp_path: Path,
+                                                                     capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["console", "--config", str(_write(tmp_path, "0.0.0.0"))]) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "refusing to serve the console on 0.0.0.0:0 without credentials" in err
-    assert "token" in err and "127.0.0.1" in err  # and how to fix it
+    assert err.count("\n") == 1 and "refusing to serve the console on 0.0.0.0:0 over plain HTTP" in err
+    assert "linecal deploy certs" in err and "127.0.0.1" in err  # and how to fix it
+    assert main(["console", "--config", str(_write(tmp_path, "0.0.0.0", TLS))]) == 2
+    err = capsys.readouterr().err
+    assert "console-users.json does not exist" in err and "linecal console user add NAME --role engineer" in err
 
 
 def test_exposure_rule(tmp_path: Path) -> None:
+    tls = {"tls_cert_file": tmp_path / "c.pem", "tls_key_file": tmp_path / "c.key"}
     for host in ("0.0.0.0", "192.0.2.7", "::"):
-        with pytest.raises(ConfigError, match="without credentials"):
-            check_exposure(console_config(tmp_path, host=host))
-        check_exposure(console_config(tmp_path, host=host, token=TOKEN))
-        check_exposure(console_config(tmp_path, host=host, user="operator", password="line-a-secret"))
+        with pytest.raises(ConfigError, match="without accounts"):
+            check_exposure(console_config(tmp_path, host=host, **tls), accounts=False)
+        with pytest.raises(ConfigError, match="over plain HTTP"):
+            check_exposure(console_config(tmp_path, host=host), accounts=True)
+        check_exposure(console_config(tmp_path, host=host, **tls), accounts=True)
     for host in ("127.0.0.1", "::1", "localhost", "127.0.0.2"):
         assert is_loopback(host)
-        check_exposure(console_config(tmp_path, host=host))
+        check_exposure(console_config(tmp_path, host=host), accounts=False)
     assert not is_loopback("no-such-host.invalid")  # cannot tell: treated as exposed
+
+
+@pytest.mark.parametrize("old", ['token = "a-token-of-the-console-0123456789"', 'token_file = "/etc/linecal/token"',
+                                 'user = "operator"\npassword = "password"'])
+def test_a_shared_token_or_password_in_the_file_is_refused_saying_how_to_move_on(tmp_path: Path, old: str) -> None:
+    with pytest.raises(ConfigError, match="no longer takes a shared token or password") as e:
+        load_console(_write(tmp_path, "127.0.0.1", old))
+    assert "linecal console user add NAME --role operator" in str(e.value) and "remove" in str(e.value)
 
 
 def test_file_is_checked(tmp_path: Path) -> None:
     cfg = load_console(_write(tmp_path, "127.0.0.1"))
     assert cfg.results_dir == (tmp_path / "results").resolve()  # relative to the file
-    with pytest.raises(ConfigError, match="both user and password"):
-        load_console(_write(tmp_path, "127.0.0.1", 'user = "operator"'))
-    with pytest.raises(ConfigError, match="token"):
-        load_console(_write(tmp_path, "127.0.0.1", 'token = "short"'))
-    with pytest.raises(ConfigError, match="at least 16 characters"):
-        load_console(_write(tmp_path, "127.0.0.1", f'token = "{TOKEN[:15]}"'))
-    assert load_console(_write(tmp_path, "127.0.0.1", f'token = "{TOKEN[:16]}"')).token == TOKEN[:16]
-    with pytest.raises(ConfigError, match="at least 8 characters"):
-        load_console(_write(tmp_path, "127.0.0.1", 'user = "op"\npassword = "1234567"'))
-    assert load_console(_write(tmp_path, "127.0.0.1", 'user = "op"\npassword = "12345678"')).has_credentials
+    assert cfg.users_file == (tmp_path / "console-users.json").resolve()  # beside the file by default
+    assert cfg.audit_path == cfg.results_dir / "audit.sqlite"  # beside the results index by default
+    assert not cfg.tls and load_console(_write(tmp_path, "127.0.0.1", TLS)).tls
+    with pytest.raises(ConfigError, match="both tls_cert_file and tls_key_file"):
+        load_console(_write(tmp_path, "127.0.0.1", 'tls_cert_file = "c.pem"'))
+    with pytest.raises(ConfigError, match="names a station twice"):
+        load_console(_write(tmp_path, "127.0.0.1", 'stations = ["g1", "g1"]'))
+    with pytest.raises(ConfigError, match="is not a valid name"):
+        load_console(_write(tmp_path, "127.0.0.1", 'stations = ["g 1"]'))
+    with pytest.raises(ConfigError, match="lockout_after"):
+        load_console(_write(tmp_path, "127.0.0.1", "[login]\nbackoff_after = 5\nlockout_after = 5"))
     with pytest.raises(ConfigError, match="colour is not a known key"):
         load_console(_write(tmp_path, "127.0.0.1", 'colour = "red"'))
 
 
 def test_shipped_file_loads(tmp_path: Path) -> None:
     cfg = load_console(DEPLOY / "console.toml")
-    assert cfg.host == "0.0.0.0" and cfg.token_file is not None  # it serves the line's network: credentials
-    check_exposure(cfg)
-    with pytest.raises(ConfigError, match="cannot read the console's token file"):
-        cfg.with_token_file_read()
-    token = tmp_path / "token"
-    token.write_text("short\n")
-    with pytest.raises(ConfigError, match="holds 5 characters"):
-        cfg.model_copy(update={"token_file": token}).with_token_file_read()
-    token.write_text(TOKEN + "\n")
-    assert cfg.model_copy(update={"token_file": token}).with_token_file_read().token == TOKEN
+    assert cfg.host == "0.0.0.0" and cfg.tls  # it serves the line's network: TLS, and accounts
+    assert cfg.users_file == Path("/etc/linecal/console-users.json")
+    check_exposure(cfg, accounts=True)
 
 
 def test_view_follows_states_liveliness_and_reports(client: Callable[[], zenoh.Session]) -> None:
@@ -214,15 +224,15 @@ def _args(*argv: str) -> Any:
     return build_parser().parse_args(["console", *argv])
 
 
-def test_shipped_file_runs_on_loopback_without_its_token_only_with_no_auth(tmp_path: Path) -> None:
+def test_shipped_file_runs_on_loopback_without_its_accounts_only_with_no_auth(tmp_path: Path) -> None:
     from linecal.console.cli import console_config
 
     shipped = str(DEPLOY / "console.toml")
-    cfg = console_config(_args("--config", shipped, "--host", "127.0.0.1", "--no-auth", "--line", "demo"))
-    assert cfg.host == "127.0.0.1" and not cfg.has_credentials and cfg.line == "demo"
+    cfg, accounts = console_config(_args("--config", shipped, "--host", "127.0.0.1", "--no-auth", "--line", "demo"))
+    assert cfg.host == "127.0.0.1" and accounts is None and cfg.line == "demo"
     assert cfg.bus.config_file == (DEPLOY / "zenoh-client.json5").resolve()  # beside the file it came from
-    with pytest.raises(ConfigError, match="cannot read the console's token file"):
-        console_config(_args("--config", shipped, "--host", "127.0.0.1"))  # --host alone keeps the credentials
+    with pytest.raises(ConfigError, match=r"console-users\.json does not exist"):
+        console_config(_args("--config", shipped, "--host", "127.0.0.1"))  # --host alone keeps the accounts
     with pytest.raises(ConfigError, match=r"--no-auth is refused on 0\.0\.0\.0"):
         console_config(_args("--config", shipped, "--no-auth"))  # the file's own host is not loopback
     with pytest.raises(ConfigError, match=r"--no-auth is refused on 192\.0\.2\.7"):
@@ -239,7 +249,7 @@ def test_a_copied_file_names_its_missing_zenoh_file_and_takes_one_given(tmp_path
     err = capsys.readouterr().err
     assert f"{tmp_path / 'zenoh-client.json5'} does not exist" in err and "--zenoh-config" in err
     given = DEPLOY / "zenoh-client.json5"
-    cfg = console_config(_args("--config", str(copy), "--host", "::1", "--no-auth", "--zenoh-config", str(given)))
+    cfg, _ = console_config(_args("--config", str(copy), "--host", "::1", "--no-auth", "--zenoh-config", str(given)))
     assert cfg.bus.config_file == given.resolve() and cfg.host == "::1"
 
 

@@ -1,5 +1,6 @@
-"""``linecal demo --console`` as a process: it prints the console's URL and the router's endpoint with a
-``linecal command`` line that works, serves the line page's data, and stops cleanly on Ctrl-C."""
+"""``linecal demo --console`` as a process: it prints the console's URL, a one-time account, and the router's
+endpoint with a ``linecal command`` line that works, serves the line page's data once logged in, and stops
+cleanly on Ctrl-C."""
 
 from __future__ import annotations
 
@@ -32,6 +33,9 @@ def test_demo_console_serves_until_interrupted(tmp_path: Path) -> None:
             if line.startswith("console: "):
                 url = line.split()[1]
         assert url.startswith("http://127.0.0.1:")
+        account = lines.get(timeout=30).split()
+        assert account[:3] == ["log", "in", "as:"] and account[3] == "demo"  # a one-time account of this run
+        password = account[4]
         router, example = lines.get(timeout=30), lines.get(timeout=30)
         assert router.startswith("router: tcp/127.0.0.1:")
         # the example command line works against the demo: the station answers and accepts Go Home
@@ -40,9 +44,13 @@ def test_demo_console_serves_until_interrupted(tmp_path: Path) -> None:
         done = subprocess.run([sys.executable, "-m", "linecal", *argv[1:]], cwd=tmp_path, env=env, text=True,
                               capture_output=True, timeout=120)
         assert done.returncode == 0, done.stderr
-        snap = httpx.get(f"{url}api/line", timeout=30).json()
-        assert [s["station"] for s in snap["stations"]] == ["gimbal-01"]
-        assert "linecal console" in httpx.get(url, timeout=30).text
+        with httpx.Client(base_url=url, timeout=30) as http:
+            assert http.get("api/line").status_code == 401  # nothing without logging in
+            assert http.post("login", data={"user": "demo", "password": "not-the-password"}).status_code == 401
+            assert http.post("login", data={"user": "demo", "password": password}).status_code == 303
+            snap = http.get("api/line").json()
+            assert [s["station"] for s in snap["stations"]] == ["gimbal-01"]
+            assert "linecal console" in http.get("").text and "demo (engineer)" in http.get("").text
         proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=120) == 0
     finally:

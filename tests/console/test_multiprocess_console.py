@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import json
 import queue
+import subprocess
+import sys
 import threading
 import time
 from contextlib import suppress
@@ -22,12 +24,14 @@ from tests.deploy.procs import Proc, copy_deploy, sim_station, start_line_server
 STATIONS = ("sim-01", "sim-02")
 #: The phases a station's card goes through for one batch, in this order (one may pass between two snapshots).
 PHASES = ("starting", "running", "fitting", "filing", "done")
+PASSWORD = "runs-the-batches-7"
 
 
 def _console_file(d: Path, tmp: Path, router_port: int, port: int) -> Path:
     path = d / "console-local.toml"
     path.write_text(f'line = "line-a"\nhost = "127.0.0.1"\nport = {port}\nresults_dir = "{tmp}/state/results"\n'
-                    f'[bus]\nmode = "client"\nconnect = ["tcp/127.0.0.1:{router_port}"]\n')
+                    f'stations = {list(STATIONS)!r}\n'.replace("'", '"')
+                    + f'[bus]\nmode = "client"\nconnect = ["tcp/127.0.0.1:{router_port}"]\n')
     return path
 
 
@@ -35,9 +39,9 @@ def _card(snap: dict[str, Any], sid: str) -> dict[str, Any]:
     return next((c for c in snap["stations"] if c["station"] == sid), {})
 
 
-def _follow(base: str, out: queue.Queue[dict[str, Any]]) -> None:
+def _follow(base: str, cookies: httpx.Cookies, out: queue.Queue[dict[str, Any]]) -> None:
     """The console's event stream as a page gets it: each snapshot, in order."""
-    with httpx.Client(base_url=base, timeout=httpx.Timeout(30, read=None)) as http, \
+    with httpx.Client(base_url=base, cookies=cookies, timeout=httpx.Timeout(30, read=None)) as http, \
             http.stream("GET", "/api/events") as stream, suppress(httpx.HTTPError):  # ends as the console stops
         for line in stream.iter_lines():
             if line.startswith("data: "):
@@ -56,13 +60,19 @@ def test_a_batch_started_from_the_console_is_filed_and_shown(tmp_path: Path) -> 
             procs.append(st)
             st.wait_for(rf"station {n} ready")
         port = free_port()
-        console = Proc("console", "--config", str(_console_file(d, tmp_path, router_port, port)), name="console")
+        config = _console_file(d, tmp_path, router_port, port)
+        added = subprocess.run([sys.executable, "-m", "linecal", "console", "user", "add", "olga", "--role",
+                                "operator", "--config", str(config), "--password-stdin"], input=f"{PASSWORD}\n",
+                               text=True, capture_output=True, timeout=120)
+        assert added.returncode == 0, added.stderr
+        console = Proc("console", "--config", str(config), name="console")
         procs.append(console)
         console.wait_for("console of line line-a on")
         base = f"http://127.0.0.1:{port}"
         snaps: queue.Queue[dict[str, Any]] = queue.Queue()
-        threading.Thread(target=_follow, args=(base, snaps), daemon=True).start()  # ends with the console
         with httpx.Client(base_url=base, timeout=30) as http:
+            assert http.post("/login", data={"user": "olga", "password": PASSWORD}).status_code == 303
+            threading.Thread(target=_follow, args=(base, http.cookies, snaps), daemon=True).start()  # ends with it
             serials = {n: {"0": f"MP-{n}-0", "1": f"MP-{n}-1"} for n in STATIONS}
             for n in STATIONS:
                 # the console may hear of a station a moment after it is on the bus: ask until it answers
@@ -98,6 +108,18 @@ def test_a_batch_started_from_the_console_is_filed_and_shown(tmp_path: Path) -> 
             rows = http.get("/api/results", params={"serial": "MP-"}).json()
             assert sorted(r["unit_serial"] for r in rows["rows"]) == sorted(
                 s for n in STATIONS for s in serials[n].values())
+        # who did it: the account added, its login and each start, in the trail beside the results index
+        trail = subprocess.run([sys.executable, "-m", "linecal", "audit", "--config", str(config), "--user", "olga"],
+                               text=True, capture_output=True, timeout=60)
+        assert trail.returncode == 0, trail.stderr
+        actions = [line.split("\t")[5:8] for line in trail.stdout.splitlines()[1:]]
+        assert ["login", "", "ok"] in actions
+        assert [a[0] for a in actions if a[0] == "start" and a[2] == "ok"] == ["start", "start"]
+        verified = subprocess.run([sys.executable, "-m", "linecal", "audit", "verify", "--config", str(config)],
+                                  text=True, capture_output=True, timeout=60)
+        assert verified.returncode == 0 and "the chain holds" in verified.stdout, verified.stdout
+        for n in STATIONS:  # and the station logged the sender of its batch
+            next(p for p in procs if p.name == n).wait_for(r"command start from olga accepted")
     finally:
         for p in reversed(procs):
             p.stop()

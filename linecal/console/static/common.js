@@ -16,8 +16,20 @@ export function h(tag, attrs = {}, ...children) {
   return el;
 }
 
+// What the logged-in account's role may do (the server says it on the page; it checks again on every request).
+const PERMISSIONS = new Set((document.body.dataset.permissions || "").split(" ").filter(Boolean));
+export function may(action) {
+  return PERMISSIONS.has(action);
+}
+
+// The session ended (idle, logged out elsewhere, the account removed): back to the login page, then here.
+function toLogin() {
+  location.assign(`/login?ended=1&next=${encodeURIComponent(location.pathname + location.search)}`);
+}
+
 export async function getJSON(url) {
   const r = await fetch(url, { headers: { Accept: "application/json" } });
+  if (r.status === 401) toLogin();
   const body = await r.json().catch(() => ({ error: `${r.status} ${r.statusText}` }));
   if (!r.ok) throw new Error(body.error || `${r.status} ${r.statusText}`);
   return body;
@@ -30,6 +42,7 @@ export async function postJSON(url, payload) {
     headers: { "Content-Type": "application/json", "X-Linecal-Console": "1" },
     body: JSON.stringify(payload),
   });
+  if (r.status === 401) toLogin();
   const body = await r.json().catch(() => ({ error: `${r.status} ${r.statusText}` }));
   if (!r.ok) throw new Error(body.error || `${r.status} ${r.statusText}`);
   return body;
@@ -43,7 +56,11 @@ export function watchLine(onSnapshot) {
     if (banner) banner.hidden = true;
     onSnapshot(JSON.parse(ev.data));
   };
-  source.onerror = () => { if (banner) banner.hidden = false; };
+  source.onerror = () => {
+    if (banner) banner.hidden = false;
+    // an event stream cannot say why it failed: ask whether the session is still there
+    fetch("/api/me").then((r) => { if (r.status === 401) toLogin(); }).catch(() => {});
+  };
   return source;
 }
 

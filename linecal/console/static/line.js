@@ -1,5 +1,5 @@
 // The line page: one card per station, live from the server's event stream; a batch form on each card.
-import { deg, h, health, postJSON, verdictBadge, watchLine } from "/static/common.js";
+import { deg, h, health, may, postJSON, verdictBadge, watchLine } from "/static/common.js";
 
 const main = document.getElementById("main");
 const grid = h("div", { class: "cards", id: "cards" });
@@ -18,7 +18,7 @@ function makeCard(sid) {
     alive: h("span", { class: "alive", "data-role": "alive" }),
     degraded: h("div", { class: "degraded", hidden: true, "data-role": "degraded" }),
     run: h("div", { class: "run", "data-role": "run" }),
-    bar: h("div", { style: "width: 0%" }),
+    bar: h("div", { class: "bar" }),
     pose: h("div", { class: "run", "data-role": "pose" }),
     slots: h("div", { class: "slots", "data-role": "slots" }),
     units: h("div", { class: "run", "data-role": "units", hidden: true }),
@@ -74,8 +74,8 @@ function makeBatchForm(sid, parts) {
   };
   form.refresh = () => {
     const st = form.station;
-    start.disabled = !form.valid || !st || !st.alive || busy(st);
-    abort.disabled = !st || !st.alive || !busy(st);
+    start.disabled = !may("start") || !form.valid || !st || !st.alive || busy(st);
+    abort.disabled = !may("abort") || !st || !st.alive || !busy(st);
   };
   form.setSlots = (n) => {
     while (form.inputs.length < n) {

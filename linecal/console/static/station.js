@@ -1,5 +1,5 @@
 // Manual control of one gimbal: live angles from the state stream, jog each axis, home. Idle gimbals only.
-import { deg, h, health, postJSON, watchLine } from "/static/common.js";
+import { deg, h, health, may, postJSON, watchLine } from "/static/common.js";
 
 const sid = decodeURIComponent(location.pathname.split("/").pop());
 document.title = `linecal · ${sid} manual control`;
@@ -66,9 +66,10 @@ watchLine((snap) => {
   state = st ? st.state : null;
   // no state yet (the station was idle before this console joined): it may be moved; it refuses if busy
   const idle = st && st.alive && !(state && state.run_id) && !["starting", "running"].includes(st.run_status);
-  for (const b of buttons) b.disabled = !idle;
+  for (const b of buttons) b.disabled = !idle || !may(b.dataset.role === "home" ? "home" : "jog");
   if (!st) status.textContent = `station ${sid} is not on the bus`;
   else if (st.alive === false) status.textContent = `${sid} is GONE`;
+  else if (!may("jog")) status.textContent = `${sid}: only an engineer may move a gimbal by hand`;
   else status.textContent = idle ? `${sid} is idle: it can be moved` : `${sid} is busy (${st.run_status}): wait or abort on the line page`;
   if (!state) return;
   for (const [, key] of AXES) {
