@@ -51,9 +51,10 @@ from stations.agent import StationAgent
 from stations.clock import VirtualClock
 from stations.config import MaestroConfig, SlotConfig, StationConfig
 from stations.gimbal import GimbalConfig
+from stations.gimbal_travel import ServoTiming
 from stations.imu.config import open_imu
 from stations.maestro.driver import MaestroDriver
-from stations.routine import Routine, SensorNoise, ServoTiming, default_routine, load_routine
+from stations.routine import Routine, SensorNoise, default_routine, load_routine
 from stations.runner import open_maestro, open_slot_imu
 from stations.sim.truth import UnitSpread, UnitTruth
 from stations.sim.world import SimConfig, SimWorld

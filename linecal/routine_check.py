@@ -14,7 +14,7 @@ def servo_timing(cfg: Any) -> Any:
     if cfg is None or cfg.simulator is None:
         return None
 
-    from stations.routine import ServoTiming
+    from stations.gimbal_travel import ServoTiming
     from stations.sim.physics import HS645MG, HS785_2TO1
 
     servos = {"pan": HS785_2TO1, "roll": HS785_2TO1, "tilt": HS645MG} | {str(k): v for k, v in

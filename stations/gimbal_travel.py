@@ -1,12 +1,69 @@
 """How long the gimbal takes to move: each axis's speed in deg/s from its Maestro speed, the time of a move (the
-axes move together), and an order of poses that keeps the travel short."""
+axes move together), with the servos' own slew rates and ring-down where known and the settle after it, and an
+order of poses that keeps the travel short."""
 
 from __future__ import annotations
 
 import itertools
+import math
+from dataclasses import dataclass
 
 from shared.wire.messages import Pose
 from stations.gimbal import AXIS_NAMES, GimbalConfig
+
+#: A move of an axis without a speed limit and without a known servo slew rate: a guess.
+UNLIMITED_MOVE_S = 0.2
+
+
+@dataclass(frozen=True)
+class ServoTiming:
+    """What the estimate knows of the servos beyond the Maestro's speed limits: each axis's top slew rate
+    (deg/s; a Maestro ramp faster than the servo does not make the move faster for the unit, though the
+    agent, which waits on the Maestro's pulse, moves on) and how long a servo rings after a move (s), for
+    settle detection."""
+
+    slew_dps: dict[str, float]
+    ring_s: float = 0.0
+
+
+def pulse_ramp_s(gimbal: GimbalConfig, a: Pose, b: Pose, servos: ServoTiming | None = None,
+                 speeds: dict[str, int] | None = None) -> tuple[float, float]:
+    """A move from ``a`` to ``b`` as the agent sees it: how long until every axis's pulse has reached its
+    target (the slowest axis's ramp at its Maestro speed, or ``speeds`` for some axes; an axis without a speed
+    limit at its servo's slew rate, else a guess), and how long the slowest servo then lags behind its
+    pulse (a ramp faster than the servo's slew)."""
+    times, lag = [0.0], 0.0
+    for n in AXIS_NAMES:
+        d = abs(getattr(b, f"{n}_deg") - getattr(a, f"{n}_deg"))
+        if not d:
+            continue
+        speed = (speeds or {}).get(n, gimbal.axis(n).speed)
+        slew = servos.slew_dps.get(n) if servos else None
+        if speed:
+            ramp = d / speed_dps(gimbal, n, speed)
+            times.append(ramp)
+            if slew:  # a servo slower than the pulse's ramp arrives after it
+                lag = max(lag, d / slew - ramp)
+        else:
+            times.append(d / slew if slew else UNLIMITED_MOVE_S)
+    return max(times), lag
+
+
+def detected_settle_s(window_s: float, ceiling_s: float, calm_s: float) -> float:
+    """Settle detection waits in windows of ``window_s`` from the pulses' arrival; the first window that
+    starts once the servos are calm (``calm_s`` later) passes, at most the ceiling."""
+    windows = math.ceil(calm_s / window_s - 1e-9) + 1
+    return min(ceiling_s, windows * window_s)
+
+
+def top_speed(gimbal: GimbalConfig, name: str, servos: ServoTiming | None) -> int:
+    """The Maestro speed at which an axis's pulse ramps as fast as its servo slews (the configured speed when
+    that is as fast already, or when the slew rate is not known): a rotation gains nothing from a faster pulse."""
+    configured = gimbal.axis(name).speed
+    slew = servos.slew_dps.get(name) if servos else None
+    if not slew or not configured:
+        return configured
+    return max(configured, math.ceil(slew / speed_dps(gimbal, name, 1) - 1e-9))
 
 
 def axis_dps(gimbal: GimbalConfig, name: str) -> float | None:

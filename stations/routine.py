@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,7 +38,7 @@ from shared.kinematics import mounting_matrix, pose_angle_deg, rot_x, rot_z, sen
 from shared.sensor_model import FloatArray
 from shared.wire.messages import Pose
 from stations.gimbal import AXIS_NAMES, AngleOutOfRangeError, GimbalConfig
-from stations.gimbal_travel import speed_dps
+from stations.gimbal_travel import ServoTiming, detected_settle_s, pulse_ramp_s
 
 
 class Span(Frozen):
@@ -296,21 +295,6 @@ class RoutineCheck(Frozen):
     problems: list[str]
 
 
-#: A move of an axis without a speed limit and without a known servo slew rate: a guess.
-_UNLIMITED_MOVE_S = 0.2
-
-
-@dataclass(frozen=True)
-class ServoTiming:
-    """What the estimate knows of the servos beyond the Maestro's speed limits: each axis's top slew rate
-    (deg/s; a Maestro ramp faster than the servo does not make the move faster for the unit, though the
-    agent, which waits on the Maestro's pulse, moves on) and how long a servo rings after a move (s), for
-    settle detection."""
-
-    slew_dps: dict[str, float]
-    ring_s: float = 0.0
-
-
 @dataclass(frozen=True)
 class PlannedPose:
     """A static pose of the accelerometer and magnetometer fits and how long its samples are averaged."""
@@ -341,21 +325,15 @@ class RoutinePlan:
     verify_s: float = 0.0
 
 
-def _detected_settle_s(s: SettleDetection, ceiling_s: float, calm_s: float) -> float:
-    """Settle detection waits in windows of ``window_s`` from the pulses' arrival; the first window that
-    starts once the servos are calm (``calm_s`` later) passes, at most the ceiling."""
-    windows = math.ceil(calm_s / s.window_s - 1e-9) + 1
-    return min(ceiling_s, windows * s.window_s)
-
-
 def plan_routine(routine: Routine, gimbal: GimbalConfig, servos: ServoTiming | None = None) -> RoutinePlan:
     """The routine's static poses, rotations and cycle time, as the agent runs them: a move lasts as long
     as the slowest axis's pulse ramp (the step's rotation speed where it gives one), then half a poll of
     the Maestro and the settle time. With settle detection (``[settle]``) the settle is the servos' lag
     behind a ramp faster than their slew and their ring-down (``servos``, when known), rounded up to whole
     detection windows, plus one window; the run's first move, before any still reference, waits the
-    ceiling. A simulated run of the report's routine took 96.7 s of station time (predicted 96.7 s), its
-    rotations 501-502 and 287 samples (predicted 503 and 289)."""
+    ceiling, and so do both moves of a rotation and the verification's (as the agent waits them). A simulated
+    run of the report's routine took 96.7 s of station time (predicted 96.7 s), its rotations 501-502 and 287
+    samples (predicted 503 and 289)."""
     detect = routine.settle
     ceiling_s = gimbal.settle_s if detect is None or detect.ceiling_s is None else detect.ceiling_s
     here = Pose()
@@ -364,39 +342,27 @@ def plan_routine(routine: Routine, gimbal: GimbalConfig, servos: ServoTiming | N
     t = 0.0
     still_seen = False
 
-    def move(to: Pose, speeds: dict[str, int] | None = None) -> float:
+    def move(to: Pose, speeds: dict[str, int] | None = None, whole_settle: bool = False) -> float:
         nonlocal here
-        times, lag = [0.0], 0.0
-        for n in AXIS_NAMES:
-            d = abs(getattr(to, f"{n}_deg") - getattr(here, f"{n}_deg"))
-            if not d:
-                continue
-            speed = (speeds or {}).get(n, gimbal.axis(n).speed)
-            slew = servos.slew_dps.get(n) if servos else None
-            if speed:
-                ramp = d / speed_dps(gimbal, n, speed)
-                times.append(ramp)
-                if slew:  # a servo slower than the pulse's ramp arrives after it
-                    lag = max(lag, d / slew - ramp)
-            else:
-                times.append(d / slew if slew else _UNLIMITED_MOVE_S)
+        ramp, lag = pulse_ramp_s(gimbal, here, to, servos, speeds)
         here = to
         if detect is None:
             settle = gimbal.settle_s
-        elif not still_seen:
+        elif whole_settle or not still_seen:
             settle = ceiling_s
         else:
-            settle = _detected_settle_s(detect, ceiling_s, lag + (servos.ring_s if servos else 0.0))
+            settle = detected_settle_s(detect.window_s, ceiling_s, lag + (servos.ring_s if servos else 0.0))
         # the agent sees the move done at its first poll after the ramp ends: half a poll later on average
-        return max(times) + gimbal.poll_s / 2 + settle
+        return ramp + gimbal.poll_s / 2 + settle
 
     for i, step in enumerate(routine.steps):
         if isinstance(step, RotationStep):
             label = f"step {i} rotation {step.axis} ({step.gimbal_axis})"
-            t += move(step.start_pose()) + step.still_s
+            # both moves of a rotation settle for the whole ceiling, as the agent does (Motion.rotate)
+            t += move(step.start_pose(), whole_settle=True) + step.still_s
             still_seen = True
             speeds: dict[str, int] | None = None if step.speed is None else {step.gimbal_axis: step.speed}
-            move_s = move(step.end_pose(), speeds)
+            move_s = move(step.end_pose(), speeds, whole_settle=True)
             t += move_s + step.still_s
             rotations.append(PlannedRotation(step, move_s, label))
             if step.still_as_static:
@@ -411,8 +377,7 @@ def plan_routine(routine: Routine, gimbal: GimbalConfig, servos: ServoTiming | N
     if routine.verify is not None:
         for p in routine.verify.poses():
             # the verification's moves settle for the whole ceiling (the agent measures the move's gyro)
-            still_seen = False if detect is not None else still_seen
-            t += move(p) + routine.verify.dwell_s
+            t += move(p, whole_settle=True) + routine.verify.dwell_s
     return RoutinePlan(static=static, rotations=rotations, cycle_s=t, verify_s=t - t_fit)
 
 

@@ -20,12 +20,13 @@ from shared.kinematics import sensor_to_world
 from shared.product import builtin_path, builtin_product
 from shared.site import Site
 from stations.gimbal import GimbalConfig
+from stations.gimbal_travel import ServoTiming
 from stations.routine import (
     GridStep,
+    PosesStep,
     RotationStep,
     Routine,
     SensorNoise,
-    ServoTiming,
     SettleDetection,
     default_routine,
     plan_routine,
@@ -58,12 +59,17 @@ def test_rotation_speed_still_windows_as_poses_and_settle_detection() -> None:
     plan = plan_routine(Routine(steps=[fast]), GIMBAL)
     assert plan.rotations[0].move_s == pytest.approx(180 / (2 * ROLL_DPS) + MOVE_EXTRA_S, rel=1e-9)
     assert [(p.pose.roll_deg, p.seconds) for p in plan.static] == [(-90.0, 1.0), (90.0, 1.0)]
-    settled = Routine(steps=[fast], settle=SettleDetection(gyro_sd_max_dps=0.5, window_s=0.1))
+    after = PosesStep(poses_deg=[[0.0, 45.0, 0.0]], dwell_s=1.0)
+    settled = Routine(steps=[fast, after], settle=SettleDetection(gyro_sd_max_dps=0.5, window_s=0.1))
     servos = ServoTiming(slew_dps={}, ring_s=0.05)
-    # the settle: whole detection windows once the servo has rung down (0.05 s: the second 0.1 s window),
-    # not the fixed 0.3 s
+    # a rotation's moves wait the whole settle time, as the agent does (eq. 7 integrates the rotation alone)
     assert plan_routine(settled, GIMBAL, servos).rotations[0].move_s == pytest.approx(
-        180 / (2 * ROLL_DPS) + 0.2 + 0.01, rel=1e-9)
+        180 / (2 * ROLL_DPS) + MOVE_EXTRA_S, rel=1e-9)
+    # the static move after it: whole detection windows once the servo has rung down (0.05 s: the second
+    # 0.1 s window), not the fixed 0.3 s
+    first = 90 / ROLL_DPS + MOVE_EXTRA_S + 1.0
+    assert plan_routine(settled, GIMBAL, servos).cycle_s == pytest.approx(
+        first + 180 / (2 * ROLL_DPS) + MOVE_EXTRA_S + 1.0 + 45 / ROLL_DPS + 0.2 + 0.01 + 1.0, rel=1e-9)
     capped = Routine(steps=[fast], settle=SettleDetection(gyro_sd_max_dps=0.5, window_s=0.5, ceiling_s=0.2))
     assert plan_routine(capped, GIMBAL, servos).rotations[0].move_s == pytest.approx(
         180 / (2 * ROLL_DPS) + 0.2 + 0.01, rel=1e-9)
