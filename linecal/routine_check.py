@@ -24,6 +24,18 @@ def servo_timing(cfg: Any) -> Any:
     return ServoTiming(slew_dps={n: s.slew_dps for n, s in servos.items()}, ring_s=ring_s)
 
 
+def site_fields(site: Any) -> tuple[float, float, float, dict[str, Any] | None]:
+    """The site's gravity (m/s^2), the Earth field's inclination and azimuth from the gimbal's x axis at pan 0
+    (deg) and the field as the World Magnetic Model gives it; without a site 9.81 m/s^2 and the simulator's
+    70 deg inclination towards x."""
+    if site is None:
+        return 9.81, 70.0, 0.0, None
+    mf = site.magnetic_field()
+    # world x is the gimbal's x at pan 0; without its heading it points to magnetic north
+    azimuth = 0.0 if site.heading_deg is None else site.heading_deg - mf.declination_deg
+    return site.gravity_mps2(), mf.inclination_deg, azimuth, mf.model_dump()
+
+
 def _finite(x: float) -> float | None:
 
     return float(x) if math.isfinite(x) else None
@@ -42,6 +54,7 @@ def routine_prediction(routine: Any, gimbal: Any, noise: Any, site: Any, product
         Rotation,
         SensorPrediction,
         StaticPose,
+        parameter_ratios,
         predict,
         worst_parameter,
     )
@@ -69,14 +82,7 @@ def routine_prediction(routine: Any, gimbal: Any, noise: Any, site: Any, product
         rotations.append(Rotation("xyz".index(st.axis), angle, max(1, round(r.move_s * noise.rate_hz)), still, still,
                                   rotation_axis_world(st), r.label,
                                   sensor_to_world(start.pan_deg, start.roll_deg, start.tilt_deg, M)))
-    gravity = site.gravity_mps2() if site is not None else 9.81
-    inclination, azimuth, field_doc = 70.0, 0.0, None
-    if site is not None:
-        mf = site.magnetic_field()
-        inclination = mf.inclination_deg
-        # world x is the gimbal's x at pan 0; without its heading it points to magnetic north
-        azimuth = 0.0 if site.heading_deg is None else site.heading_deg - mf.declination_deg
-        field_doc = mf.model_dump()
+    gravity, inclination, azimuth, field_doc = site_fields(site)
     if nominal is None:
         nominal = Nominal.from_limits(product.limits() if product is not None else None, gravity)
     sensor_noise = Noise(noise.accel_mps2, noise.mag, noise.gyro_dps, noise.rate_hz)
@@ -92,6 +98,8 @@ def routine_prediction(routine: Any, gimbal: Any, noise: Any, site: Any, product
     honest = Prediction(accel=combined("accel"), mag=combined("mag"), gyro=combined("gyro"),
                         excitation=pred.excitation, span=pred.span, turn=pred.turn)
     worst = worst_parameter(honest, product.limits()) if product is not None else None
+    ratios = [r | {"sd": _finite(float(r["sd"])), "ratio": _finite(float(r["ratio"]))}  # type: ignore[arg-type]
+              for r in parameter_ratios(honest, product.limits())] if product is not None else []
     sd = {k: {part: [_finite(v) for v in vals] for part, vals in d.items()} for k, d in pred.as_json().items()}
     return {
         "routine": routine.name, "routine_hash": routine.digest(), **check.model_dump(),
@@ -117,6 +125,8 @@ def routine_prediction(routine: Any, gimbal: Any, noise: Any, site: Any, product
                                            "magnetic_field": field_doc},
         "gravity_mps2": gravity, "inclination_deg": inclination,
         "product": product.name if product is not None else None, "worst": worst,
+        # every parameter with a ceiling: its u over the ceiling (None: not predicted, a refused fit)
+        "ratios": ratios,
         "excitation": pred.excitation,
     }
 

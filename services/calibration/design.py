@@ -220,11 +220,11 @@ class Nominal:
                        gyro=gain(limits.gyro, sim.gyro))
 
 
-def worst_parameter(pred: Prediction, limits: Limits) -> dict[str, object] | None:
-    """The parameter whose predicted sd comes closest to (or beyond) the product's ceiling on it
-    (``gain_sd_max_rel``, ``bias_sd_max``), as ``{parameter, sd, limit, ratio}``; where a sensor has no
-    ceiling on its gains, its gain tolerance (half the gain window) takes its place. None: no limit."""
-    best: dict[str, object] | None = None
+def parameter_ratios(pred: Prediction, limits: Limits) -> list[dict[str, object]]:
+    """Every parameter with a ceiling on it (``gain_sd_max_rel``, ``bias_sd_max``) as ``{parameter, sd, limit,
+    ratio}``, ``ratio`` its predicted sd over the ceiling; where a sensor has no ceiling on its gains, its gain
+    tolerance (half the gain window) takes its place. A parameter predicted NaN (a refused fit) has ratio NaN."""
+    out: list[dict[str, object]] = []
     for kind, p in (("accel", pred.accel), ("mag", pred.mag), ("gyro", pred.gyro)):
         lim: SensorLimits = getattr(limits, kind)
         for a in range(3):
@@ -239,11 +239,20 @@ def worst_parameter(pred: Prediction, limits: Limits) -> dict[str, object] | Non
             if lim.bias_sd_max is not None:
                 candidates.append((f"{kind}.bias_{AXES[a]}", p.bias[a], lim.bias_sd_max))
             for name, sd, limit in candidates:
-                if limit is None or not np.isfinite(sd) or limit <= 0:
+                if limit is None or limit <= 0:
                     continue
-                ratio = float(sd / limit)
-                if best is None or ratio > float(best["ratio"]):  # type: ignore[arg-type]
-                    best = {"parameter": name, "sd": float(sd), "limit": float(limit), "ratio": ratio}
+                out.append({"parameter": name, "sd": float(sd), "limit": float(limit), "ratio": float(sd / limit)})
+    return out
+
+
+def worst_parameter(pred: Prediction, limits: Limits) -> dict[str, object] | None:
+    """The parameter whose predicted sd comes closest to (or beyond) the product's ceiling on it
+    (``parameter_ratios``), as ``{parameter, sd, limit, ratio}``. None: no limit, or nothing predicted."""
+    best: dict[str, object] | None = None
+    for r in parameter_ratios(pred, limits):
+        ratio = float(r["ratio"])  # type: ignore[arg-type]
+        if np.isfinite(ratio) and (best is None or ratio > float(best["ratio"])):  # type: ignore[arg-type]
+            best = r
     return best
 
 

@@ -286,17 +286,22 @@ class FieldFitter:
 MAX_CROSS_AXIS_INFLATION = 400.0
 
 
+def cross_axis_inflation(J: FloatArray) -> FloatArray:
+    """Each full-model parameter's variance inflation from the poses (``J`` (N, 9), theta order): its variance
+    against that of an orthogonal design of the same size (infinite for a parameter no pose moves)."""
+    norms = np.linalg.norm(J, axis=0)
+    if np.any(norms == 0):
+        return np.full(J.shape[1], np.inf)
+    Jn = J / norms
+    return np.asarray(np.diag(np.linalg.pinv(Jn.T @ Jn)), dtype=float)
+
+
 def unexcited_cross_axis(J: FloatArray, model: GainModel, what: str) -> str | None:
     """Why the full model cannot be fitted from these poses, or None: its cross-axis terms need the field
     between two axes at some poses (a routine of poses along the axes alone leaves them unobservable)."""
     if model is not GainModel.FULL:
         return None
-    norms = np.linalg.norm(J, axis=0)
-    if np.any(norms == 0):
-        inflation = np.full(J.shape[1], np.inf)
-    else:
-        Jn = J / norms
-        inflation = np.diag(np.linalg.pinv(Jn.T @ Jn))
+    inflation = cross_axis_inflation(J)
     worst = 3 + int(np.argmax(inflation[3:6]))
     if inflation[worst] <= MAX_CROSS_AXIS_INFLATION:
         return None

@@ -84,14 +84,6 @@ def _sensor(cal: SensorCalibration) -> PredictedSensor:
     return PredictedSensor(terms)
 
 
-def _rot(axis: int, angle_rad: float) -> FloatArray:
-    c, s = np.cos(angle_rad), np.sin(angle_rad)
-    i, j = [(1, 2), (2, 0), (0, 1)][axis]
-    R = np.eye(3)
-    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
-    return R
-
-
 def _rotation_dataset(r: IdealRotation, unit: IdealUnit, up: FloatArray, earth: FloatArray) -> GyroDataset:
     """The rows a nominal unit records on one rotation: a smooth turn about its own axis ``r.axis``."""
     T = 1.0 / unit.rate_hz
@@ -100,15 +92,18 @@ def _rotation_dataset(r: IdealRotation, unit: IdealUnit, up: FloatArray, earth: 
     omega = np.zeros((r.samples, 3))
     omega[:, r.axis] = np.degrees(np.diff(np.radians(r.angle_deg) * (1 - np.cos(np.pi * np.r_[0.0, t])) / 2)) / T
     gyro = np.vstack([np.zeros(3), omega, np.zeros(3)]) / unit.gyro_gain
-    fields = []
-    for th in theta:
-        R = r.R_start @ _rot(r.axis, th)  # the body turns about its own axis
-        a = (unit.gravity * (R.T @ up) + unit.accel_bias) / unit.accel_gain
-        m = (unit.mag_field * (R.T @ earth) + unit.mag_bias) / unit.mag_gain
-        fields.append(np.r_[a, m])
+    # the body turns about its own axis: R = R_start rot(axis, theta), every row at once
+    c, s = np.cos(theta), np.sin(theta)
+    i, j = [(1, 2), (2, 0), (0, 1)][r.axis]
+    turn = np.tile(np.eye(3), (len(theta), 1, 1))
+    turn[:, i, i], turn[:, i, j], turn[:, j, i], turn[:, j, j] = c, -s, s, c
+    R = np.einsum("ab,nbc->nac", r.R_start, turn)
+    a = (unit.gravity * np.einsum("nba,b->na", R, up) + unit.accel_bias) / unit.accel_gain
+    m = (unit.mag_field * np.einsum("nba,b->na", R, earth) + unit.mag_bias) / unit.mag_gain
+    fields = np.hstack([a, m])
     still_sd = np.r_[unit.accel_noise / unit.accel_gain, unit.mag_noise / unit.mag_gain]
     return GyroDataset(axis=r.axis, raw=gyro, angle_deg=r.angle_deg, period_s=T,
-                       noise_sd=np.full(3, unit.gyro_noise) / unit.gyro_gain, field_raw=np.array(fields),
+                       noise_sd=np.full(3, unit.gyro_noise) / unit.gyro_gain, field_raw=fields,
                        still_counts=(r.still, r.still), field_still_sd=np.vstack([still_sd, still_sd]))
 
 

@@ -267,3 +267,15 @@ def test_settle_detection_waits_for_a_servo_behind_its_pulse_and_the_first_move_
         first + 180 / ROLL_DPS + 0.01 + 4 * 0.05 + 1.0, rel=1e-9)
     assert lag_s == pytest.approx(0.147, abs=1e-3)
     assert plan_routine(r, GIMBAL).cycle_s == pytest.approx(first + 180 / ROLL_DPS + 0.01 + 0.05 + 1.0, rel=1e-9)
+
+
+def test_every_parameter_with_a_ceiling_has_its_ratio_and_the_worst_is_the_largest() -> None:
+    product = builtin_product("sim-imu")
+    doc = routine_prediction(default_routine(), GIMBAL, SensorNoise(), None, product, 2)
+    names = [r["parameter"] for r in doc["ratios"]]
+    # the sim-imu ceilings: every gain (relative U) and the accelerometer's and magnetometer's biases
+    assert len(names) == 15 and {"gyro.gain_z", "accel.bias_x", "mag.bias_z"} <= set(names)
+    assert doc["worst"] == max(doc["ratios"], key=lambda r: r["ratio"])
+    u = doc["predicted_u"]["mag"]["bias"][1]
+    assert next(r for r in doc["ratios"] if r["parameter"] == "mag.bias_y")["ratio"] == pytest.approx(
+        u / product.limits().mag.bias_sd_max)
