@@ -1,4 +1,5 @@
-"""``linecal routine check``: a routine against a gimbal's limits, with its predicted accuracy and cycle time."""
+"""``linecal routine check``: a routine against a gimbal's limits, with its predicted accuracy and cycle time;
+``linecal routine design``: the shortest routine a station and a product allow (``linecal.routine_design``)."""
 
 from __future__ import annotations
 
@@ -34,6 +35,27 @@ def register(sub: Any) -> None:
     ck.add_argument("--compare", type=Path, metavar="OTHER.toml", help="a second routine, shown side by side")
     ck.add_argument("--json", action="store_true")
     ck.set_defaults(handler=_run_routine_check)
+    dz = racts.add_parser("design", help="design the shortest routine whose every parameter the product's ceilings "
+                                         "hold, for a station's servos, speeds, noise and site",
+                          epilog="writes the routine (--out, else to stdout) and says what bounds its cycle: the "
+                                 "binding parameter and the longest move; exit 2 if no design meets the ceilings")
+    dz.add_argument("--config", type=Path, required=True,
+                    help="station file: gimbal limits and speeds, slots, noise, site, product, [simulator] servos")
+    dz.add_argument("--product", type=Path, help="product TOML whose ceilings the design holds (default: the "
+                                                 "station's product_file)")
+    dz.add_argument("--site", metavar="LAT[,LON[,ALT_M[,DATE]]]", help="the site (as routine check; default: the "
+                                                                        "station's [site])")
+    dz.add_argument("--margin", type=float, default=0.8,
+                    help="every parameter's U = 2u within MARGIN x its ceiling (default 0.8)")
+    dz.add_argument("--name", default="designed", help="the routine's name (default: designed)")
+    dz.add_argument("--min-dwell-s", type=float, help="shortest dwell of a static pose (default 0.25)")
+    dz.add_argument("--min-still-s", type=float, help="shortest still window of a rotation (default 0.25)")
+    dz.add_argument("--min-dof", type=int, help="residual degrees of freedom of each field fit (default 6)")
+    dz.add_argument("--verify-poses", type=int, help="verification poses, 2 to 4 (default 4: a move on each axis)")
+    dz.add_argument("--note", default="", help="a paragraph for the top of the file (why this margin, say)")
+    dz.add_argument("--out", type=Path, help="where to write the routine TOML (default: stdout)")
+    dz.add_argument("--json", action="store_true", help="the design's figures as JSON on stdout")
+    dz.set_defaults(handler=_run_routine_design)
 
 
 def parse_site(text: str) -> Any:
@@ -142,4 +164,56 @@ def _run_routine_check(args: argparse.Namespace) -> int:
               f"{'in the JSON' if args.json else 'listed first'}); fix them before a station uses it",
               file=sys.stderr)
         return EXIT_REFUSED
+    return 0
+
+
+def _run_routine_design(args: argparse.Namespace) -> int:
+    from linecal.design_model import DesignInputs, DesignOptions
+    from linecal.design_report import design_header, step_notes
+    from linecal.routine_design import design_routine
+    from shared.product import load_product
+    from stations.config import load_station
+    from stations.routine_file import routine_toml
+
+    cfg = load_station(args.config)
+    product_path = args.product or cfg.product_file
+    if product_path is None:
+        raise ConfigError("linecal routine design needs a product whose ceilings the routine holds: --product, or "
+                          "the station's product_file")
+    product = load_product(product_path)
+    site = parse_site(args.site) if args.site else cfg.site
+    given = {"margin": args.margin, "name": args.name, "min_dwell_s": args.min_dwell_s,
+             "min_still_s": args.min_still_s, "min_dof": args.min_dof, "verify_poses": args.verify_poses}
+    try:
+        options = DesignOptions(**{k: v for k, v in given.items() if v is not None})
+    except ValueError as exc:
+        raise ConfigError(f"linecal routine design: {exc}") from exc
+    inputs = DesignInputs(cfg.gimbal, cfg.noise, site, product, len(cfg.slots), servo_timing(cfg))
+    design = design_routine(inputs, options)
+    flags = {"--product": args.product, "--site": args.site, "--margin": args.margin, "--name": args.name,
+             "--min-dwell-s": args.min_dwell_s, "--min-still-s": args.min_still_s, "--min-dof": args.min_dof,
+             "--verify-poses": args.verify_poses, "--out": args.out}
+    command = " ".join(["linecal routine design", f"--config {args.config}",
+                        *(f"{k} {v}" for k, v in flags.items() if v is not None)])
+    header = "\n".join(part for part in (args.note, design_header(design, command)) if part)
+    text = routine_toml(design.routine, header, step_notes(design))
+    if args.out is not None:
+        args.out.write_text(text, encoding="utf-8")
+    elif not args.json:
+        sys.stdout.write(text)
+    p = design.prediction
+    if args.json:
+        print(json.dumps({"routine": design.routine.name, "out": str(args.out) if args.out else None,
+                          "cycle_s": p["cycle_s"], "margin": options.margin, "target_ratio": design.target_ratio,
+                          "worst": p["worst"], "breakdown": design.breakdown, "bounds": design.bounds,
+                          "structures": design.structures, "check": p}))
+        return 0
+    say = sys.stderr if args.out is None else sys.stdout  # the routine itself may be on stdout
+    parts = ", ".join(f"{k.removesuffix('_s').replace('_', ' ')} {v:.1f} s" for k, v in design.breakdown.items())
+    print(f"{design.routine.name}: predicted cycle {p['cycle_s']:.1f} s ({parts}), "
+          f"{p['units_per_hour']:.0f} units per hour per gimbal of {p['slots']} slot(s)", file=say)
+    for line in design.bounds:
+        print(f"  {line}", file=say)
+    if args.out is not None:
+        print(f"written to {args.out}; `linecal routine check {args.out} --config {args.config}` checks it", file=say)
     return 0

@@ -8,6 +8,9 @@ import itertools
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
+from shared.sensor_model import FloatArray
 from shared.wire.messages import Pose
 from stations.gimbal import AXIS_NAMES, GimbalConfig
 
@@ -47,6 +50,26 @@ def pulse_ramp_s(gimbal: GimbalConfig, a: Pose, b: Pose, servos: ServoTiming | N
         else:
             times.append(d / slew if slew else UNLIMITED_MOVE_S)
     return max(times), lag
+
+
+def pulse_ramp_matrix(gimbal: GimbalConfig, a: FloatArray, b: FloatArray,
+                      servos: ServoTiming | None = None) -> tuple[FloatArray, FloatArray]:
+    """``pulse_ramp_s`` for every pair of poses at once, at the configured speeds: ``a`` (A, 3) and ``b`` (B, 3)
+    as (pan, roll, tilt) in degrees give the ramps and the lags, (A, B) each."""
+    d = np.abs(np.asarray(b, dtype=float)[None, :, :] - np.asarray(a, dtype=float)[:, None, :])
+    ramp = np.zeros(d.shape[:2])
+    lag = np.zeros(d.shape[:2])
+    for k, n in enumerate(AXIS_NAMES):
+        speed = gimbal.axis(n).speed
+        slew = servos.slew_dps.get(n) if servos else None
+        if speed:
+            axis_ramp = d[..., k] / speed_dps(gimbal, n, speed)
+            if slew:
+                lag = np.maximum(lag, d[..., k] / slew - axis_ramp)
+        else:
+            axis_ramp = d[..., k] / slew if slew else np.where(d[..., k] > 0, UNLIMITED_MOVE_S, 0.0)
+        ramp = np.maximum(ramp, axis_ramp)
+    return ramp, lag
 
 
 def detected_settle_s(window_s: float, ceiling_s: float, calm_s: float) -> float:
