@@ -36,6 +36,8 @@ def register(sub: Any) -> None:
                         "the data are the same")
     d.add_argument("--out", type=Path, default=Path("linecal-out"), help="results directory (default linecal-out)")
     d.add_argument("--seed", type=int, default=1)
+    d.add_argument("--routine", type=Path, default=None, metavar="FILE",
+                   help="the stations' routine (a routine TOML; default: the report's, deploy/routine.toml)")
     d.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     d.add_argument("--fault", choices=FAULTS, default=None,
                    help=f"inject a simulator fault into {FAULTY_STATION} (slot {FAULTY_SLOT} for rate-error and "
@@ -123,6 +125,18 @@ def _run_demo(args: argparse.Namespace) -> int:
     if args.stations < 1 or args.slots < 1:
         print("linecal demo: --stations and --slots must be at least 1", file=sys.stderr)
         return 2
+    if args.routine is not None:
+        from shared.errors import ConfigError
+        from stations.routine import load_routine
+
+        try:
+            routine_name = load_routine(args.routine).name
+        except ConfigError as exc:
+            print(f"linecal demo: {exc}", file=sys.stderr)
+            return 2
+        args.routine = args.routine.resolve()
+    else:
+        routine_name = "the report's routine"
     if args.console:
         return _serve_console(args)
     # The services log to stdout; in the demo only warnings, so the progress stays readable.
@@ -136,9 +150,10 @@ def _run_demo(args: argparse.Namespace) -> int:
         names = [f"gimbal-{i + 1:02d}" for i in range(args.stations)]
         for i, n in enumerate(names):
             faults = [fault_named(args.fault, FAULTY_SLOT)] if args.fault and n == FAULTY_STATION else []
-            line.add_station(n, args.slots, args.time_scale, seed=args.seed * 1000 + i, faults=faults)
-        print(f"router on {line.endpoint}; solver and results service up; running the report's routine, then "
-              "writing each fit into its unit and verifying it at 4 poses the fit did not use:")
+            line.add_station(n, args.slots, args.time_scale, seed=args.seed * 1000 + i, faults=faults,
+                             routine_file=args.routine)
+        print(f"router on {line.endpoint}; solver and results service up; running {routine_name}, then writing "
+              "each fit into its unit and verifying it at poses the fit did not use:")
         done = threading.Event()
         prog = threading.Thread(target=_progress, args=(line, names, done, sys.stdout.isatty()), daemon=True)
         prog.start()
@@ -167,6 +182,7 @@ def _run_demo(args: argparse.Namespace) -> int:
         delivery.wait_until(lambda: sum(delivery.counters[k] for k in answered) >= n_units and not delivery.pending,
                             max(1.0, deadline - time.monotonic()))
         passed, worst = _summary(line, names, outcomes, reports, args.slots)
+        _durations(line, names, reports)
         acked = delivery.counters["acked"]  # stored or duplicate
         print(f"\n{acked} calibration record(s) written under {args.out}, the simulator's truth in {truth_file}; "
               f"`linecal results list --out {args.out}` lists them. Took {time.monotonic() - t_start:.1f} s.")
@@ -205,7 +221,8 @@ def _serve_console(args: argparse.Namespace) -> int:
         url = console.start()
         for i, n in enumerate(names):
             faults = [fault_named(args.fault, FAULTY_SLOT)] if args.fault and n == FAULTY_STATION else []
-            line.add_station(n, args.slots, args.time_scale, seed=args.seed * 1000 + i, faults=faults)
+            line.add_station(n, args.slots, args.time_scale, seed=args.seed * 1000 + i, faults=faults,
+                             routine_file=args.routine)
         print(f"linecal demo: {args.stations} simulated station(s) x {args.slots} IMU(s) waiting for batches, "
               f"results in {args.out}", flush=True)
         print(f"console: {url}  (Ctrl-C stops the line)", flush=True)
@@ -243,6 +260,22 @@ def _verified(line: Any, serial: str) -> str:
     turns = [abs(p.move_gyro_deg - p.move_angle_deg) for p in v.poses
              if p.move_gyro_deg is not None and p.move_angle_deg is not None]
     return f"{field * 100:.3f} %, {max(turns):.2f} deg" if turns else f"{field * 100:.3f} %, -"
+
+
+def _durations(line: Any, names: list[str], reports: dict[str, Any]) -> None:
+    """Each filed run's length on its station's (virtual) clock, and the real seconds it waited for the fit."""
+    parts = []
+    for n in names:
+        rep = reports.get(n)
+        record = line.results.store.latest(rep.units[0].unit_serial) \
+            if rep is not None and rep.units and line.results is not None else None
+        if record is None or record.cycle_s is None:
+            continue
+        wait = record.verification.fit_wait_s if record.verification is not None else None
+        parts.append(f"{n} {record.cycle_s:.1f} s" + (f" (+{wait:.1f} s)" if wait is not None else ""))
+    if parts:
+        print("\nruns on the stations' clocks (simulated time; in brackets the real seconds each waited, gimbal "
+              "still, for its fit before verifying): " + ", ".join(parts))
 
 
 def _summary(line: Any, names: list[str], outcomes: dict[str, Any], reports: dict[str, Any],

@@ -59,9 +59,11 @@ log = logging.getLogger("linecal.demo")
 
 
 def sim_station_config(name: str, line: str, endpoint: str, slots: int, time_scale: float, seed: int,
-                       faults: Sequence[Fault] = (), simulator: SimConfig | None = None) -> StationConfig:
+                       faults: Sequence[Fault] = (), simulator: SimConfig | None = None,
+                       routine_file: Path | None = None) -> StationConfig:
     """A simulated gimbal with ``slots`` IMUs, alternating line and framed adapters, and the given faults;
-    ``simulator`` sets the rest of its ``[simulator]`` section (default: ``SimConfig``'s)."""
+    ``simulator`` sets the rest of its ``[simulator]`` section (default: ``SimConfig``'s); ``routine_file`` its
+    routine (default: the report's)."""
     sim = (simulator or SimConfig()).model_copy(update={"time_scale": time_scale, "seed": seed,
                                                         "faults": list(faults)})
     return StationConfig(
@@ -71,6 +73,7 @@ def sim_station_config(name: str, line: str, endpoint: str, slots: int, time_sca
                           adapter=LineFormat() if i % 2 == 0 else FrameFormat()) for i in range(slots)],
         simulator=sim,
         product_file=builtin_path("sim-imu"),
+        routine_file=routine_file,
     )
 
 
@@ -139,11 +142,12 @@ class InProcessLine:
         return self.results
 
     def add_station(self, name: str, slots: int, time_scale: float, seed: int, faults: Sequence[Fault] = (),
-                    simulator: SimConfig | None = None) -> Station:
+                    simulator: SimConfig | None = None, routine_file: Path | None = None) -> Station:
         """A simulated station on the line; in serve mode it then waits, idle, for start commands.
-        ``simulator``: the station's simulator settings other than the time scale, seed and faults."""
+        ``simulator``: the station's simulator settings other than the time scale, seed and faults;
+        ``routine_file``: its routine (default: the report's)."""
         st = build_station(sim_station_config(name, self.line, self.endpoint, slots, time_scale, seed, faults,
-                                              simulator))
+                                              simulator, routine_file))
         self.stations[name] = st
         if self.serve:
             try:

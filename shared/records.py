@@ -169,14 +169,17 @@ class Verification(Frozen):
     writer: str = ""
     reason: str = ""
     poses: list[VerificationPose] = []
+    #: Real seconds the station waited, gimbal still, for the fit before it verified (None: not known).
+    fit_wait_s: float | None = None
 
 
 FORMAT = "linecal.calibration"
 #: 2 added the product, the unit-level independent checks and the UNRATED verdict; 3 the verification
 #: phase (``verification``); 4 the uncertainty budget (``quality.uncertainty_budget``), with ``gain_std`` and
-#: ``bias_std`` the combined uncertainty of every term. Versions 1 to 3 still load.
-FORMAT_VERSION = 4
-KNOWN_VERSIONS = (1, 2, 3, 4)
+#: ``bias_std`` the combined uncertainty of every term; 5 the run's length on the station's clock (``cycle_s``)
+#: and the verification's wait for the fit (``verification.fit_wait_s``). Versions 1 to 4 still load.
+FORMAT_VERSION = 5
+KNOWN_VERSIONS = (1, 2, 3, 4, 5)
 
 SensorResult = SensorCalibration | FitFailure
 
@@ -213,6 +216,11 @@ class CalibrationRecord(Frozen):
     #: The verification phase (written parameters read back at poses the fit did not use); ``None``: the
     #: routine has none.
     verification: Verification | None = None
+    #: The run's length on the station's clock (s), from its first move to the end of its last segment, or of
+    #: its verification; ``None`` from a station that does not say. A line's station clock is the real one,
+    #: so it holds the wait for the fit; a simulated station's virtual clock stands still while it waits
+    #: (``verification.fit_wait_s`` says how long it did, in real seconds).
+    cycle_s: float | None = None
 
     @model_serializer(mode="wrap")
     def _without_unset_site(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:

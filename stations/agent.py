@@ -245,6 +245,7 @@ class StationAgent:
                    for s in cfg.slots if s.slot in serials],
             segments_expected=self.routine.segments_expected(), mounting_deg=cfg.gimbal.mounting_deg,
             product=self.product.model_dump(mode="json") if self.product is not None else None,
+            t_s=self.clock.now(),
         )
 
     def _run(self, serials: dict[int, str], run_id: str) -> RunOutcome:
@@ -277,7 +278,7 @@ class StationAgent:
             blocks = {slot: r.end_run() for slot, r in ctx.active.items()}
             verify = self.routine.verify
             self.link.event(RunCompleted(run_id=run_id, ended_at=utc_now(), segments=ctx.segments_done,
-                                              blocks=blocks), ends_run=verify is None)
+                                         blocks=blocks, t_s=self.clock.now()), ends_run=verify is None)
             log.info("run %s completed: %d segments", run_id, ctx.segments_done)
             unverified = self.verification.run(run_id, serials, verify) if verify is not None else ""
             self.state.publish(Pose(), Pose(), False, "done", force=True)

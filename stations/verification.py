@@ -67,8 +67,11 @@ class Verification:
                                         writer=writer.describe() if writer else "") for slot in self._ctx.active}
         poses: dict[int, list[VerifyPose]] = {slot: [] for slot in slots}
         reason = ""
+        waited_s: float | None = None
         try:
+            wait_start = time.monotonic()
             report = self._await_fit(run_id, phase.fit_wait_s)
+            waited_s = time.monotonic() - wait_start
             if report is None:
                 raise LinecalError(f"no fit of run {run_id} from the solver within {phase.fit_wait_s:g} s "
                                    "(fit_wait_s of the routine's [verify]); the units were not verified")
@@ -102,7 +105,8 @@ class Verification:
         out = [sv.model_copy(update={"poses": poses[slot], "reason": sv.reason or (reason if not sv.skipped else "")})
                for slot, sv in sorted(slots.items())]
         try:
-            self._link.event(RunVerified(run_id=run_id, ended_at=utc_now(), slots=out, reason=reason))
+            self._link.event(RunVerified(run_id=run_id, ended_at=utc_now(), slots=out, reason=reason,
+                                         t_s=self._ctx.clock.now(), fit_wait_s=waited_s))
         except LinecalError as exc:
             log.error("could not publish the verification of run %s: %s", run_id, exc)
         if reason:

@@ -92,13 +92,13 @@ def _write(record: object, path: Path) -> Path:
 def test_an_unknown_format_version_is_refused(demo_unit: DemoUnit, tmp_path: Path,
                                               capsys: pytest.CaptureFixture[str]) -> None:
     doc = json.loads(demo_unit.record_path.read_text())
-    doc["format_version"] = 5
+    doc["format_version"] = 6
     path = tmp_path / "calibration.json"
     path.write_text(json.dumps(doc))
     out = tmp_path / "o.csv"
     assert _apply(path, demo_unit.unit_dir / ACCEL_MAG_FILE, out) == 2
     err = capsys.readouterr().err
-    assert "format version 5" in err and "upgrade linecal" in err and str(path) in err
+    assert "format version 6" in err and "upgrade linecal" in err and str(path) in err
     assert not out.exists()
 
 

@@ -97,6 +97,10 @@ def record_lines(record: CalibrationRecord, path: str = "") -> list[str]:
                  f"{record.line}, run {record.run_id}, ended {record.ended_at})")
     if path:
         lines.append(f"record: {path}")
+    if record.cycle_s is not None:
+        wait = record.verification.fit_wait_s if record.verification is not None else None
+        lines.append(f"run: {record.cycle_s:.1f} s on the station's clock" +
+                     (f"; it waited {wait:.1f} s (real) for the fit before verifying" if wait is not None else ""))
     failed = record.failed_checks()
     if failed:
         lines.append(f"failed checks: {', '.join(failed)}")

@@ -51,8 +51,13 @@ def make_record(run: RunReady, fit: UnitFit, product: Product | None, site: Site
         solver_version=__version__, accel=fit.accel, mag=fit.mag, gyro=fit.gyro,
         product_name=product.name if product else None, product_hash=product.digest() if product else None,
         checks=fit.checks, verdict=CalibrationRecord.overall(results, fit.checks, rated=product is not None),
-        site=site,
+        site=site, cycle_s=station_seconds(s.t_s, run.completed.t_s),
     )
+
+
+def station_seconds(start: float | None, end: float | None) -> float | None:
+    """From one station clock reading to another (None if either is unknown)."""
+    return None if start is None or end is None else end - start
 
 
 def unit_report(record: CalibrationRecord, fit: UnitFit) -> UnitReport:

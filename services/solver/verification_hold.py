@@ -19,7 +19,7 @@ from services.solver.assembler import RunReady
 from services.solver.config import SolverConfig
 from services.solver.counters import Counters
 from services.solver.ledger import Held, RunKey, RunLedger, VerifyTurn
-from services.solver.records import parameters_to_write
+from services.solver.records import parameters_to_write, station_seconds
 from shared.limits import Limits, Window
 from shared.product import Product
 from shared.records import CalibrationRecord, Verdict
@@ -114,8 +114,11 @@ class VerificationHold:
                 checks = [Window().check("verification", None, detail=(
                     f"the solver could not compute the verification ({type(exc).__name__}: {exc}); see its log"))]
             all_checks = [*rec.checks, *checks]
+            if verification is not None and event is not None:
+                verification = verification.model_copy(update={"fit_wait_s": event.fit_wait_s})
+            cycle_s = station_seconds(held.run.started.t_s, event.t_s) if event is not None else rec.cycle_s
             record = rec.model_copy(update={
-                "verification": verification, "checks": all_checks,
+                "verification": verification, "checks": all_checks, "cycle_s": cycle_s,
                 "verdict": CalibrationRecord.overall([rec.accel, rec.mag, rec.gyro], all_checks,
                                                      rated=held.product is not None)})
             files = dict(req.files)

@@ -69,6 +69,9 @@ class RunStarted(Frozen):
     #: The product the batch runs against (a product file's content, see ``shared/product.py``), or None to
     #: use the solver's default product.
     product: dict[str, Any] | None = None
+    #: Station clock (s) as the run starts, before its first move (a simulated station's virtual clock);
+    #: ``None`` from a station that does not send it.
+    t_s: float | None = None
 
 
 class Segment(Frozen):
@@ -98,6 +101,8 @@ class RunCompleted(Frozen):
     segments: int
     #: Sample blocks published per slot (slot -> count), so a receiver knows it has them all.
     blocks: dict[int, int]
+    #: Station clock (s) at the end of the run's last segment.
+    t_s: float | None = None
 
 
 class RunAborted(Frozen):
@@ -158,6 +163,11 @@ class RunVerified(Frozen):
     slots: list[SlotVerification]
     #: Why the phase did not complete for every slot (an abort, a device that failed, no fit in time).
     reason: str = ""
+    #: Station clock (s) at the end of the phase (its last pose's dwell).
+    t_s: float | None = None
+    #: Real seconds the station waited, gimbal still, for the solver's fit before the phase (on a simulated
+    #: station's virtual clock this wait takes no time, so ``t_s`` leaves it out).
+    fit_wait_s: float | None = None
 
 
 Event = Annotated[RunStarted | Segment | RunCompleted | RunAborted | RunVerified, Field(discriminator="type")]

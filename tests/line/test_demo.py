@@ -93,3 +93,11 @@ def test_each_fault_fails_only_its_units_naming_the_check(tmp_path: Path, capsys
             assert any(name.startswith(check) for name in rec.failed_checks()), (serial, rec.failed_checks())
         else:
             assert rec.verdict.value == "PASS", (serial, rec.failed_checks())
+
+
+def test_demo_refuses_a_routine_file_it_cannot_read(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "r.toml"
+    bad.write_text('name = "x"\n[[steps]]\nkind = "poses"\nposes_deg = [[0, 0]]\n')
+    assert main(["demo", "--routine", str(bad), "--out", str(tmp_path / "out")]) == 2
+    assert "pose 0 is [0.0, 0.0]" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

@@ -6,11 +6,14 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
+import pytest
 import zenoh
 
+from linecal.routine_check import servo_timing
 from shared.records import Verdict
 from shared.wire.keys import LineKeys
 from shared.wire.results import StoreAck, StoreRequest
+from stations.routine import plan_routine
 from tests.line.conftest import TIME_SCALE
 from tests.line.helpers import acked, assert_matches_truth, matched_publisher, records, reports, unit_dirs
 
@@ -26,9 +29,14 @@ def test_several_stations_through_one_router(make_line: Callable[..., Any]) -> N
     acked(line, 6)
     recs = records(line.out)
     assert len(recs) == 6 and {r.verdict for r in recs} == {Verdict.PASS}
+    cfg = line.stations["g0"].config
+    planned = plan_routine(cfg.routine(), cfg.gimbal, servo_timing(cfg)).cycle_s
     for rec in recs:
         assert_matches_truth(line, rec)
-        assert rec.routine_hash.startswith("sha256:") and rec.format_version == 4
+        assert rec.routine_hash.startswith("sha256:") and rec.format_version == 5
+        # the run's length on the station's virtual clock (the same however busy the machine), as planned
+        assert rec.cycle_s == pytest.approx(planned, abs=0.5)
+        assert rec.verification is not None and rec.verification.fit_wait_s is not None
     assert line.results.wait_plots(60)  # plots follow the acknowledgement, drawn in worker processes
     d = unit_dirs(line.out)[0]
     names = {p.name for p in d.iterdir()}

@@ -73,3 +73,13 @@ def test_the_unit_report_lists_the_verify_checks() -> None:
     first = rec.verification.poses[0]
     assert f"<td class=num>{first.accel_magnitude_error_rel * 100:+.3f}</td>" in html
     assert html.count("<td class=num>") >= 7 * len(rec.verification.poses)
+
+
+def test_show_gives_the_runs_length_on_the_stations_clock_and_the_wait_for_the_fit(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    record = _verified()
+    assert record.verification is not None
+    record = record.model_copy(update={"cycle_s": 22.63, "verification": record.verification.model_copy(
+        update={"fit_wait_s": 1.38})})
+    out = _show(tmp_path, record, capsys)
+    assert "run: 22.6 s on the station's clock; it waited 1.4 s (real) for the fit before verifying" in out

@@ -48,8 +48,8 @@ def test_round_trip_and_unknown_uncertainty_is_null() -> None:
 
 def test_loader_refuses_other_formats_and_versions() -> None:
     doc = json.loads(_record().model_dump_json())
-    with pytest.raises(DataError, match="version 5 is not known"):
-        load_record(json.dumps({**doc, "format_version": 5}))
+    with pytest.raises(DataError, match="version 6 is not known"):
+        load_record(json.dumps({**doc, "format_version": 6}))
     with pytest.raises(DataError, match="not a linecal calibration record"):
         load_record(json.dumps({**doc, "format": "imucal"}))
     with pytest.raises(DataError, match="not JSON"):

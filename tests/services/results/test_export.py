@@ -16,7 +16,7 @@ import pytest
 
 from services.results.export import ExportFormat, c_header, c_identifier, compact_json, csv_table, export_name
 from shared.calibration import gain_and_bias
-from shared.records import CalibrationRecord, FitFailure, SensorCalibration
+from shared.records import FORMAT_VERSION, CalibrationRecord, FitFailure, SensorCalibration
 from shared.sensor_model import GainModel, SensorKind
 from tests.services.results.units import store_request
 
@@ -121,7 +121,7 @@ def test_c_headers_compile_and_hold_the_records_numbers(tmp_path: Path) -> None:
     assert numbers["9.unit-A_b gyro gain 0 2"] == pytest.approx(-4e-5)  # row 0, column 2: not transposed
     text = headers[0].read_text()
     assert "unit SIM-gimbal-01-000-0" in text and "calibrated 2025-01-01T00:01:36" in text
-    assert "record format linecal.calibration version 4" in text
+    assert f"record format linecal.calibration version {FORMAT_VERSION}" in text
     assert "HAS_GYRO 0" in headers[2].read_text() and "no rotation" in headers[2].read_text()
 
 
