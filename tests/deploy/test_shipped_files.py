@@ -74,3 +74,16 @@ def test_systemd_units() -> None:
     station = configparser.ConfigParser()
     station.read(DEPLOY / "systemd" / "linecal-station.service")
     assert "dialout" in station["Service"]["SupplementaryGroups"]
+
+
+def test_the_designed_routine_runs_within_30_s_at_the_products_accuracy(capsys: pytest.CaptureFixture[str]) -> None:
+    """``deploy/routine-30s.toml`` on the simulated station: the verification included, within 30 s; every
+    parameter's U = 2u within its ceiling (ratio u / ceiling at most 0.5), nothing refused or poorly excited."""
+    from linecal.cli import main
+
+    code = main(["routine", "check", str(DEPLOY / "routine-30s.toml"), "--config", str(DEPLOY / "station-sim.toml"),
+                 "--product", str(DEPLOY.parent / "shared" / "products" / "sim-imu.toml"), "--json"])
+    doc = json.loads(capsys.readouterr().out)
+    assert code == 0 and doc["problems"] == [] and doc["refused"] == {} and doc["excitation"] == []
+    assert doc["cycle_s"] <= 30 and doc["verify_poses"] == 4
+    assert doc["worst"]["ratio"] <= 0.5

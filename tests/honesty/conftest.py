@@ -1,5 +1,6 @@
-"""The honesty suite's sample, drawn once per test session: the demo's 16 units and two more seeds (64
-units) and 16 independent units of an imperfect rig, each block its own in-process line (``world.py``).
+"""The honesty suite's sample, drawn once per test session: the demo's 16 units and more seeds (160 units), 16
+independent units of an imperfect rig and the demo's 16 on the designed routine (``deploy/routine-30s.toml``),
+each block its own in-process line (``world.py``).
 
 ``pytest --honesty-dir DIR`` keeps the blocks in ``DIR`` and reuses those already there (made for the same
 block): quicker when only the tests change, stale once the fits do; without it they live in pytest's
@@ -15,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from tests.honesty.metrics import report
-from tests.honesty.world import DEMO, RIG, SAMPLE, UnitSample, collect
+from tests.honesty.world import DEMO, DESIGNED, RIG, SAMPLE, UnitSample, collect
 
 #: Where the last session's table is kept in pytest's cache.
 CACHE_KEY = "linecal/honesty/table"
@@ -29,6 +30,8 @@ class World:
     demo: list[UnitSample]
     #: Independent units of the rig whose rotations miss 180 deg by 0.3 deg.
     rig: list[UnitSample]
+    #: The demo's 8 gimbals x 2 units on the designed routine.
+    designed: list[UnitSample]
     wall_s: float
     table: str
 
@@ -42,10 +45,11 @@ def world(tmp_path_factory: pytest.TempPathFactory, pytestconfig: pytest.Config)
     root = Path(keep) if keep else tmp_path_factory.mktemp("honesty")
     root.mkdir(parents=True, exist_ok=True)
     start = time.monotonic()
-    units = collect((*SAMPLE, RIG), root, reuse=bool(keep))
+    units = collect((*SAMPLE, RIG, DESIGNED), root, reuse=bool(keep))
     wall = time.monotonic() - start
     sample = [u for u in units if u.block in {b.name for b in SAMPLE}]
     demo = [u for u in units if u.block == DEMO.name]
-    table = report(sample, demo) + f"\n\nthe harness drew {len(units)} units in {wall:.0f} s"
+    designed = [u for u in units if u.block == DESIGNED.name]
+    table = report(sample, demo, designed) + f"\n\nthe harness drew {len(units)} units in {wall:.0f} s"
     pytestconfig.cache.set(CACHE_KEY, table)
-    return World(sample, demo, [u for u in units if u.block == RIG.name], wall, table)
+    return World(sample, demo, [u for u in units if u.block == RIG.name], designed, wall, table)

@@ -35,6 +35,14 @@ VECTOR_P95_MAX = {"accel": 6e-4, "mag": 8e-4}
 GYRO_GAIN_RMS_MAX = 3e-4  # relative, every axis, the demo's 16 units
 GYRO_DEMO_WITHIN_2U_MIN = 0.90
 GYRO_DEMO_SD_Z_MAX = 1.5
+#: Sixteen units' criteria on their errors against their stated u, pooled over a sensor's classes: a share
+#: within 2u and a spread that 16 units can hold a stated u to (their sampling error is ~10 %).
+DESIGNED_WITHIN_2U_MIN = 0.90
+DESIGNED_SD_Z_MAX = 1.5
+#: The designed routine's limits: every PASS gain within this of the truth (relative), every run's length on
+#: its station's clock within this (s).
+DESIGNED_GAIN_ERROR_MAX = 5e-3
+DESIGNED_RUN_MAX_S = 32.0
 DIRECTIONS = 2000
 DIRECTIONS_SEED = 20100920
 
@@ -382,8 +390,66 @@ def gyro_demo_table(rows: Sequence[ClassStats]) -> str:
     return "\n".join(lines)
 
 
-def report(samples: Sequence[UnitSample], demo: Sequence[UnitSample]) -> str:
-    """The whole table: every class over ``samples``, the vector errors, the demo's gyro gains."""
+def sensor_entries(samples: Sequence[UnitSample], sensor: str) -> Entries:
+    """A sensor's classes pooled (gains, cross-axis gains, biases): its every parameter's error and ``u``."""
+    found = entries(samples)
+    pooled = Entries(f"{sensor} (every parameter)", "error / u")
+    for name in class_names(sensor):
+        e = found.get(name)
+        if e is not None:
+            for k in range(len(e.error)):
+                # z = error / u with a u of 1: a parameter without a stated u is never within 2u
+                pooled.add(e.serials[k], e.where[k], e.error[k] / e.u[k] if e.u[k] > 0 else math.nan, 1.0)
+            pooled.missing = max(pooled.missing, e.missing)
+    return pooled
+
+
+def designed_rows(samples: Sequence[UnitSample]) -> list[ClassStats]:
+    """Each sensor's errors over its stated ``u``, pooled (``sensor_entries``)."""
+    return [stats(sensor_entries(samples, s)) for s in SENSORS]
+
+
+def designed_failures(samples: Sequence[UnitSample]) -> list[str]:
+    """What the designed routine's units miss: a unit not PASS, a run longer than its limit, a gain further from
+    the truth than its limit, a sensor's errors not within its stated u (``DESIGNED_*``), the demo's gyro
+    criteria (rms, share within 2u, spread)."""
+    out = [f"{u.serial}: {u.record.verdict.value}, failed {u.record.failed_checks()}" for u in samples
+           if u.record.verdict.value != "PASS"]
+    out += [f"{u.serial}: its run took {u.record.cycle_s} s on its station's clock (at most {DESIGNED_RUN_MAX_S:g})"
+            for u in samples if u.record.cycle_s is None or u.record.cycle_s > DESIGNED_RUN_MAX_S]
+    for u in samples:
+        for sensor in SENSORS:
+            cal = getattr(u.record, sensor)
+            K, _ = true_gain_and_bias(u, sensor)
+            gain = np.diag(_floats(cal.gain)) if isinstance(cal, SensorCalibration) else np.full(3, np.nan)
+            err = np.abs(gain / np.diag(K) - 1)
+            if not np.all(err <= DESIGNED_GAIN_ERROR_MAX):
+                out.append(f"{u.serial} {sensor}: gain error {np.nanmax(err):.3g} (at most "
+                           f"{DESIGNED_GAIN_ERROR_MAX:g})")
+    for r in designed_rows(samples):
+        if not r.within_2u >= DESIGNED_WITHIN_2U_MIN:
+            out.append(f"{r.name}: within 2u {r.within_2u:.3f} < {DESIGNED_WITHIN_2U_MIN}")
+        if not r.sd_z <= DESIGNED_SD_Z_MAX:
+            out.append(f"{r.name}: sd(error/u) {_g(r.sd_z)} > {DESIGNED_SD_Z_MAX}")
+    return out + gyro_demo_failures(gyro_demo_rows(samples))
+
+
+def designed_table(samples: Sequence[UnitSample]) -> str:
+    runs = [u.record.cycle_s for u in samples if u.record.cycle_s is not None]
+    waits = [u.record.verification.fit_wait_s for u in samples
+             if u.record.verification is not None and u.record.verification.fit_wait_s is not None]
+    head = (f"the {len(samples)} units of the designed routine ({len(runs)} with a run length: "
+            f"{min(runs, default=math.nan):.2f}-{max(runs, default=math.nan):.2f} s on the stations' clocks, "
+            f"and {min(waits, default=math.nan):.1f}-{max(waits, default=math.nan):.1f} s (real) waiting for the "
+            f"fit), error / u pooled per sensor (within 2u at least {DESIGNED_WITHIN_2U_MIN}, sd at most "
+            f"{DESIGNED_SD_Z_MAX}):")
+    return "\n".join([head, class_table(designed_rows(samples), (DESIGNED_WITHIN_2U_MIN, 1.0),
+                                         (0.0, DESIGNED_SD_Z_MAX)), gyro_demo_table(gyro_demo_rows(samples))])
+
+
+def report(samples: Sequence[UnitSample], demo: Sequence[UnitSample], designed: Sequence[UnitSample] = ()) -> str:
+    """The whole table: every class over ``samples``, the vector errors, the demo's gyro gains, and the designed
+    routine's units."""
     n_units = len(samples)
     blocks = sorted({s.block for s in samples})
     parts = [f"{n_units} units from the simulator through the line (blocks {', '.join(blocks)}); "
@@ -392,4 +458,6 @@ def report(samples: Sequence[UnitSample], demo: Sequence[UnitSample]) -> str:
              f"worst-direction calibrated vector error over {DIRECTIONS} directions, relative to the field:",
              vector_table(vector_stats(samples, s) for s in ("accel", "mag")), "",
              f"the demo's {len(demo)} units (8 gimbals x 2, seed 1):", gyro_demo_table(gyro_demo_rows(demo))]
+    if designed:
+        parts += ["", designed_table(designed)]
     return "\n".join(parts)

@@ -15,7 +15,7 @@ from pathlib import Path
 
 from tests.honesty.conftest import CACHE_KEY
 from tests.honesty.metrics import report
-from tests.honesty.world import DEMO, SAMPLE, collect
+from tests.honesty.world import DEMO, DESIGNED, SAMPLE, collect
 
 
 def last(cache: Path) -> str | None:
@@ -40,9 +40,11 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="linecal-honesty-") as tmp:
         root = args.out or Path(tmp)
         start = time.monotonic()
-        units = collect(SAMPLE, root, jobs=args.jobs, reuse=args.out is not None)
+        units = collect((*SAMPLE, DESIGNED), root, jobs=args.jobs, reuse=args.out is not None)
         wall = time.monotonic() - start
-        print(report(units, [u for u in units if u.block == DEMO.name]))
+        sample = [u for u in units if u.block != DESIGNED.name]
+        demo = [u for u in units if u.block == DEMO.name]
+        print(report(sample, demo, [u for u in units if u.block == DESIGNED.name]))
         print(f"\nthe harness drew {len(units)} units in {wall:.0f} s")
     return 0
 

@@ -8,6 +8,7 @@ from nominal by a few per cent, so single units scatter around the prediction).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 
@@ -16,11 +17,12 @@ import pytest
 
 from linecal.routine_check import routine_prediction
 from services.calibration.design import Nominal
-from shared.product import load_product
+from shared.product import Product, load_product
 from stations.config import load_station
 from stations.routine import default_routine
 from stations.sim.truth import UnitSpread
 from tests.honesty.conftest import World
+from tests.honesty.world import UnitSample
 
 pytestmark = pytest.mark.honesty
 
@@ -28,10 +30,10 @@ ROOT = Path(__file__).resolve().parents[2]
 WITHIN = 0.15
 
 
-def _stated(world: World, sensor: str, part: str) -> np.ndarray:
-    """Per axis, the median over the demo's units of the stated u (gains relative to themselves)."""
+def stated_median(units: Sequence[UnitSample], sensor: str, part: str) -> np.ndarray:
+    """Per axis, the median over ``units`` of the stated u (gains relative to themselves)."""
     rows = []
-    for u in world.demo:
+    for u in units:
         cal = getattr(u.record, sensor)
         q = cal.quality
         if part == "gain":
@@ -42,18 +44,22 @@ def _stated(world: World, sensor: str, part: str) -> np.ndarray:
     return np.asarray(np.median(np.array(rows), axis=0), dtype=float)
 
 
+def nominal_unit(product: Product) -> Nominal:
+    """A nominal unit of the product with the simulated units' typical offsets (one sd on every axis): a
+    magnetometer's hard iron of half the field tilts eq. 6's geometry and raises its bias's u by ~15 %."""
+    spread = UnitSpread()
+    return replace(Nominal.from_limits(product.limits()), accel_bias=(spread.accel_bias_sd_mps2,) * 3,
+                   mag_bias=(spread.mag_bias_sd,) * 3)
+
+
 @pytest.mark.parametrize(("sensor", "part"), [(s, p) for s in ("accel", "mag", "gyro") for p in ("gain", "bias")])
 def test_routine_check_predicts_the_records_budget(world: World, sensor: str, part: str) -> None:
     station = load_station(ROOT / "deploy" / "station-sim.toml")
     product = load_product(ROOT / "shared" / "products" / "sim-imu.toml")
-    # a nominal unit of the product with the simulated units' typical offsets (one sd on every axis): a
-    # magnetometer's hard iron of half the field tilts eq. 6's geometry and raises its bias's u by ~15 %
-    spread = UnitSpread()
-    nominal = replace(Nominal.from_limits(product.limits()), accel_bias=(spread.accel_bias_sd_mps2,) * 3,
-                      mag_bias=(spread.mag_bias_sd,) * 3)
-    report = routine_prediction(default_routine(), station.gimbal, station.noise, None, product, 2, nominal=nominal)
+    report = routine_prediction(default_routine(), station.gimbal, station.noise, None, product, 2,
+                                nominal=nominal_unit(product))
     predicted = np.asarray(report["predicted_u"][sensor]["gain_rel" if part == "gain" else "bias"], dtype=float)
-    stated = _stated(world, sensor, part)
+    stated = stated_median(world.demo, sensor, part)
     ratio = stated / predicted
     assert np.all(np.abs(ratio - 1) <= WITHIN), (
         f"{sensor} {part}: records' median u / predicted u = {ratio.round(3).tolist()} (stated {stated.tolist()}, "

@@ -1,7 +1,7 @@
 """Units drawn from the realistic simulator through the real line, each record beside the simulator's truth.
 
 A *block* is one run of the in-process line (``linecal demo``'s: router, solver, results service, simulated
-gimbals with every mismatch of the simulator on, the shipped routine with its verification), ``stations``
+gimbals with every mismatch of the simulator on, a shipped routine with its verification), ``stations``
 gimbals x ``slots`` units, seeded as ``linecal demo --seed`` seeds its stations. Nothing is made kinder
 than the simulator's defaults (``Block`` refuses it): potentiometer non-linearity of at least 0.2 deg,
 cross-axis terms, sample-rate errors, gyro bias drift, warm-up and random walk as ``UnitSpread`` has them.
@@ -62,6 +62,8 @@ class Block:
     rotation_miss_deg: float | None = None
     #: At most this many simulated seconds per real second (the line is CPU-bound well below it).
     time_scale: float = 1000.0
+    #: The stations' routine, a file relative to the repository (None: the report's, as ``linecal demo``).
+    routine: str | None = None
 
     def __post_init__(self) -> None:
         if self.pot_nonlinearity_deg < MIN_POT_DEG:
@@ -120,6 +122,8 @@ SAMPLE = (DEMO, Block("seed-2", seed=2, stations=12), Block("seed-3", seed=3, st
           Block("seed-6", seed=6, stations=12), Block("seed-7", seed=7, stations=12))
 #: Independent units from an imperfect rig: every rotation misses 180 deg by 0.3 deg.
 RIG = Block("rig-0.3", seed=77, rotation_miss_deg=0.3)
+#: The demo's gimbals and units on the routine ``linecal routine design`` made (``linecal demo --routine``).
+DESIGNED = Block("demo-30s", seed=1, routine="deploy/routine-30s.toml")
 
 
 @dataclass(frozen=True)
@@ -228,7 +232,8 @@ def run_block(block: Block, out: Path, report_timeout_s: float = 300.0) -> Path:
         names = [block.station_name(i) for i in range(block.stations)]
         for i, name in enumerate(names):
             line.add_station(name, block.slots, block.time_scale, seed=block.station_seed(i),
-                             simulator=block.simulator(i))
+                             simulator=block.simulator(i),
+                             routine_file=ROOT / block.routine if block.routine is not None else None)
         worlds = {n: line.stations[n].world for n in names}  # kept: a closed station keeps its world object
         outcomes = line.run_all(close_after=True)
         reports: dict[str, RunReport] = {}

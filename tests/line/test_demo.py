@@ -101,3 +101,20 @@ def test_demo_refuses_a_routine_file_it_cannot_read(tmp_path: Path, capsys: pyte
     assert main(["demo", "--routine", str(bad), "--out", str(tmp_path / "out")]) == 2
     assert "pose 0 is [0.0, 0.0]" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+def test_demo_runs_the_designed_routine_within_its_cycle(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``linecal demo --routine deploy/routine-30s.toml``: every unit PASS, each run 30 s or less on its station's
+    virtual clock (the wait for the fit, in real time, is not on that clock: the demo prints it beside)."""
+    out = tmp_path / "out"
+    routine = Path(__file__).resolve().parents[2] / "deploy" / "routine-30s.toml"
+    code = main(["demo", "--stations", "2", "--slots", "2", "--routine", str(routine), "--no-plots",
+                 "--time-scale", "1000", "--out", str(out)])
+    text = capsys.readouterr().out
+    assert code == 0 and "all units PASS" in text, text
+    assert "running line-30s" in text and "runs on the stations' clocks" in text
+    records = [load_record(p.read_text()) for p in sorted(out.glob("*/*/calibration.json"))]
+    assert len(records) == 4 and {r.routine_name for r in records} == {"line-30s"}
+    for r in records:
+        assert r.cycle_s is not None and r.cycle_s <= 30.0
+        assert r.verification is not None and len(r.verification.poses) == 4 and r.verification.fit_wait_s is not None

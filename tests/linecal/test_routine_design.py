@@ -1,6 +1,6 @@
 """``linecal routine design``: the designed routine holds every ceiling with the margin, is no longer than it
 must be (halving any dwell or still window it lengthened breaks a ceiling), excites every axis, verifies on
-every gimbal axis at poses the fit does not use."""
+every gimbal axis at poses the fit does not use, and the shipped ``deploy/routine-30s.toml`` is its design."""
 
 from __future__ import annotations
 
@@ -91,17 +91,14 @@ def test_the_verification_turns_each_gimbal_axis_once_clear_of_the_fit(design: D
     assert min(pose_rotation_deg(q, p) for q in v.poses() for p in fit) >= design.options.verify_separation_deg
 
 
-def test_the_command_writes_the_routine_and_says_what_bounds_it(tmp_path: Path,
-                                                                  capsys: pytest.CaptureFixture[str]) -> None:
+def test_the_command_writes_the_shipped_routine(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "r.toml"
-    code = main(["routine", "design", "--config", str(STATION), "--product", str(PRODUCT), "--name", "quick",
-                 "--out", str(out)])
+    code = main(["routine", "design", "--config", str(STATION), "--product", str(PRODUCT), "--margin", "0.35",
+                 "--name", "line-30s", "--out", str(out)])
     text = capsys.readouterr().out
     assert code == 0, text
     assert "binding parameter: gyro.gain_" in text and "longest move:" in text
-    routine = load_routine(out)
-    assert routine.name == "quick" and out.read_text().startswith("# Designed by `linecal routine design --config")
-    assert _predict(routine)["worst"]["ratio"] <= 0.4  # type: ignore[index]
+    assert load_routine(out).digest() == load_routine(ROOT / "deploy" / "routine-30s.toml").digest()
 
 
 def test_a_margin_no_design_meets_is_refused(capsys: pytest.CaptureFixture[str]) -> None:

@@ -28,7 +28,7 @@ def _again(routine: Routine) -> Routine:
     return Routine.model_validate(tomllib.loads(routine_toml(routine)))
 
 
-@pytest.mark.parametrize("name", ["routine.toml", "routine-fast.toml"])
+@pytest.mark.parametrize("name", ["routine.toml", "routine-fast.toml", "routine-30s.toml"])
 def test_the_shipped_routines_read_back_the_same(name: str) -> None:
     shipped = load_routine(DEPLOY / name)
     assert _again(shipped) == shipped
