@@ -114,8 +114,9 @@ class Designer:
         self.travel = Travel(g, inputs.servos, self.settle, [tuple(map(float, p)) for p in poses])  # type: ignore[misc]
         M = mounting_matrix(*g.mounting_deg)
         self.R = np.array([sensor_to_world(*p, M) for p in self.travel.poses])
-        keys = [np.round(r, 6) + 0.0 for r in self.R]
-        self.orientation = np.array([hash(k.tobytes()) for k in keys])
+        # one label per orientation (pan 180 and -180 are one): a design measures each at most once
+        _, labels = np.unique(np.round(self.R, 6).reshape(len(self.R), 9) + 0.0, axis=0, return_inverse=True)
+        self.orientation = labels.ravel()
         gravity, inclination, azimuth, _ = site_fields(inputs.site)
         nominal = Nominal.from_limits(inputs.product.limits(), gravity)
         rate = inputs.noise.rate_hz
@@ -201,7 +202,7 @@ class Designer:
     def add_pose(self, nodes: list[Node], t: Timing) -> list[Node] | None:
         """``nodes`` with the static pose of the largest D-optimal gain per second added (module doc)."""
         chosen, samples = self._samples(nodes, t)
-        gains = self.info.gains(chosen, samples)
+        gains = self.info.gains(chosen, samples, float(round(t.dwell_s * self.inputs.noise.rate_hz)))
         free = ~np.isin(self.orientation, self.orientation[chosen])
         candidates = np.flatnonzero(free)
         if not len(candidates):
@@ -231,6 +232,8 @@ class Designer:
         return self.travel.moves_s(nodes) + t.dwells_s(nodes)
 
     def routine(self, nodes: list[Node], t: Timing, verify: list[Angles] | None = None) -> Routine:
+        """The route as a routine: each rotation a step, each run of static poses between them one ``poses``
+        step, settle detection, and the verification at ``verify`` (None: none)."""
         steps: list[GridStep | PosesStep | RotationStep] = []
         run: list[list[float]] = []
         for n in [*nodes, None]:

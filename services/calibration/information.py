@@ -96,13 +96,15 @@ class PoseInformation:
         """The D-criterion: the sum over sensors of ``log det F`` (regularised, see ``_RIDGE``)."""
         return float(sum(np.linalg.slogdet(self._ridged(F))[1] for F in self.information(chosen, samples).values()))
 
-    def gains(self, chosen: list[int], samples: list[float]) -> FloatArray:
-        """Per candidate (C,) the rise of the D-criterion if it were added with its own samples."""
+    def gains(self, chosen: list[int], samples: list[float], added_samples: float | None = None) -> FloatArray:
+        """Per candidate (C,) the rise of the D-criterion if it were added with its own samples (or
+        ``added_samples``)."""
+        n = self.samples if added_samples is None else added_samples
         out = np.zeros(len(self.R))
         for name, F in self.information(chosen, samples).items():
             inv = np.linalg.inv(self._ridged(F))
             J = self._J[name]
-            out += np.log1p(self.samples * np.einsum("ci,ij,cj->c", J, inv, J))
+            out += np.log1p(n * np.einsum("ci,ij,cj->c", J, inv, J))
         return out
 
     def shortfall(self, chosen: list[int]) -> Shortfall:
