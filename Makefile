@@ -42,7 +42,7 @@ test-faults: $(VENV)/.installed
 	$(BIN)/python -m pytest -q -m faults tests/faults
 	$(BIN)/python -m tests.faults.table
 
-# Honest uncertainty: every record against the simulator's truth on 176 units drawn through the in-process
+# Honest uncertainty: every record against the simulator's truth on 192 units drawn through the in-process
 # line (about two minutes); the table of the session is printed whether the tests passed or not.
 test-honesty: $(VENV)/.installed
 	$(BIN)/python -m pytest -q -m honesty tests/honesty; status=$$?; \
