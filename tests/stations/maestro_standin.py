@@ -120,9 +120,10 @@ class StandInMaestro:
 
 class StreamingImu:
     """A device that prints sample lines at ``rate_hz`` whatever it is sent, as an IMU on the wrong port
-    does; it stops after ``max_lines`` so an unread pty never fills up."""
+    does; it stops after ``max_lines`` (about 2.5 min) so an unread pty does not fill for ever. Not sooner: a
+    test that reaches the port late on a loaded machine must still find it streaming."""
 
-    def __init__(self, rate_hz: float = 256.0, max_lines: int = 5000) -> None:
+    def __init__(self, rate_hz: float = 256.0, max_lines: int = 40_000) -> None:
         self.rate_hz = rate_hz
         self.max_lines = max_lines
         self.seq = 0
