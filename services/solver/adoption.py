@@ -6,21 +6,20 @@ again a final report that a station missed."""
 
 from __future__ import annotations
 
-import json
 import logging
 import threading
 import time
 from collections.abc import Callable
 
 import zenoh
-from pydantic import ValidationError
 
 from services.solver.config import SolverConfig
 from services.solver.counters import Counters
 from services.solver.intake import StationIntake
 from services.solver.ledger import RunLedger, RunState
+from services.solver.retrieval import RunRetrieval
 from shared.wire.keys import LineKeys
-from shared.wire.results import RetainedRuns, RunReport
+from shared.wire.results import RetainedRun, RunReport
 
 log = logging.getLogger("linecal.solver")
 
@@ -40,6 +39,7 @@ class Adopter:
         self._alive = alive
         self._die = die
         self.intake: StationIntake | None = None
+        self._retrieval: RunRetrieval | None = None
         #: Set to sweep the stations at once (a solver left, a station came back, a run taken up midway).
         self.sweep = threading.Event()
         self._closing = threading.Event()
@@ -47,6 +47,7 @@ class Adopter:
 
     def start(self, intake: StationIntake) -> None:
         self.intake = intake
+        self._retrieval = RunRetrieval(self._session, self.keys, self.config.fetch_timeout_s, intake.rejected)
         self.sweep.set()
         self._thread.start()
 
@@ -70,74 +71,47 @@ class Adopter:
 
     def adopt(self) -> int:
         """Ask every station for the runs it retains; fetch and fit the ones this solver owns and knows
-        nothing of; send again a final report a station missed. Returns the number of runs fetched."""
-        intake = self.intake
-        assert intake is not None, "the adopter adopts once started"
-        listings: list[RetainedRuns] = []
-        for reply in self._session.get(self.keys.all_station_runs, timeout=self.config.fetch_timeout_s):
-            if reply.ok is None:
-                continue
-            try:
-                listings.append(RetainedRuns.model_validate_json(reply.ok.payload.to_bytes()))
-            except ValidationError as exc:
-                intake.rejected["runs"] += 1
-                log.warning("rejected a run listing on %s: %s", reply.ok.key_expr, exc.errors()[0]["msg"])
+        nothing of; send again a final report a station missed. Returns the number of runs fetched. A run
+        whose answer is bad is skipped (fetched again at the next sweep): the others are still asked for."""
+        assert self._retrieval is not None, "the adopter adopts once started"
         fetched = 0
-        for listing in listings:
+        for listing in self._retrieval.listings():
             for run in listing.runs:
-                key = (listing.station, run.run_id)
-                final = self._ledger.final_report(key)
-                state = self._ledger.state(key)
-                if final is not None:
-                    self._counters.count("reports_repeated")
-                    self._publish(final)
-                    continue
-                if state in (RunState.HELD, RunState.FILING) or self._ledger.fetched(key) or not self._owns(*key):
-                    continue
-                if intake.assembler.knows(*key) and key not in intake.partial:
-                    continue  # followed here from its start
-                messages = self._fetch(*key)
-                if messages is None:
+                try:
+                    fetched += self._adopt(listing.station, run)
+                except Exception:  # a bug on one run's answer must not cost the runs listed after it
                     self._counters.count("fetches_failed")
-                    continue
-                if intake.replay(listing.station, messages):
-                    self._ledger.note_fetched(key)
-                    fetched += 1
-                    self._counters.count("runs_fetched")
-                    log.info("run %s of station %s fetched from the station (%d messages%s)", run.run_id,
-                             listing.station, len(messages), "" if run.complete else ", in progress")
+                    log.exception("adopting run %s of station %s failed; it is asked for again at the next sweep",
+                                  run.run_id, listing.station)
         return fetched
 
-    def _fetch(self, station: str, run_id: str) -> list[tuple[str, bytes]] | None:
-        """Every message of a retained run in the station's order, or None if the replay is incomplete."""
-        assert self.intake is not None
-        got: dict[int, tuple[str, bytes]] = {}
-        total: int | None = None
-        try:
-            for reply in self._session.get(self.keys.station_run(station, run_id), timeout=self.config.fetch_timeout_s,
-                                           consolidation=zenoh.ConsolidationMode.NONE):
-                if reply.ok is None:
-                    log.warning("station %s did not replay run %s: %s", station, run_id,
-                                reply.err.payload.to_string() if reply.err is not None else "no answer")
-                    return None
-                att = reply.ok.attachment
-                meta = json.loads(att.to_bytes()) if att is not None else {}
-                i, n, kind = meta.get("i"), meta.get("n"), meta.get("kind")
-                if not (isinstance(i, int) and isinstance(n, int) and 0 <= i < n and kind in ("events", "samples")):
-                    self.intake.rejected["replay"] += 1
-                    log.warning("station %s replayed run %s with a message out of place (%r); fetched again later",
-                                station, run_id, meta)
-                    return None
-                total = n
-                got[i] = (kind, reply.ok.payload.to_bytes())
-        except (zenoh.ZError, ValueError) as exc:
-            log.warning("fetching run %s from station %s failed: %s", run_id, station, exc)
-            return None
-        if total is None or len(got) != total:
-            log.warning("station %s replayed %d of %s messages of run %s; fetched again later", station, len(got),
-                        total, run_id)
-            return None
-        return [got[i] for i in range(total)]
+    def _adopt(self, station: str, run: RetainedRun) -> int:
+        """One retained run: its final report sent again, or fetched and replayed if this solver should have
+        it and does not; 1 if it was fetched."""
+        intake, retrieval = self.intake, self._retrieval
+        assert intake is not None and retrieval is not None
+        key = (station, run.run_id)
+        final = self._ledger.final_report(key)
+        if final is not None:
+            self._counters.count("reports_repeated")
+            self._publish(final)
+            return 0
+        if self._ledger.state(key) in (RunState.HELD, RunState.FILING) or self._ledger.fetched(key) \
+                or not self._owns(*key):
+            return 0
+        if intake.assembler.knows(*key) and key not in intake.partial:
+            return 0  # followed here from its start
+        got = retrieval.fetch(*key)
+        if got.messages is None:
+            self._counters.count("fetches_failed")
+            return 0
+        if not intake.replay(station, got.messages):
+            return 0
+        self._ledger.note_fetched(key)
+        self._counters.count("runs_fetched")
+        log.info("run %s of station %s fetched from the station (%d messages%s)", run.run_id, station,
+                 len(got.messages), "" if run.complete else ", in progress")
+        return 1
 
     def close(self) -> None:
         self._closing.set()

@@ -1,0 +1,99 @@
+"""Asking the stations for what they retain (``stations.retention``): every station's listing of its runs,
+and one run's messages in the station's order. Every answer is checked before it is used: a station that
+answers badly costs the solver that one answer (counted and logged, the run fetched again later), never the
+sweep it is part of."""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections import Counter
+from dataclasses import dataclass
+
+import zenoh
+from pydantic import ValidationError
+
+from shared.wire.keys import LineKeys
+from shared.wire.results import RetainedRuns
+
+log = logging.getLogger("linecal.solver")
+
+#: A retained message: the key it was published on (``events`` or ``samples``) and its payload.
+Message = tuple[str, bytes]
+
+
+@dataclass(frozen=True)
+class Fetched:
+    """A run's messages as the station replayed them, in its order; or, with ``messages`` None, why not."""
+
+    messages: list[Message] | None
+    reason: str = ""
+    #: The station answered (it said it retains no such run, or answered out of place); False: no answer.
+    answered: bool = False
+
+
+def _place(attachment: zenoh.ZBytes | None) -> tuple[int, int, str] | None:
+    """A replayed message's place in its run (index, count, key) from its attachment; None if it has none."""
+    if attachment is None:
+        return None
+    try:
+        meta = json.loads(attachment.to_bytes())
+    except ValueError:
+        return None
+    if not isinstance(meta, dict):
+        return None
+    i, n, kind = meta.get("i"), meta.get("n"), meta.get("kind")
+    if isinstance(i, int) and isinstance(n, int) and 0 <= i < n and kind in ("events", "samples"):
+        return i, n, kind
+    return None
+
+
+class RunRetrieval:
+    def __init__(self, session: zenoh.Session, keys: LineKeys, timeout_s: float, rejected: Counter[str]) -> None:
+        """``rejected``: where bad answers are counted, by kind (the intake's, shown in the status)."""
+        self._session = session
+        self._keys = keys
+        self._timeout_s = timeout_s
+        self._rejected = rejected
+
+    def listings(self) -> list[RetainedRuns]:
+        """Every station's listing of the runs it retains (the stations that answered in time)."""
+        out: list[RetainedRuns] = []
+        for reply in self._session.get(self._keys.all_station_runs, timeout=self._timeout_s):
+            if reply.ok is None:
+                continue
+            try:
+                out.append(RetainedRuns.model_validate_json(reply.ok.payload.to_bytes()))
+            except ValidationError as exc:
+                self._rejected["runs"] += 1
+                log.warning("rejected a run listing on %s: %s", reply.ok.key_expr, exc.errors()[0]["msg"])
+        return out
+
+    def fetch(self, station: str, run_id: str) -> Fetched:
+        """Every message of a retained run in the station's order, or why there are none."""
+        got: dict[int, Message] = {}
+        total: int | None = None
+        try:
+            for reply in self._session.get(self._keys.station_run(station, run_id), timeout=self._timeout_s,
+                                           consolidation=zenoh.ConsolidationMode.NONE):
+                if reply.ok is None:
+                    why = reply.err.payload.to_string() if reply.err is not None else "no answer"
+                    log.warning("station %s did not replay run %s: %s", station, run_id, why)
+                    return Fetched(None, why, answered=reply.err is not None)
+                place = _place(reply.ok.attachment)
+                if place is None:
+                    self._rejected["replay"] += 1
+                    att = reply.ok.attachment
+                    log.warning("station %s replayed run %s with a message out of place (attachment %r); fetched "
+                                "again later", station, run_id, att.to_bytes()[:200] if att is not None else None)
+                    return Fetched(None, "a replayed message without its place in the run", answered=True)
+                i, total, kind = place
+                got[i] = (kind, reply.ok.payload.to_bytes())
+        except zenoh.ZError as exc:
+            log.warning("fetching run %s from station %s failed: %s", run_id, station, exc)
+            return Fetched(None, str(exc))
+        if total is None or len(got) != total:
+            log.warning("station %s replayed %d of %s messages of run %s; fetched again later", station, len(got),
+                        total, run_id)
+            return Fetched(None, f"{len(got)} of {total} messages replayed")
+        return Fetched([got[i] for i in range(total)])
