@@ -41,6 +41,7 @@ import numpy as np
 from linecal.routine_check import routine_prediction, servo_timing
 from services.calibration.design import Nominal
 from services.solver.assembler import RunAssembler, RunReady
+from services.solver.config import SolverConfig
 from services.solver.fitting import BatchFitter, FitSettings, UnitFit
 from shared.bus import BusConfig
 from shared.product import builtin_path, load_product
@@ -137,7 +138,7 @@ def run_batch(routine: Routine, slots: int, seed: int, time_scale: float = 1000.
     clock = VirtualClock(time_scale)
     world = SimWorld(name, config.simulator, config.gimbal, {s.slot: s.adapter for s in config.slots},
                      clock).register()
-    publisher = AssemblingPublisher(name, RunAssembler(grace_s=1.0))
+    publisher = AssemblingPublisher(name, RunAssembler(SolverConfig(grace_s=1.0)))
     agent = StationAgent(config, MaestroDriver(config.maestro.port), {s.slot: open_imu(s.port, s.adapter)
                                                                        for s in config.slots},
                          publisher, clock, routine, reopen_imu=open_slot_imu,  # type: ignore[arg-type]

@@ -21,6 +21,11 @@ class SolverConfig(Frozen):
     batch_window_s: float = Field(default=0.5, ge=0)
     #: How long a completed run may wait for lost sample blocks before it is failed.
     grace_s: float = Field(default=5.0, gt=0)
+    #: A run that receives nothing for this long while its station stays on the bus is failed (hung).
+    idle_timeout_s: float = Field(default=600.0, gt=0)
+    #: Sample blocks of runs whose start has not come are held up to this many bytes in all (decoded: 44
+    #: bytes a sample); past it the oldest such run's blocks are dropped, logged.
+    unstarted_max_bytes: int = Field(default=64 * 1024 * 1024, ge=0)
     #: Directory where records wait for the results service's acknowledgement (survives a restart).
     spool: Path | None = None
     #: Build the solvers for this many poses at start-up (the routine's static pose count).

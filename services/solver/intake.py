@@ -22,6 +22,7 @@ import zenoh
 from pydantic import ValidationError
 
 from services.solver.assembler import Outcome, RunAssembler
+from services.solver.config import SolverConfig
 from shared.errors import DataError
 from shared.wire.keys import LineKeys, station_of
 from shared.wire.messages import EVENT, RunStarted, RunVerified
@@ -36,14 +37,14 @@ QUEUE_MAX = 20_000
 
 
 class StationIntake:
-    def __init__(self, session: zenoh.Session, line: str, on_outcome: Callable[[Outcome], None],
-                 grace_s: float = 5.0, accept: Callable[[str, str], bool] | None = None,
+    def __init__(self, session: zenoh.Session, config: SolverConfig, on_outcome: Callable[[Outcome], None],
+                 accept: Callable[[str, str], bool] | None = None,
                  on_fatal: Callable[[str], None] | None = None,
                  on_station: Callable[[str, bool], None] | None = None,
                  on_partial: Callable[[str, str], None] | None = None,
                  on_verified: Callable[[str, RunVerified, bool], None] | None = None) -> None:
-        self.keys = LineKeys(line)
-        self.assembler = RunAssembler(grace_s)
+        self.keys = LineKeys(config.line)
+        self.assembler = RunAssembler(config)
         self.rejected: Counter[str] = Counter()
         self.stations_alive: set[str] = set()
         #: Messages of runs another solver owns (not assembled here), and messages fetched again.
@@ -156,7 +157,7 @@ class StationIntake:
                 lost = self.assembler.station_lost(station)
                 if lost:  # its last messages may still be on their way (another channel than the token)
                     log.info("station %s left the bus before its run's end arrived here; waiting %g s for the "
-                             "last messages, then the run is failed", station, self.assembler.grace_s)
+                             "last messages, then the run is failed", station, self.assembler.config.grace_s)
                 else:
                     log.info("station %s left the bus", station)
             else:

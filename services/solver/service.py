@@ -95,7 +95,7 @@ class SolverService:
         self._solver_sub = session.liveliness().declare_subscriber(self.keys.solvers_alive, self._on_solver,
                                                                     history=True)
         self.hold = VerificationHold(config, self.ledger, self.counters, self._announce, self._file, self.owns)
-        self.intake = StationIntake(session, config.line, self._on_outcome, config.grace_s, accept=self.owns,
+        self.intake = StationIntake(session, config, self._on_outcome, accept=self.owns,
                                     on_fatal=self._die, on_station=self._on_station,
                                     on_partial=lambda _st, _rid: self.adopter.sweep.set(),
                                     on_verified=self.hold.on_verified)

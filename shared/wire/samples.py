@@ -48,7 +48,8 @@ def encode_block(header: SampleBlockHeader, seq: np.ndarray, data: np.ndarray) -
 
 
 def decode_block(payload: bytes) -> tuple[SampleBlockHeader, np.ndarray, np.ndarray]:
-    """Header, seq (count,) int64 and data (count, 9) int32; DataError on anything malformed."""
+    """Header, seq (count,) int64 and data (count, 9) int32 (as on the wire: a receiver that keeps blocks
+    keeps them at their size); DataError on anything malformed."""
     if len(payload) < _HEAD.size:
         raise DataError(f"sample block of {len(payload)} bytes is shorter than its {_HEAD.size}-byte prefix")
     magic, n_head = _HEAD.unpack_from(payload)
@@ -65,4 +66,4 @@ def decode_block(payload: bytes) -> tuple[SampleBlockHeader, np.ndarray, np.ndar
         raise DataError(f"sample block holds {len(payload)} bytes, expected {expected} for {n} samples")
     seq = np.frombuffer(payload, dtype="<i8", count=n, offset=end).astype(np.int64)
     data = np.frombuffer(payload, dtype="<i4", count=n * len(COLUMNS), offset=end + n * 8)
-    return header, seq, data.reshape(n, len(COLUMNS)).astype(np.int64)
+    return header, seq, data.reshape(n, len(COLUMNS)).astype(np.int32)

@@ -13,6 +13,7 @@ import zenoh
 
 from linecal.cli import main
 from services.solver.assembler import Outcome, RunFailed, RunReady
+from services.solver.config import SolverConfig
 from services.solver.fitting import BatchFitter, FitSettings
 from services.solver.intake import StationIntake
 from shared.bus import BusConfig
@@ -44,7 +45,7 @@ def station_config(name: str, router: str, routine_file: Path | None = None, **s
 def outcomes(client: Callable[[], zenoh.Session]) -> Iterator[queue.Queue[Outcome]]:
     q: queue.Queue[Outcome] = queue.Queue()
     session = client()
-    intake = StationIntake(session, "test", q.put, grace_s=2.0)
+    intake = StationIntake(session, SolverConfig(line="test", grace_s=2.0), q.put)
     # the station starts a run only when a solver is on the bus: this intake is the solver's ears
     token = session.liveliness().declare_token(LineKeys("test").solver_alive("test-intake"))
     yield q

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from services.solver.assembler import RunAssembler, RunFailed, RunReady
+from services.solver.config import SolverConfig
 from shared.wire.messages import Pose, RunCompleted, RunStarted, Segment, SegmentKind, SlotInfo, SlotRange
 from shared.wire.samples import SampleBlockHeader
 
@@ -81,7 +82,7 @@ def test_a_segment_without_the_slot_fails_the_unit_not_the_assembler() -> None:
 
 
 def test_a_silent_run_expires_and_finished_runs_are_bounded(monkeypatch: pytest.MonkeyPatch) -> None:
-    asm = RunAssembler(idle_timeout_s=60.0)
+    asm = RunAssembler(SolverConfig(idle_timeout_s=60.0))
     asm.on_event("st1", _started("quiet"))
     now = [1000.0]
     monkeypatch.setattr("services.solver.assembler.time.monotonic", lambda: now[0])
@@ -124,3 +125,41 @@ def test_names_with_a_trailing_newline_are_refused() -> None:
     for bad in ("abc\n", "a/b", "", "x" * 65):
         with pytest.raises(ConfigError):
             check_chunk(bad, "station")
+
+
+def _held_bytes(asm: RunAssembler) -> int:
+    return sum(seq.nbytes + data.nbytes for run in asm._runs.values() for blocks in run.blocks.values()
+               for seq, data in blocks.values())
+
+
+def _ghost_block(run_id: str, n: int, block: int = 0) -> tuple[SampleBlockHeader, np.ndarray, np.ndarray]:
+    header = SampleBlockHeader(station="st1", run_id=run_id, slot=0, unit_serial="U1", block=block, count=n,
+                               rate_hz=RATE, t0_s=0.0)
+    return header, np.arange(n, dtype=np.int64), np.zeros((n, 9), dtype=np.int32)
+
+
+def test_blocks_of_runs_that_never_start_are_bounded_by_bytes_oldest_dropped_first(
+        caplog: pytest.LogCaptureFixture) -> None:
+    asm = RunAssembler()
+    n = 2**20 // 44  # a block of about 1 MiB as held (8 bytes of sample number and 9 x 4 of counts a sample)
+    for i in range(96):
+        assert asm.on_block("st1", *_ghost_block(f"ghost-{i}", n)) == []
+    assert _held_bytes(asm) <= 64 * 2**20  # the default bound, whatever the time
+    kept = asm.in_progress()
+    assert "ghost-95" in kept and "ghost-0" not in kept and "ghost-31" not in kept
+    assert "dropped 1 sample block(s) (1.0 MiB) of run ghost-0 of station st1: its start never came" in caplog.text
+
+
+def test_a_started_run_is_not_bounded_and_a_dropped_run_whose_start_comes_is_assembled_anew() -> None:
+    asm = RunAssembler(SolverConfig(unstarted_max_bytes=3 * 44 * 100))
+    asm.on_event("st1", _started("real"))
+    for b in range(5):  # a started run's blocks are the run's: kept
+        asm.on_block("st1", *_ghost_block("real", 100, b))
+    asm.on_block("st1", *_ghost_block("early", 100))
+    for i in range(3):
+        asm.on_block("st1", *_ghost_block(f"ghost-{i}", 100))
+    assert asm.in_progress() == ["ghost-0", "ghost-1", "ghost-2", "real"]  # "early" went first
+    assert asm.counters["unstarted_blocks_dropped"] == 1
+    asm.on_event("st1", _started("early"))  # its start after all: it begins again, its blocks to come
+    assert asm.has("st1", "early") and not asm.finished("st1", "early")
+    assert _held_bytes(asm) == 8 * 44 * 100
