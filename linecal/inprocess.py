@@ -99,7 +99,7 @@ class InProcessLine:
 
     def __init__(self, out: Path, line: str = "demo", fit: FitSettings | None = None, plots: bool = True,
                  results: bool = True, batch_window_s: float = 0.5, grace_s: float = 3.0,
-                 serve: bool = False, endpoint: str | None = None,
+                 rejoin_grace_s: float = 30.0, serve: bool = False, endpoint: str | None = None,
                  fitter_for: Callable[[FitSettings], BatchFitter] | None = None) -> None:
         self.line = line
         self.serve = serve
@@ -119,7 +119,7 @@ class InProcessLine:
         if results:
             self.start_results()
         self.solver = SolverService(self.session(), SolverConfig(
-            line=line, fit=self.fit, batch_window_s=batch_window_s, grace_s=grace_s),
+            line=line, fit=self.fit, batch_window_s=batch_window_s, grace_s=grace_s, rejoin_grace_s=rejoin_grace_s),
             fitter_for(self.fit) if fitter_for is not None else None)
         self.monitor = LineMonitor()
         mon = self.session()

@@ -8,6 +8,7 @@ import json
 import logging
 import queue
 import threading
+from collections import OrderedDict
 from contextlib import suppress
 
 import numpy as np
@@ -33,6 +34,8 @@ log = logging.getLogger("linecal.station")
 
 #: Run queries waiting for the replay thread; one more is answered "busy" (the solver asks again).
 QUERY_QUEUE = 16
+#: Run ids this process published, remembered (far more than a retention holds).
+OWN_RUNS_KEPT = 1024
 
 
 class StationLink:
@@ -43,6 +46,9 @@ class StationLink:
         self._session = session
         self.station = station
         self.retention = RunRetention(retention, self._on_drop)
+        #: Runs this process published (bounded): a retained run of another (kept from before a restart) is
+        #: not made any more.
+        self._own_runs: OrderedDict[str, None] = OrderedDict()
         self._queries: queue.Queue[zenoh.Query | None] = queue.Queue(maxsize=QUERY_QUEUE)
         self._replayer = threading.Thread(target=self._serve_queries, name=f"station {station} runs", daemon=True)
         self._replayer.start()
@@ -57,7 +63,6 @@ class StationLink:
             self._state = session.declare_publisher(
                 keys.station(station, "state"), encoding=zenoh.Encoding(ENCODING_JSON),
                 congestion_control=zenoh.CongestionControl.DROP)
-            self._token = session.liveliness().declare_token(keys.station(station, "alive"))
             # The solver's word on this station's runs: a run is only done once it is filed (or failed).
             self._reports: dict[str, RunReport] = {}
             self._reported = threading.Condition()
@@ -67,6 +72,9 @@ class StationLink:
                 congestion_control=zenoh.CongestionControl.DROP)
             # `runs/**` matches `runs` itself too: the listing and every run's replay
             self._runs = session.declare_queryable(keys.station(station, "runs/**"), self._on_query)
+            # declared last: a solver that sees the token (and asks for the retained runs, or sends a report)
+            # finds the station listening
+            self._token = session.liveliness().declare_token(keys.station(station, "alive"))
         except zenoh.ZError as exc:
             raise BusError(f"station {station}: cannot declare its publishers: {exc}") from exc
 
@@ -121,7 +129,9 @@ class StationLink:
         key = str(query.key_expr)
         base = self.keys.station_runs(self.station)
         if key == base or key.endswith("/runs"):
-            listing = RetainedRuns(station=self.station, runs=self.retention.listing())
+            runs = [r.model_copy(update={"running": not r.complete and r.run_id in self._own_runs})
+                    for r in self.retention.listing()]
+            listing = RetainedRuns(station=self.station, runs=runs)
             query.reply(base, listing.model_dump_json().encode(), encoding=zenoh.Encoding(ENCODING_JSON))
             return
         run_id = key.rsplit("/", 1)[-1]
@@ -156,6 +166,10 @@ class StationLink:
         self._publish(event.run_id, "events", event.model_dump_json().encode(), ends_run=ends)
 
     def _publish(self, run_id: str, kind: MessageKind, payload: bytes, ends_run: bool = False) -> None:
+        if run_id not in self._own_runs:
+            self._own_runs[run_id] = None
+            while len(self._own_runs) > OWN_RUNS_KEPT:
+                self._own_runs.popitem(last=False)
         # kept first: a message the bus failed to carry can still be fetched
         self.retention.add(run_id, kind, payload, ends_run=ends_run)
         self._put(self._samples if kind == "samples" else self._events, payload)

@@ -73,9 +73,10 @@ class Adopter:
         """Ask every station for the runs it retains; fetch and fit the ones this solver owns and knows
         nothing of; send again a final report a station missed. Returns the number of runs fetched. A run
         whose answer is bad is skipped (fetched again at the next sweep): the others are still asked for."""
-        assert self._retrieval is not None, "the adopter adopts once started"
+        assert self._retrieval is not None and self.intake is not None, "the adopter adopts once started"
         fetched = 0
         for listing in self._retrieval.listings():
+            self.intake.listed(listing)  # its runs being assembled here are judged by it
             for run in listing.runs:
                 try:
                     fetched += self._adopt(listing.station, run)

@@ -5,6 +5,11 @@ arrived, every segment the routine announced was received and every sample block
 (block numbers 0..n-1, in any order, duplicates ignored). Lost blocks are waited for a grace period, then
 the run is failed with the missing block numbers; an incomplete run is never fitted.
 
+A station that leaves the bus (its token gone) keeps its runs for ``rejoin_grace_s``: a router restart or a
+network hiccup is not a crash. Back within it, its runs go on; still gone after it, they are failed. A
+station that came back says by its retained runs (``RetainedRuns``, asked for when it comes back) which runs
+it still makes: a run it retains no longer (it restarted) or says it does not go on with is failed at once.
+
 Sample blocks of a run whose start has not come are held up to ``unstarted_max_bytes`` in all, whatever
 their age: past it the oldest such run's blocks are dropped, logged (a flood of blocks of runs that never
 start cannot grow the solver without bound).
@@ -23,6 +28,7 @@ from services.solver.config import SolverConfig
 from services.solver.run_datasets import Block, unit_dataset
 from shared.unit_dataset import UnitDataset
 from shared.wire.messages import RunAborted, RunCompleted, RunStarted, RunVerified, Segment
+from shared.wire.results import RetainedRuns
 from shared.wire.samples import SampleBlockHeader
 
 log = logging.getLogger("linecal.solver")
@@ -57,7 +63,10 @@ class _Run:
     blocks: dict[int, dict[int, Block]] = field(default_factory=dict)
     completed: RunCompleted | None = None
     completed_at: float = 0.0
+    #: Since when its station is off the bus (None while it is on it).
     lost_at: float | None = None
+    #: Its station left the bus and came back while the run was assembled here.
+    rejoined: bool = False
     last_seen: float = field(default_factory=time.monotonic)
     #: Bytes of the sample blocks held for it.
     size_bytes: int = 0
@@ -168,28 +177,58 @@ class RunAssembler:
             return [self._fail((station, event.run_id), f"the station aborted the run: {event.reason}", aborted=True)]
         return self._try_finish((station, event.run_id))
 
-    def station_lost(self, station: str) -> bool:
-        """The station's liveliness token went away. Its unfinished runs are failed by ``poll`` unless their
-        last messages, which may still be on their way, arrive within the grace period. True if it had any."""
+    def station_lost(self, station: str) -> list[str]:
+        """The station's token went away: its runs wait ``rejoin_grace_s`` for it to come back (``poll`` fails
+        them after it). The ids of the runs it had here."""
         now = time.monotonic()
-        lost = False
-        for run in self._runs.values():
-            if run.station == station and run.completed is None:
+        runs = [(key, run) for key, run in self._runs.items() if run.station == station]
+        for _, run in runs:
+            if run.lost_at is None:
                 run.lost_at = now
-                lost = True
-        return lost
+        return [key[1] for key, _ in runs]
+
+    def station_back(self, station: str) -> list[str]:
+        """The station's token came again: its runs go on. The ids of the runs it had here; its retained runs
+        (``judge_listing``) then say which of them it still makes."""
+        back = []
+        for key, run in self._runs.items():
+            if run.station == station:
+                run.lost_at = None
+                run.rejoined = True
+                back.append(key[1])
+        return back
+
+    def judge_listing(self, listing: RetainedRuns) -> list[Outcome]:
+        """A station's retained runs against its runs here: a run it does not go on with is failed now."""
+        retained = {r.run_id: r for r in listing.runs}
+        out: list[Outcome] = []
+        for key, run in list(self._runs.items()):
+            if run.station != listing.station:
+                continue
+            kept = retained.get(key[1])
+            if kept is None and run.rejoined:
+                out.append(self._fail(key, f"station {run.station} came back on the bus without run {key[1]} in its "
+                                           "retention: it restarted, and the run's messages went with it; nothing "
+                                           "is fitted for it. Run the units again."))
+            elif kept is not None and kept.running is False and not kept.complete:
+                out.append(self._fail(key, f"station {run.station} does not go on with run {key[1]} (it restarted "
+                                           f"during the run and keeps the {kept.messages} messages published before); "
+                                           "the run is incomplete and nothing is fitted for it. Run the units again."))
+        return out
 
     def poll(self) -> list[Outcome]:
-        """Fail runs whose missing blocks, or whose end after their station left, did not come in time."""
+        """Fail runs whose missing blocks did not come in time, whose station is gone past the rejoin grace,
+        or that went silent."""
         now = time.monotonic()
         out: list[Outcome] = []
         for key, run in list(self._runs.items()):
             rid = key[1]
             if run.completed is not None and now - run.completed_at > self.config.grace_s:
                 out.append(self._fail(key, self._missing(run) or "the run's events are incomplete"))
-            elif run.completed is None and run.lost_at is not None and now - run.lost_at > self.config.grace_s:
-                out.append(self._fail(key, f"station {run.station} left the bus before the run completed "
-                                           "(crashed or disconnected); nothing is fitted for it. Run the units again."))
+            elif run.lost_at is not None and now - run.lost_at > (rejoin_s := self.config.rejoin_grace_s):
+                out.append(self._fail(key, f"station {run.station} left the bus during run {rid} and has not come "
+                                           f"back within rejoin_grace_s = {rejoin_s:g} s (crashed, or its network is "
+                                           "down); nothing is fitted for it. Run the units again."))
             elif now - run.last_seen > (idle_s := self.config.idle_timeout_s):
                 out.append(self._fail(key, f"nothing was received for run {rid} of station {run.station} for "
                                            f"{idle_s:g} s while the station stayed on the bus (hung or its messages "

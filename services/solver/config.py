@@ -21,6 +21,9 @@ class SolverConfig(Frozen):
     batch_window_s: float = Field(default=0.5, ge=0)
     #: How long a completed run may wait for lost sample blocks before it is failed.
     grace_s: float = Field(default=5.0, gt=0)
+    #: A station that leaves the bus keeps its runs this long: back within it (a router restart, a network
+    #: hiccup), they go on and what they missed is fetched from its retention; still gone, they are failed.
+    rejoin_grace_s: float = Field(default=30.0, gt=0)
     #: A run that receives nothing for this long while its station stays on the bus is failed (hung).
     idle_timeout_s: float = Field(default=600.0, gt=0)
     #: Sample blocks of runs whose start has not come are held up to this many bytes in all (decoded: 44

@@ -23,9 +23,11 @@ from pydantic import ValidationError
 
 from services.solver.assembler import Outcome, RunAssembler
 from services.solver.config import SolverConfig
+from services.solver.presence import StationPresence
 from shared.errors import DataError
 from shared.wire.keys import LineKeys, station_of
 from shared.wire.messages import EVENT, RunStarted, RunVerified
+from shared.wire.results import RetainedRuns
 from shared.wire.samples import decode_block
 
 log = logging.getLogger("linecal.solver")
@@ -42,11 +44,13 @@ class StationIntake:
                  on_fatal: Callable[[str], None] | None = None,
                  on_station: Callable[[str, bool], None] | None = None,
                  on_partial: Callable[[str, str], None] | None = None,
-                 on_verified: Callable[[str, RunVerified, bool], None] | None = None) -> None:
+                 on_verified: Callable[[str, RunVerified, bool], None] | None = None,
+                 presence: StationPresence | None = None) -> None:
         self.keys = LineKeys(config.line)
+        self.config = config
         self.assembler = RunAssembler(config)
         self.rejected: Counter[str] = Counter()
-        self.stations_alive: set[str] = set()
+        self.presence = presence or StationPresence()
         #: Messages of runs another solver owns (not assembled here), and messages fetched again.
         self.counters = {"not_owned": 0, "replayed": 0}
         self._on_outcome = on_outcome
@@ -84,6 +88,13 @@ class StationIntake:
             return False
         return True
 
+    def listed(self, listing: RetainedRuns) -> None:
+        """A station's retained runs (from the adopter's sweep), for the assembler to judge its runs by."""
+        try:
+            self._queue.put_nowait(("listing", listing))
+        except queue.Full:  # the next sweep brings it again
+            self.rejected["overflow"] += 1
+
     def wait_until(self, predicate: Callable[[], bool], timeout_s: float) -> bool:
         """Block until ``predicate()`` holds (checked after every message the intake handles)."""
         with self._handled:
@@ -112,6 +123,8 @@ class StationIntake:
             outcomes: list[Outcome] = []
             if isinstance(item, tuple) and item[0] == "replay":
                 outcomes = self._replayed(item[1], item[2])
+            elif isinstance(item, tuple) and item[0] == "listing":
+                outcomes = self.assembler.judge_listing(item[1])
             elif isinstance(item, tuple):
                 try:
                     outcomes = self._handle(*item)
@@ -152,21 +165,31 @@ class StationIntake:
             return []
         if kind == "alive":
             alive = sample.kind != zenoh.SampleKind.DELETE
-            if not alive:
-                self.stations_alive.discard(station)
-                lost = self.assembler.station_lost(station)
-                if lost:  # its last messages may still be on their way (another channel than the token)
-                    log.info("station %s left the bus before its run's end arrived here; waiting %g s for the "
-                             "last messages, then the run is failed", station, self.assembler.config.grace_s)
-                else:
-                    log.info("station %s left the bus", station)
+            if alive:
+                self._came(station)
             else:
-                self.stations_alive.add(station)
-                log.info("station %s is on the bus", station)
+                self._left(station)
             if self._on_station is not None:
                 self._on_station(station, alive)
             return []
         return self._message(kind, key, station, sample.payload.to_bytes())
+
+    def _left(self, station: str) -> None:
+        self.presence.left(station)
+        if runs := self.assembler.station_lost(station):  # a router restart or a hiccup looks the same at first
+            log.info("station %s left the bus; its run(s) %s wait %g s (rejoin_grace_s) for it to come back", station,
+                     ", ".join(runs), self.config.rejoin_grace_s)
+        else:
+            log.info("station %s left the bus", station)
+
+    def _came(self, station: str) -> None:
+        back = self.presence.came(station)
+        runs = self.assembler.station_back(station) if back else []
+        if runs:
+            log.info("station %s is back on the bus; its run(s) %s go on (what they missed is asked of its retention)",
+                     station, ", ".join(runs))
+        else:
+            log.info("station %s is back on the bus" if back else "station %s is on the bus", station)
 
     def _wanted(self, station: str, run_id: str, replayed: bool, starts: bool = False) -> bool:
         if replayed:  # fetched for this solver; a run that ended here is not taken again

@@ -41,6 +41,7 @@ from services.solver.fitting import BatchFitter, UnitFit
 from services.solver.intake import StationIntake
 from services.solver.ledger import RunKey, RunLedger
 from services.solver.ownership import LiveSolvers
+from services.solver.presence import StationPresence
 from services.solver.records import make_record, unit_report
 from services.solver.verification_hold import VerificationHold
 from shared.product import Product, load_product
@@ -94,11 +95,12 @@ class SolverService:
                 self.solvers.joined(wid)
         self._solver_sub = session.liveliness().declare_subscriber(self.keys.solvers_alive, self._on_solver,
                                                                     history=True)
+        self.presence = StationPresence()
         self.hold = VerificationHold(config, self.ledger, self.counters, self._announce, self._file, self.owns)
         self.intake = StationIntake(session, config, self._on_outcome, accept=self.owns,
                                     on_fatal=self._die, on_station=self._on_station,
                                     on_partial=lambda _st, _rid: self.adopter.sweep.set(),
-                                    on_verified=self.hold.on_verified)
+                                    on_verified=self.hold.on_verified, presence=self.presence)
         # announced last: a station that sees the token can rely on the subscriptions being there
         self._token = session.liveliness().declare_token(self.keys.solver_alive(config.worker))
         # then the runs the stations kept for a solver (after a restart: the ones this solver did not file)
@@ -182,7 +184,7 @@ class SolverService:
             "runs_verifying": self.ledger.held_runs(),
             "assembler": dict(self.intake.assembler.counters),
             "runs_in_progress": self.intake.assembler.in_progress(),
-            "stations_alive": sorted(self.intake.stations_alive),
+            "stations_alive": self.presence.alive(),
             "batch_sizes": list(self.batcher.batch_sizes),
             "deliveries": {**self.delivery.counters, "pending": self.delivery.pending},
             "latency_ready_to_ack_s": {"median": lat[len(lat) // 2] if lat else None,

@@ -96,6 +96,9 @@ class RetainedRun(Frozen):
     complete: bool
     messages: int
     size_bytes: int
+    #: The station is still making the run (its routine or verification runs now); False: it will not go on
+    #: with it (it restarted, and kept the run from before); None: a station that does not say.
+    running: bool | None = None
 
 
 class RetainedRuns(Frozen):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, cast
 
@@ -14,6 +15,7 @@ import zenoh
 from linecal.inprocess import InProcessLine
 from shared.records import CalibrationRecord, SensorCalibration, load_record
 from shared.wire.results import RunReport
+from stations.runner import Station
 
 
 def reports(line: InProcessLine, n: int, timeout_s: float = 60.0) -> dict[str, RunReport]:
@@ -78,3 +80,21 @@ def matched_publisher(session: zenoh.Session, key: str, timeout_s: float = 30.0)
     finally:
         listener.undeclare()
     return pub
+
+
+def crash_after(station: Station, segments: int, then: Callable[[], None]) -> threading.Event:
+    """Call ``then`` in the station's thread once it published ``segments`` segments of its run."""
+    real = station.agent.capture.segment
+    done = threading.Event()
+    count = 0
+
+    def segment(*args: Any, **kwargs: Any) -> None:
+        nonlocal count
+        real(*args, **kwargs)
+        count += 1
+        if count == segments:
+            then()
+            done.set()
+
+    station.agent.capture.segment = segment  # type: ignore[method-assign]
+    return done

@@ -21,7 +21,7 @@ from shared.wire.keys import LineKeys
 from shared.wire.results import RunReport, StoreAck, StoreRequest
 from stations.runner import Station
 from tests.line.conftest import TIME_SCALE
-from tests.line.helpers import records
+from tests.line.helpers import crash_after, records
 
 
 @pytest.fixture
@@ -39,24 +39,6 @@ def solvers(
     yield make
     for s in made:
         s.close()
-
-
-def crash_after(station: Station, segments: int, then: Callable[[], None]) -> threading.Event:
-    """Call ``then`` in the station's thread once it published ``segments`` segments of its run."""
-    real = station.agent.capture.segment
-    done = threading.Event()
-    count = 0
-
-    def segment(*args: Any, **kwargs: Any) -> None:
-        nonlocal count
-        real(*args, **kwargs)
-        count += 1
-        if count == segments:
-            then()
-            done.set()
-
-    station.agent.capture.segment = segment  # type: ignore[method-assign]
-    return done
 
 
 def final(station: Station, run_id: str, timeout_s: float = 90.0) -> RunReport:

@@ -39,7 +39,7 @@ def test_several_stations_through_one_router(make_line: Callable[..., Any]) -> N
 
 
 def test_a_station_that_dies_mid_run(make_line: Callable[..., Any]) -> None:
-    line = make_line(plots=False)
+    line = make_line(plots=False, rejoin_grace_s=3.0)
     line.add_station("ok", slots=1, time_scale=TIME_SCALE, seed=1)
     dying = line.add_station("dies", slots=1, time_scale=TIME_SCALE, seed=2)
     # the station's process goes: its bus session closes in the middle of the grid

@@ -130,3 +130,19 @@ def test_the_default_bounds_are_four_runs_and_64_mib() -> None:
     assert drops == ["r0"]  # 60 MiB: kept
     r.add("b3", "samples", big)
     assert drops == ["r0", "b0"]  # 80 MiB > 64 MiB, though only four runs
+
+
+def test_the_listing_says_which_retained_runs_the_station_still_makes(client: Callable[[], zenoh.Session]) -> None:
+    keys = LineKeys("l")
+    pub = StationLink(client(), "l", "st1")
+    solver = client()
+    try:
+        pub.samples(_header("st1-now", 0), np.arange(2, dtype=np.int64), np.zeros((2, 9), dtype=np.int64))
+        pub.retention.add("st1-before", "events", b"{}")  # kept from before a restart: not this process's run
+        pub.event(RunAborted(run_id="st1-done", ended_at="2026-01-01T00:00:00Z", reason="test"))
+        [listing] = [RetainedRuns.model_validate_json(r.ok.payload.to_bytes())
+                     for r in solver.get(keys.all_station_runs, timeout=10) if r.ok is not None]
+        assert [(x.run_id, x.complete, x.running) for x in listing.runs] == [
+            ("st1-now", False, True), ("st1-before", False, False), ("st1-done", True, False)]
+    finally:
+        pub.close()

@@ -8,6 +8,7 @@ import pytest
 from services.solver.assembler import RunAssembler, RunFailed, RunReady
 from services.solver.config import SolverConfig
 from shared.wire.messages import Pose, RunCompleted, RunStarted, Segment, SegmentKind, SlotInfo, SlotRange
+from shared.wire.results import RetainedRun, RetainedRuns
 from shared.wire.samples import SampleBlockHeader
 
 RATE = 256.0
@@ -163,3 +164,49 @@ def test_a_started_run_is_not_bounded_and_a_dropped_run_whose_start_comes_is_ass
     asm.on_event("st1", _started("early"))  # its start after all: it begins again, its blocks to come
     assert asm.has("st1", "early") and not asm.finished("st1", "early")
     assert _held_bytes(asm) == 8 * 44 * 100
+
+
+def _clock(monkeypatch: pytest.MonkeyPatch) -> list[float]:
+    now = [1000.0]
+    monkeypatch.setattr("services.solver.assembler.time.monotonic", lambda: now[0])
+    return now
+
+
+def test_a_station_back_within_the_rejoin_grace_keeps_its_run_and_one_still_gone_after_it_loses_it(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    now = _clock(monkeypatch)
+    asm = RunAssembler(SolverConfig(rejoin_grace_s=30.0, grace_s=5.0))
+    asm.on_event("st1", _started("r1"))
+    assert asm.station_lost("st1") == ["r1"]  # a router restart: every token goes for a moment
+    now[0] += 20.0
+    assert asm.poll() == []  # longer than grace_s: the rejoin grace is what a gone station has
+    assert asm.station_back("st1") == ["r1"]
+    now[0] += 60.0
+    assert asm.poll() == [] and asm.in_progress() == ["r1"]  # back: the mark is cleared
+    asm.on_event("st1", _segments("r1", 1 / RATE)[0])
+    asm.station_lost("st1")
+    now[0] += 31.0
+    (failed,) = asm.poll()
+    assert isinstance(failed, RunFailed) and not failed.aborted
+    assert "left the bus during run r1 and has not come back within rejoin_grace_s = 30 s" in failed.reason
+
+
+def _listing(**runs: dict[str, object]) -> RetainedRuns:
+    return RetainedRuns(station="st1", runs=[RetainedRun(run_id=rid, complete=False, messages=3, size_bytes=10,
+                                                         **fields) for rid, fields in runs.items()])  # type: ignore[arg-type]
+
+
+def test_a_station_back_on_the_bus_says_by_its_retained_runs_which_of_its_runs_go_on() -> None:
+    asm = RunAssembler()
+    for rid in ("gone", "cut", "live", "old"):
+        asm.on_event("st1", _started(rid))
+    assert asm.judge_listing(_listing()) == []  # not seen leaving: a listing without its runs is no verdict
+    asm.station_lost("st1")
+    asm.station_back("st1")
+    asm.on_event("st1", _started("new"))  # a run begun after it came back is not judged by an older listing
+    failed = asm.judge_listing(_listing(cut={"running": False}, live={"running": True}, old={}))
+    reasons = {f.run_id: f.reason for f in failed if isinstance(f, RunFailed)}
+    assert set(reasons) == {"gone", "cut"}
+    assert "came back on the bus without run gone in its retention: it restarted" in reasons["gone"]
+    assert "does not go on with run cut" in reasons["cut"] and "keeps the 3 messages" in reasons["cut"]
+    assert asm.in_progress() == ["live", "new", "old"]  # running, or a station that does not say
