@@ -95,12 +95,12 @@ class InProcessLine:
     """Router, results service, solver and simulated stations in this process (see the module's text).
     ``serve``: the stations wait for start commands on the bus instead of ``run_all``; ``endpoint``: the
     router's (default: a free loopback port); ``fitter_for``: makes the solver's fitter for the line's fit
-    settings, on solvers built before (default: the solver builds its own)."""
+    settings, on solvers built before (default: the solver builds its own); ``solver``: the solver's other
+    settings (its line and fit are the line's)."""
 
     def __init__(self, out: Path, line: str = "demo", fit: FitSettings | None = None, plots: bool = True,
-                 results: bool = True, batch_window_s: float = 0.5, grace_s: float = 3.0,
-                 rejoin_grace_s: float = 30.0, serve: bool = False, endpoint: str | None = None,
-                 fitter_for: Callable[[FitSettings], BatchFitter] | None = None) -> None:
+                 results: bool = True, solver: SolverConfig | None = None, serve: bool = False,
+                 endpoint: str | None = None, fitter_for: Callable[[FitSettings], BatchFitter] | None = None) -> None:
         self.line = line
         self.serve = serve
         #: Serve mode: each station's command handler (its ``outcomes`` queue holds the finished runs).
@@ -118,9 +118,9 @@ class InProcessLine:
         self.results: ResultsService | None = None
         if results:
             self.start_results()
-        self.solver = SolverService(self.session(), SolverConfig(
-            line=line, fit=self.fit, batch_window_s=batch_window_s, grace_s=grace_s, rejoin_grace_s=rejoin_grace_s),
-            fitter_for(self.fit) if fitter_for is not None else None)
+        settings = solver or SolverConfig(batch_window_s=0.5, grace_s=3.0)
+        self.solver = SolverService(self.session(), settings.model_copy(update={"line": line, "fit": self.fit}),
+                                    fitter_for(self.fit) if fitter_for is not None else None)
         self.monitor = LineMonitor()
         mon = self.session()
         self._subs = [mon.declare_subscriber(self.keys.all_stations("state"), self.monitor.on_state),

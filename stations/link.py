@@ -13,8 +13,9 @@ from contextlib import suppress
 
 import numpy as np
 import zenoh
+from pydantic import ValidationError
 
-from shared.errors import BusError
+from shared.errors import BusError, DataError
 from shared.wire.keys import LineKeys
 from shared.wire.messages import (
     ENCODING_JSON,
@@ -25,9 +26,9 @@ from shared.wire.messages import (
     RunVerified,
     Segment,
 )
-from shared.wire.results import RetainedRuns, RetentionNotice, RunReport
+from shared.wire.results import RetainedRuns, RetentionNotice, RunReport, RunSelection
 from shared.wire.samples import ENCODING as SAMPLES_ENCODING
-from shared.wire.samples import SampleBlockHeader, encode_block
+from shared.wire.samples import SampleBlockHeader, block_header, encode_block
 from stations.retention import MessageKind, RetentionConfig, RunRetention
 
 log = logging.getLogger("linecal.station")
@@ -36,6 +37,22 @@ log = logging.getLogger("linecal.station")
 QUERY_QUEUE = 16
 #: Run ids this process published, remembered (far more than a retention holds).
 OWN_RUNS_KEPT = 1024
+
+
+def _wanted(selection: RunSelection, kind: MessageKind, payload: bytes) -> bool:
+    """Whether a retained message is in the part of the run a solver asked for."""
+    if kind == "samples":
+        try:
+            header, _ = block_header(payload)
+        except DataError:
+            return True  # not ours to judge here: the solver's intake says what is wrong with it
+        return selection.wants_block(header.slot, header.block)
+    if selection.held_segments:
+        with suppress(ValueError):
+            doc = json.loads(payload)
+            if isinstance(doc, dict) and doc.get("type") == "segment" and isinstance(doc.get("index"), int):
+                return selection.wants_segment(doc["index"])
+    return True
 
 
 class StationLink:
@@ -140,11 +157,26 @@ class StationLink:
             query.reply_err(f"station {self.station} retains no run {run_id!r} (filed, dropped or never run); "
                             f"`{base}` lists the runs it retains".encode())
             return
+        asked = query.payload.to_bytes() if query.payload is not None else b""
+        try:
+            wanted = RunSelection.model_validate_json(asked) if asked else None
+        except ValidationError as exc:
+            query.reply_err(f"station {self.station}: the query's selection of run {run_id} is not a RunSelection "
+                            f"({exc.errors()[0]['msg']}); send none for the whole run".encode())
+            return
+        places = [i for i, (kind, payload) in enumerate(messages) if wanted is None or _wanted(wanted, kind, payload)]
+        if not places:
+            query.reply_err(f"station {self.station} retains nothing of run {run_id} beyond what the query holds "
+                            f"({len(messages)} messages retained)".encode())
+            return
         reply_key = self.keys.station_run(self.station, run_id)
         n = len(messages)
-        for i, (kind, payload) in enumerate(messages):
-            # the attachment says where the message goes and its place: the querier restores the order
-            query.reply(reply_key, payload, attachment=json.dumps({"i": i, "n": n, "kind": kind}).encode(),
+        for i in places:
+            kind, payload = messages[i]
+            # the attachment says where the message goes, its place in the run and how many are sent: the
+            # querier restores the order and knows when it has them all
+            query.reply(reply_key, payload, attachment=json.dumps({"i": i, "n": n, "kind": kind,
+                                                                   "sent": len(places)}).encode(),
                         encoding=zenoh.Encoding(SAMPLES_ENCODING if kind == "samples" else ENCODING_JSON))
 
     def solver_present(self, timeout_s: float = 2.0) -> bool:

@@ -2,17 +2,20 @@
 its final report (``stations.retention``). The adopter asks every station for the runs it retains (at start,
 when a solver leaves or a station comes back, and every ``adopt_interval_s``); it fetches the ones this
 solver owns and knows nothing of and replays them into the intake, the routine not running again, and sends
-again a final report that a station missed."""
+again a final report that a station missed. It also sends the assembler's asks for the parts a run lacks
+(``Repair``: exactly the missing segments and blocks) and hands the answers back."""
 
 from __future__ import annotations
 
 import logging
+import queue
 import threading
 import time
 from collections.abc import Callable
 
 import zenoh
 
+from services.solver.assembler import Repair
 from services.solver.config import SolverConfig
 from services.solver.counters import Counters
 from services.solver.intake import StationIntake
@@ -41,33 +44,60 @@ class Adopter:
         self.intake: StationIntake | None = None
         self._retrieval: RunRetrieval | None = None
         #: Set to sweep the stations at once (a solver left, a station came back, a run taken up midway).
-        self.sweep = threading.Event()
+        self._sweep = threading.Event()
+        #: Asks for the parts runs lack (from the assembler), sent before any sweep.
+        self._repairs: queue.SimpleQueue[Repair] = queue.SimpleQueue()
+        self._wake = threading.Event()
         self._closing = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="solver adopt", daemon=True)
 
     def start(self, intake: StationIntake) -> None:
         self.intake = intake
         self._retrieval = RunRetrieval(self._session, self.keys, self.config.fetch_timeout_s, intake.rejected)
-        self.sweep.set()
+        self.request_sweep()
         self._thread.start()
+
+    def request_sweep(self) -> None:
+        """Sweep the stations as soon as the adopter can (from any thread)."""
+        self._sweep.set()
+        self._wake.set()
+
+    def repair(self, repair: Repair) -> None:
+        """Ask a run's station for the parts the run lacks (from the intake's thread: only queued)."""
+        self._repairs.put(repair)
+        self._wake.set()
 
     def _loop(self) -> None:
         last = 0.0
         while not self._closing.is_set():
-            wanted = self.sweep.wait(1.0)
+            self._wake.wait(1.0)
+            self._wake.clear()
             if self._closing.is_set():
                 return
             if reason := self._alive():
                 self._die(reason)
                 return
-            if not wanted and time.monotonic() - last < self.config.adopt_interval_s:
+            self._send_repairs()
+            if not self._sweep.is_set() and time.monotonic() - last < self.config.adopt_interval_s:
                 continue
-            self.sweep.clear()
+            self._sweep.clear()
             last = time.monotonic()
             try:
                 self.adopt()
             except Exception:  # a bad answer must not end the sweeps; the next one tries again
                 log.exception("asking the stations for their retained runs failed")
+
+    def _send_repairs(self) -> None:
+        assert self._retrieval is not None and self.intake is not None
+        while not self._closing.is_set():
+            try:
+                repair = self._repairs.get_nowait()
+            except queue.Empty:
+                return
+            got = self._retrieval.fetch(repair.station, repair.run_id, repair.held)
+            answered = got.messages is not None or got.answered
+            self._counters.count("repairs_answered" if answered else "repairs_unanswered")
+            self.intake.repaired(repair, got)
 
     def adopt(self) -> int:
         """Ask every station for the runs it retains; fetch and fit the ones this solver owns and knows
@@ -116,6 +146,6 @@ class Adopter:
 
     def close(self) -> None:
         self._closing.set()
-        self.sweep.set()
+        self._wake.set()
         if self._thread.is_alive():
             self._thread.join(timeout=self.config.fetch_timeout_s + 5)

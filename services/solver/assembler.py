@@ -2,8 +2,10 @@
 
 A run becomes datasets (``services.solver.run_datasets``) only when it is complete: its ``RunCompleted``
 arrived, every segment the routine announced was received and every sample block of every slot is there
-(block numbers 0..n-1, in any order, duplicates ignored). Lost blocks are waited for a grace period, then
-the run is failed with the missing block numbers; an incomplete run is never fitted.
+(block numbers 0..n-1, in any order, duplicates ignored); an incomplete run is never fitted. What a run
+still lacks ``grace_s`` after its end (lost on the way: a router restart, blocks dropped) is asked of its
+station's retention, exactly those segments and blocks (``services.solver.run_parts``); a run fails, naming
+them, only when the station answers without them or does not answer within ``repair_timeout_s``.
 
 A station that leaves the bus (its token gone) keeps its runs for ``rejoin_grace_s``: a router restart or a
 network hiccup is not a crash. Back within it, its runs go on; still gone after it, they are failed. A
@@ -20,15 +22,16 @@ from __future__ import annotations
 import logging
 import time
 from collections import OrderedDict
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from services.solver.config import SolverConfig
-from services.solver.run_datasets import Block, unit_dataset
+from services.solver.run_datasets import unit_dataset
+from services.solver.run_parts import RunParts
 from shared.unit_dataset import UnitDataset
 from shared.wire.messages import RunAborted, RunCompleted, RunStarted, RunVerified, Segment
-from shared.wire.results import RetainedRuns
+from shared.wire.results import RetainedRuns, RunSelection
 from shared.wire.samples import SampleBlockHeader
 
 log = logging.getLogger("linecal.solver")
@@ -55,21 +58,13 @@ class RunFailed:
 Outcome = RunReady | RunFailed
 
 
-@dataclass
-class _Run:
+@dataclass(frozen=True)
+class Repair:
+    """An ask for the parts a run lacks, to its station's retention: every part but those ``held``."""
+
     station: str
-    started: RunStarted | None = None
-    segments: dict[int, Segment] = field(default_factory=dict)
-    blocks: dict[int, dict[int, Block]] = field(default_factory=dict)
-    completed: RunCompleted | None = None
-    completed_at: float = 0.0
-    #: Since when its station is off the bus (None while it is on it).
-    lost_at: float | None = None
-    #: Its station left the bus and came back while the run was assembled here.
-    rejoined: bool = False
-    last_seen: float = field(default_factory=time.monotonic)
-    #: Bytes of the sample blocks held for it.
-    size_bytes: int = 0
+    run_id: str
+    held: RunSelection
 
 
 #: Run ids remembered after a run ended, so late messages of it are recognised (bounded: oldest forgotten).
@@ -80,10 +75,11 @@ class RunAssembler:
     def __init__(self, config: SolverConfig | None = None) -> None:
         self.config = config or SolverConfig()
         # Runs are keyed by station and run id: one station's messages never touch another's run.
-        self._runs: dict[tuple[str, str], _Run] = {}
+        self._runs: dict[tuple[str, str], RunParts] = {}
         self._finished: OrderedDict[tuple[str, str], None] = OrderedDict()
         #: Bytes of the blocks held for runs whose start has not come.
         self._unstarted_bytes = 0
+        self._repairs: list[Repair] = []
         self.counters = {"blocks": 0, "duplicate_blocks": 0, "late_blocks": 0, "runs_ready": 0, "runs_failed": 0,
                          "unstarted_blocks_dropped": 0}
 
@@ -101,14 +97,14 @@ class RunAssembler:
     def knows(self, station: str, run_id: str) -> bool:
         return self.has(station, run_id) or self.finished(station, run_id)
 
-    def _run(self, station: str, run_id: str) -> _Run | None:
+    def _run(self, station: str, run_id: str) -> RunParts | None:
         if (station, run_id) in self._finished:
             return None
-        run = self._runs.setdefault((station, run_id), _Run(station))
+        run = self._runs.setdefault((station, run_id), RunParts(station))
         run.last_seen = time.monotonic()
         return run
 
-    def _pop(self, key: tuple[str, str]) -> _Run:
+    def _pop(self, key: tuple[str, str]) -> RunParts:
         run = self._runs.pop(key)
         if run.started is None:
             self._unstarted_bytes -= run.size_bytes
@@ -171,8 +167,9 @@ class RunAssembler:
         elif isinstance(event, Segment):
             run.segments[event.index] = event
         elif isinstance(event, RunCompleted):
+            if run.completed is None:  # a replay brings it again: its grace runs from the first
+                run.completed_at = time.monotonic()
             run.completed = event
-            run.completed_at = time.monotonic()
         else:
             return [self._fail((station, event.run_id), f"the station aborted the run: {event.reason}", aborted=True)]
         return self._try_finish((station, event.run_id))
@@ -199,8 +196,10 @@ class RunAssembler:
         return back
 
     def judge_listing(self, listing: RetainedRuns) -> list[Outcome]:
-        """A station's retained runs against its runs here: a run it does not go on with is failed now."""
+        """A station's retained runs against its runs here: a run it does not go on with is failed now; one of
+        which it retains more than came here (lost on the way: its end, segments, blocks) is asked for the rest."""
         retained = {r.run_id: r for r in listing.runs}
+        now = time.monotonic()
         out: list[Outcome] = []
         for key, run in list(self._runs.items()):
             if run.station != listing.station:
@@ -214,63 +213,84 @@ class RunAssembler:
                 out.append(self._fail(key, f"station {run.station} does not go on with run {key[1]} (it restarted "
                                            f"during the run and keeps the {kept.messages} messages published before); "
                                            "the run is incomplete and nothing is fitted for it. Run the units again."))
+            elif kept is not None and run.lost_at is None and (kept.complete or kept.messages > run.received()):
+                self._ask(key, run, now)  # the station retains more of it than came here: ask for the rest
         return out
 
     def poll(self) -> list[Outcome]:
-        """Fail runs whose missing blocks did not come in time, whose station is gone past the rejoin grace,
-        or that went silent."""
+        """Ask the stations for what their ended runs lack (``take_repairs``); fail the runs whose parts did
+        not come in time, whose station is gone past the rejoin grace, or that went silent."""
         now = time.monotonic()
+        cfg = self.config
         out: list[Outcome] = []
         for key, run in list(self._runs.items()):
             rid = key[1]
-            if run.completed is not None and now - run.completed_at > self.config.grace_s:
-                out.append(self._fail(key, self._missing(run) or "the run's events are incomplete"))
-            elif run.lost_at is not None and now - run.lost_at > (rejoin_s := self.config.rejoin_grace_s):
+            if run.lost_at is not None and now - run.lost_at > cfg.rejoin_grace_s:
                 out.append(self._fail(key, f"station {run.station} left the bus during run {rid} and has not come "
-                                           f"back within rejoin_grace_s = {rejoin_s:g} s (crashed, or its network is "
-                                           "down); nothing is fitted for it. Run the units again."))
-            elif now - run.last_seen > (idle_s := self.config.idle_timeout_s):
+                                           f"back within rejoin_grace_s = {cfg.rejoin_grace_s:g} s (crashed, or its "
+                                           "network is down); nothing is fitted for it. Run the units again."))
+            elif run.completed is not None and run.repair_since is not None \
+                    and now - run.repair_since > cfg.repair_timeout_s:
+                out.append(self._fail(key, f"{run.missing()}; station {run.station} did not send them within "
+                                           f"repair_timeout_s = {cfg.repair_timeout_s:g} s of being asked; nothing is "
+                                           "fitted for the run. Run the units again."))
+            elif run.completed is not None and now - run.completed_at > cfg.grace_s:
+                self._ask(key, run, now)  # what is still missing after the grace is not on its way: ask for it
+            elif now - run.last_seen > cfg.idle_timeout_s:
                 out.append(self._fail(key, f"nothing was received for run {rid} of station {run.station} for "
-                                           f"{idle_s:g} s while the station stayed on the bus (hung or its messages "
-                                           "are lost); nothing is fitted for it. Run the units again."))
+                                           f"{cfg.idle_timeout_s:g} s while the station stayed on the bus (hung or "
+                                           "its messages are lost); nothing is fitted for it. Run the units again."))
         return out
+
+    def _ask(self, key: tuple[str, str], run: RunParts, now: float) -> None:
+        """Ask the run's station for what the run lacks, unless an ask is out, its station is off the bus, or
+        it was asked less than ``grace_s`` ago."""
+        if run.repair_out or run.lost_at is not None or now - run.repair_asked_at < self.config.grace_s:
+            return
+        if run.repair_since is None:
+            run.repair_since = now
+        run.repair_out = True
+        run.repair_asked_at = now
+        self._repairs.append(Repair(run.station, key[1], run.held()))
+
+    def take_repairs(self) -> list[Repair]:
+        """The asks for missing parts made since the last call, for the adopter to send."""
+        out, self._repairs = self._repairs, []
+        return out
+
+    def repair_answered(self, station: str, run_id: str, answered: bool, reason: str = "") -> list[Outcome]:
+        """The station's answer to an ask, after its messages were taken in. ``answered``: it sent what it
+        retains of the run (or said it retains none: ``reason``); an ended run fails if it still lacks parts
+        then. Not answered: it is asked again (an ended run until ``repair_timeout_s``)."""
+        key = (station, run_id)
+        run = self._runs.get(key)
+        if run is None:  # completed by the answer, or ended otherwise
+            return []
+        run.repair_out = False
+        if run.completed is None:  # still on its way (asked for what a blip lost): the rest comes as it is sent
+            run.repair_since = None
+            return []
+        if not answered or not (missing := run.missing()):
+            return []
+        held = f" ({reason})" if reason else ""
+        return [self._fail(key, f"{missing}; station {station}'s retention does not hold them{held}; nothing is "
+                                "fitted for the run. Run the units again.")]
 
     def _fail(self, key: tuple[str, str], reason: str, aborted: bool = False) -> RunFailed:
         run = self._pop(key)
         self._finish(key)
         run_id = key[1]
         self.counters["runs_failed"] += 1
-        serials = [s.unit_serial for s in run.started.slots] if run.started else []
-        return RunFailed(run.station, run_id, serials, reason, aborted)
-
-    def _missing(self, run: _Run) -> str:
-        if run.started is None or run.completed is None:
-            return "the run's start or end event was not received"
-        problems = []
-        expected = run.started.segments_expected
-        if run.completed.segments != expected:
-            problems.append(f"the station measured {run.completed.segments} of {expected} segments")
-        got = sorted(run.segments)
-        if got != list(range(run.completed.segments)):
-            lost = sorted(set(range(run.completed.segments)) - set(got))
-            problems.append(f"segment event(s) {lost[:10]} were not received")
-        for slot, n in run.completed.blocks.items():
-            have = run.blocks.get(int(slot), {})
-            lost = sorted(set(range(n)) - set(have))
-            if lost:
-                problems.append(f"slot {slot}: {len(lost)} of {n} sample blocks lost ({lost[:10]})")
-        return "; ".join(problems)
+        return RunFailed(run.station, run_id, run.serials(), reason, aborted)
 
     def _try_finish(self, key: tuple[str, str]) -> list[Outcome]:
         run = self._runs[key]
         if run.started is None or run.completed is None:
             return []
-        missing = self._missing(run)
+        missing = run.missing()
         if missing:
             # segments the station never measured will not come: fail now; lost blocks may still arrive
-            if run.completed.segments != run.started.segments_expected:
-                return [self._fail(key, missing)]
-            return []
+            return [self._fail(key, missing)] if run.measured_short() else []
         datasets = [unit_dataset(run.started, run.segments, run.blocks.get(slot.slot, {}), slot.slot)
                     for slot in run.started.slots]
         self._pop(key)

@@ -19,8 +19,12 @@ class SolverConfig(Frozen):
     #: A batch closes when this many units are waiting, or this long after its first unit arrived.
     batch_units: int = Field(default=64, ge=1)
     batch_window_s: float = Field(default=0.5, ge=0)
-    #: How long a completed run may wait for lost sample blocks before it is failed.
+    #: How long a completed run waits for sample blocks and segments still on their way before its station
+    #: is asked for what it lacks (and how long between two asks).
     grace_s: float = Field(default=5.0, gt=0)
+    #: How long a station may take to send the blocks and segments a run lacks once asked; then the run
+    #: fails naming them.
+    repair_timeout_s: float = Field(default=60.0, gt=0)
     #: A station that leaves the bus keeps its runs this long: back within it (a router restart, a network
     #: hiccup), they go on and what they missed is fetched from its retention; still gone, they are failed.
     rejoin_grace_s: float = Field(default=30.0, gt=0)

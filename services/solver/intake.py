@@ -21,9 +21,10 @@ from collections.abc import Callable
 import zenoh
 from pydantic import ValidationError
 
-from services.solver.assembler import Outcome, RunAssembler
+from services.solver.assembler import Outcome, Repair, RunAssembler
 from services.solver.config import SolverConfig
 from services.solver.presence import StationPresence
+from services.solver.retrieval import Fetched
 from shared.errors import DataError
 from shared.wire.keys import LineKeys, station_of
 from shared.wire.messages import EVENT, RunStarted, RunVerified
@@ -45,7 +46,8 @@ class StationIntake:
                  on_station: Callable[[str, bool], None] | None = None,
                  on_partial: Callable[[str, str], None] | None = None,
                  on_verified: Callable[[str, RunVerified, bool], None] | None = None,
-                 presence: StationPresence | None = None) -> None:
+                 presence: StationPresence | None = None,
+                 on_repair: Callable[[Repair], None] | None = None) -> None:
         self.keys = LineKeys(config.line)
         self.config = config
         self.assembler = RunAssembler(config)
@@ -59,6 +61,7 @@ class StationIntake:
         self._on_station = on_station
         self._on_partial = on_partial
         self._on_verified = on_verified
+        self._on_repair = on_repair
         #: Runs taken up here after their start (their owner went): the rest is fetched from the station.
         self.partial: OrderedDict[tuple[str, str], None] = OrderedDict()
         self._queue: queue.Queue[object] = queue.Queue(maxsize=QUEUE_MAX)
@@ -84,6 +87,15 @@ class StationIntake:
         intake stayed full for ``timeout_s`` (the caller fetches again later)."""
         try:
             self._queue.put(("replay", station, messages), timeout=timeout_s)
+        except queue.Full:
+            return False
+        return True
+
+    def repaired(self, repair: Repair, got: Fetched, timeout_s: float = 30.0) -> bool:
+        """The station's answer to an ask for what a run lacks (``Repair``): its messages are taken in, then
+        the run is judged; False if the intake stayed full for ``timeout_s`` (the run is asked for again)."""
+        try:
+            self._queue.put(("repaired", repair, got), timeout=timeout_s)
         except queue.Full:
             return False
         return True
@@ -125,6 +137,8 @@ class StationIntake:
                 outcomes = self._replayed(item[1], item[2])
             elif isinstance(item, tuple) and item[0] == "listing":
                 outcomes = self.assembler.judge_listing(item[1])
+            elif isinstance(item, tuple) and item[0] == "repaired":
+                outcomes = self._repaired(item[1], item[2])
             elif isinstance(item, tuple):
                 try:
                     outcomes = self._handle(*item)
@@ -132,6 +146,11 @@ class StationIntake:
                     log.exception("handling a message on %s failed; it is dropped", item[1].key_expr)
                     self.rejected["internal"] += 1
             outcomes += self.assembler.poll()
+            for repair in self.assembler.take_repairs():
+                if self._on_repair is not None:
+                    self._on_repair(repair)
+                else:  # nobody to ask: the run waits for its repair timeout
+                    self.assembler.repair_answered(repair.station, repair.run_id, False)
             with self._handled:
                 self._handled.notify_all()
             for outcome in outcomes:
@@ -156,6 +175,14 @@ class StationIntake:
                 log.exception("handling a message of a run fetched from station %s failed; it is dropped", station)
                 self.rejected["internal"] += 1
         return outcomes
+
+    def _repaired(self, repair: Repair, got: Fetched) -> list[Outcome]:
+        outcomes = self._replayed(repair.station, got.messages) if got.messages is not None else []
+        if got.messages is not None:
+            log.info("run %s of station %s: its station sent %d message(s) for what the run lacked",
+                     repair.run_id, repair.station, len(got.messages))
+        answered = got.messages is not None or got.answered
+        return outcomes + self.assembler.repair_answered(repair.station, repair.run_id, answered, got.reason)
 
     def _handle(self, kind: str, sample: zenoh.Sample) -> list[Outcome]:
         key = str(sample.key_expr)

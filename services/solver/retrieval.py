@@ -14,7 +14,7 @@ import zenoh
 from pydantic import ValidationError
 
 from shared.wire.keys import LineKeys
-from shared.wire.results import RetainedRuns
+from shared.wire.results import RetainedRuns, RunSelection
 
 log = logging.getLogger("linecal.solver")
 
@@ -32,8 +32,10 @@ class Fetched:
     answered: bool = False
 
 
-def _place(attachment: zenoh.ZBytes | None) -> tuple[int, int, str] | None:
-    """A replayed message's place in its run (index, count, key) from its attachment; None if it has none."""
+def _place(attachment: zenoh.ZBytes | None) -> tuple[int, int, str, int] | None:
+    """A replayed message's place in its run from its attachment: its index, the run's message count, its
+    key and how many messages the answer holds (a part of the run, or all of it from a station that does
+    not say); None if it has no place."""
     if attachment is None:
         return None
     try:
@@ -42,9 +44,10 @@ def _place(attachment: zenoh.ZBytes | None) -> tuple[int, int, str] | None:
         return None
     if not isinstance(meta, dict):
         return None
-    i, n, kind = meta.get("i"), meta.get("n"), meta.get("kind")
-    if isinstance(i, int) and isinstance(n, int) and 0 <= i < n and kind in ("events", "samples"):
-        return i, n, kind
+    i, n, kind, sent = meta.get("i"), meta.get("n"), meta.get("kind"), meta.get("sent", meta.get("n"))
+    if isinstance(i, int) and isinstance(n, int) and isinstance(sent, int) and 0 <= i < n and 0 < sent <= n \
+            and kind in ("events", "samples"):
+        return i, n, kind, sent
     return None
 
 
@@ -69,13 +72,15 @@ class RunRetrieval:
                 log.warning("rejected a run listing on %s: %s", reply.ok.key_expr, exc.errors()[0]["msg"])
         return out
 
-    def fetch(self, station: str, run_id: str) -> Fetched:
-        """Every message of a retained run in the station's order, or why there are none."""
+    def fetch(self, station: str, run_id: str, selection: RunSelection | None = None) -> Fetched:
+        """Every message of a retained run in the station's order, or (``selection``) the part of it this
+        solver lacks; or why there are none."""
         got: dict[int, Message] = {}
         total: int | None = None
+        payload = selection.model_dump_json().encode() if selection is not None else None
         try:
             for reply in self._session.get(self._keys.station_run(station, run_id), timeout=self._timeout_s,
-                                           consolidation=zenoh.ConsolidationMode.NONE):
+                                           payload=payload, consolidation=zenoh.ConsolidationMode.NONE):
                 if reply.ok is None:
                     why = reply.err.payload.to_string() if reply.err is not None else "no answer"
                     log.warning("station %s did not replay run %s: %s", station, run_id, why)
@@ -87,7 +92,7 @@ class RunRetrieval:
                     log.warning("station %s replayed run %s with a message out of place (attachment %r); fetched "
                                 "again later", station, run_id, att.to_bytes()[:200] if att is not None else None)
                     return Fetched(None, "a replayed message without its place in the run", answered=True)
-                i, total, kind = place
+                i, _, kind, total = place
                 got[i] = (kind, reply.ok.payload.to_bytes())
         except zenoh.ZError as exc:
             log.warning("fetching run %s from station %s failed: %s", run_id, station, exc)
@@ -96,4 +101,4 @@ class RunRetrieval:
             log.warning("station %s replayed %d of %s messages of run %s; fetched again later", station, len(got),
                         total, run_id)
             return Fetched(None, f"{len(got)} of {total} messages replayed")
-        return Fetched([got[i] for i in range(total)])
+        return Fetched([got[i] for i in sorted(got)])

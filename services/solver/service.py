@@ -99,8 +99,9 @@ class SolverService:
         self.hold = VerificationHold(config, self.ledger, self.counters, self._announce, self._file, self.owns)
         self.intake = StationIntake(session, config, self._on_outcome, accept=self.owns,
                                     on_fatal=self._die, on_station=self._on_station,
-                                    on_partial=lambda _st, _rid: self.adopter.sweep.set(),
-                                    on_verified=self.hold.on_verified, presence=self.presence)
+                                    on_partial=lambda _st, _rid: self.adopter.request_sweep(),
+                                    on_verified=self.hold.on_verified, presence=self.presence,
+                                    on_repair=self.adopter.repair)
         # announced last: a station that sees the token can rely on the subscriptions being there
         self._token = session.liveliness().declare_token(self.keys.solver_alive(config.worker))
         # then the runs the stations kept for a solver (after a restart: the ones this solver did not file)
@@ -121,7 +122,7 @@ class SolverService:
             if self.solvers.left(wid):
                 log.warning("solver %s left the line; its runs are taken over (live: %s)", wid,
                             ", ".join(sorted(self.solvers.snapshot())))
-                self.adopter.sweep.set()  # fetch the runs this solver owns now from the stations
+                self.adopter.request_sweep()  # fetch the runs this solver owns now from the stations
         elif self.solvers.joined(wid):
             log.info("solver %s joined the line; it owns its share of the runs from now on (live: %s)", wid,
                      ", ".join(sorted(self.solvers.snapshot())))
@@ -159,7 +160,7 @@ class SolverService:
 
     def _on_station(self, station: str, alive: bool) -> None:
         if alive:  # a station back on the bus may hold runs nobody filed
-            self.adopter.sweep.set()
+            self.adopter.request_sweep()
 
     def adopt(self) -> int:
         """Ask the stations for their retained runs now (``services.solver.adoption``); the runs fetched."""

@@ -3,6 +3,8 @@ about the runs it retains for re-delivery."""
 
 from __future__ import annotations
 
+from bisect import bisect_right
+from collections.abc import Iterable
 from typing import Literal
 
 from shared.frozen import Frozen
@@ -99,6 +101,44 @@ class RetainedRun(Frozen):
     #: The station is still making the run (its routine or verification runs now); False: it will not go on
     #: with it (it restarted, and kept the run from before); None: a station that does not say.
     running: bool | None = None
+
+
+def _spans(numbers: Iterable[int]) -> list[tuple[int, int]]:
+    """Sorted numbers as [first, end) spans: 0 1 2 5 6 -> (0, 3), (5, 7)."""
+    out: list[tuple[int, int]] = []
+    for n in sorted(set(numbers)):
+        if out and out[-1][1] == n:
+            out[-1] = (out[-1][0], n + 1)
+        else:
+            out.append((n, n + 1))
+    return out
+
+
+class RunSelection(Frozen):
+    """A solver's query payload on ``station/<sid>/runs/<run id>``: the part of a retained run it lacks. The
+    station replays every event of the run but the segments in ``held_segments``, and every sample block
+    not in ``held_blocks`` (none with ``events_only``). A query without a payload, or a station older than
+    this message, replays the whole run: the solver takes from it what it lacks."""
+
+    held_segments: list[int] = []
+    #: Per slot, the block numbers held, as [first, end) spans.
+    held_blocks: dict[int, list[tuple[int, int]]] = {}
+    events_only: bool = False
+
+    @classmethod
+    def holding(cls, segments: Iterable[int], blocks: dict[int, Iterable[int]]) -> RunSelection:
+        """What a solver holding these segments and (per slot) these block numbers lacks."""
+        return cls(held_segments=sorted(set(segments)), held_blocks={s: _spans(b) for s, b in blocks.items()})
+
+    def wants_segment(self, index: int) -> bool:
+        return index not in self.held_segments
+
+    def wants_block(self, slot: int, block: int) -> bool:
+        if self.events_only:
+            return False
+        spans = self.held_blocks.get(slot, [])
+        i = bisect_right(spans, (block, 2**63)) - 1
+        return not (i >= 0 and spans[i][0] <= block < spans[i][1])
 
 
 class RetainedRuns(Frozen):

@@ -47,9 +47,8 @@ def encode_block(header: SampleBlockHeader, seq: np.ndarray, data: np.ndarray) -
     ])
 
 
-def decode_block(payload: bytes) -> tuple[SampleBlockHeader, np.ndarray, np.ndarray]:
-    """Header, seq (count,) int64 and data (count, 9) int32 (as on the wire: a receiver that keeps blocks
-    keeps them at their size); DataError on anything malformed."""
+def block_header(payload: bytes) -> tuple[SampleBlockHeader, int]:
+    """A block's header, and where its arrays begin, without decoding them; DataError if malformed."""
     if len(payload) < _HEAD.size:
         raise DataError(f"sample block of {len(payload)} bytes is shorter than its {_HEAD.size}-byte prefix")
     magic, n_head = _HEAD.unpack_from(payload)
@@ -57,9 +56,15 @@ def decode_block(payload: bytes) -> tuple[SampleBlockHeader, np.ndarray, np.ndar
         raise DataError(f"sample block starts with {magic!r}, expected {MAGIC!r} (format v1)")
     end = _HEAD.size + n_head
     try:
-        header = SampleBlockHeader.model_validate_json(payload[_HEAD.size:end])
+        return SampleBlockHeader.model_validate_json(payload[_HEAD.size:end]), end
     except ValidationError as exc:
         raise DataError(f"sample block header is invalid: {exc.errors()[0]['msg']}") from exc
+
+
+def decode_block(payload: bytes) -> tuple[SampleBlockHeader, np.ndarray, np.ndarray]:
+    """Header, seq (count,) int64 and data (count, 9) int32 (as on the wire: a receiver that keeps blocks
+    keeps them at their size); DataError on anything malformed."""
+    header, end = block_header(payload)
     n = header.count
     expected = end + n * 8 + n * len(COLUMNS) * 4
     if len(payload) != expected:

@@ -1,11 +1,12 @@
 """Sample blocks dropped on the way: the router passes at most a few of one station's sample blocks a
 second to the solver (Zenoh's downsampling, egress), while another station runs untouched. The run with
-holes is filed complete (its missing blocks fetched from the station) or not filed with the reason; never
-filed from partial data, never silently lost."""
+holes is filed complete: the solver asks the station's retention for exactly the blocks it lacks (query
+replies are no puts: the downsampling does not touch them). Never filed from partial data."""
 
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Callable
 
 from shared.wire.keys import LineKeys
@@ -31,7 +32,7 @@ def test_sample_blocks_dropped_on_the_way(line: Line, record: Record) -> None:
     line.router = line._start(Proc("router", "--config", str(router_file), name="router"))
     line.router.wait_for("router ready")
     line.start_results(wait=False)
-    line.start_solver()
+    solver = line.start_solver()
     assert line.results is not None
     line.results.wait_for("results service ready")
     holed = line.station("sim-01", 1)
@@ -39,11 +40,8 @@ def test_sample_blocks_dropped_on_the_way(line: Line, record: Record) -> None:
     codes = line.wait_stations()
     line.close()
     outcome = record(line.account("sample blocks dropped on the way (router downsampling)", others=["sim-02"],
-                                  note="the run with holes is not filed; the station and the solver name the "
-                                       "lost blocks"))
-    assert codes["sim-02"] == 0, "\n".join(other.lines[-20:])
-    assert outcome.meets_target and outcome.expected == 2, outcome
-    assert outcome.filed + outcome.aborted == 2, outcome
-    if outcome.filed == 1:  # not filed: the reason names the lost blocks
-        assert codes["sim-01"] == 1 and any("sample blocks lost" in p for p in outcome.problems), outcome
-    assert holed.p.returncode is not None
+                                  note="the blocks the router dropped are fetched from the station's retention"))
+    assert codes == {"sim-01": 0, "sim-02": 0}, "\n".join(holed.lines[-20:] + other.lines[-20:])
+    assert outcome.meets_target and outcome.expected == outcome.filed == 2, outcome
+    assert any(re.search(r"run sim-01-\S+ of station sim-01: its station sent \d+ message", ln)
+               for ln in solver.lines), "the holes were not asked of the station"

@@ -113,7 +113,7 @@ def test_the_router_killed_mid_run_and_restarted(line: Line, record: Record) -> 
     codes = line.wait_stations()
     line.close()
     outcome = record(line.account("router killed", others=[],
-                                  note="sample blocks sent while it was down are gone: those runs are not fitted"))
+                                  note="what the stations sent while it was down is fetched from their retention"))
     _check(outcome)
-    assert outcome.expected == 2 and outcome.filed + outcome.aborted == 2
-    assert all(code in (0, 1) for code in codes.values()), codes
+    assert outcome.expected == outcome.filed == 2, outcome
+    assert codes == {"sim-01": 0, "sim-02": 0}, codes

@@ -8,6 +8,7 @@ from typing import Any
 
 import zenoh
 
+from services.solver.config import SolverConfig
 from shared.records import Verdict
 from shared.wire.keys import LineKeys
 from shared.wire.results import StoreAck, StoreRequest
@@ -39,7 +40,7 @@ def test_several_stations_through_one_router(make_line: Callable[..., Any]) -> N
 
 
 def test_a_station_that_dies_mid_run(make_line: Callable[..., Any]) -> None:
-    line = make_line(plots=False, rejoin_grace_s=3.0)
+    line = make_line(plots=False, solver=SolverConfig(grace_s=3.0, rejoin_grace_s=3.0))
     line.add_station("ok", slots=1, time_scale=TIME_SCALE, seed=1)
     dying = line.add_station("dies", slots=1, time_scale=TIME_SCALE, seed=2)
     # the station's process goes: its bus session closes in the middle of the grid

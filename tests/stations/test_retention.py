@@ -12,8 +12,8 @@ import zenoh
 
 from shared.records import Verdict
 from shared.wire.keys import LineKeys
-from shared.wire.messages import RunAborted, RunCompleted
-from shared.wire.results import RetainedRuns, RetentionNotice, RunReport, UnitReport
+from shared.wire.messages import Pose, RunAborted, RunCompleted, Segment, SegmentKind
+from shared.wire.results import RetainedRuns, RetentionNotice, RunReport, RunSelection, UnitReport
 from shared.wire.samples import SampleBlockHeader, decode_block
 from stations.link import StationLink
 from stations.retention import RetentionConfig, RunRetention
@@ -144,5 +144,43 @@ def test_the_listing_says_which_retained_runs_the_station_still_makes(client: Ca
                      for r in solver.get(keys.all_station_runs, timeout=10) if r.ok is not None]
         assert [(x.run_id, x.complete, x.running) for x in listing.runs] == [
             ("st1-now", False, True), ("st1-before", False, False), ("st1-done", True, False)]
+    finally:
+        pub.close()
+
+
+def _answers(session: zenoh.Session, key: str, payload: bytes | None) -> tuple[list[zenoh.Sample], list[str]]:
+    ok, err = [], []
+    for r in session.get(key, payload=payload, timeout=10, consolidation=zenoh.ConsolidationMode.NONE):
+        if r.ok is not None:
+            ok.append(r.ok)
+        elif r.err is not None:
+            err.append(r.err.payload.to_string())
+    return ok, err
+
+
+def test_a_station_answers_exactly_the_part_of_a_run_a_solver_lacks(client: Callable[[], zenoh.Session]) -> None:
+    keys = LineKeys("l")
+    pub = StationLink(client(), "l", "st1")
+    solver = client()
+    try:
+        seq = np.arange(2, dtype=np.int64)
+        for b in range(4):
+            pub.samples(_header("st1-a", b), seq + 2 * b, np.zeros((2, 9), dtype=np.int64))
+            pub.event(Segment(run_id="st1-a", index=b, step=0, kind=SegmentKind.STATIC, pose=Pose(), ranges=[]))
+        pub.event(RunCompleted(run_id="st1-a", ended_at="2026-01-01T00:00:00Z", segments=4, blocks={0: 4}))
+        lacking = RunSelection.holding(segments=[0, 1, 3], blocks={0: [0, 2, 3]})
+        ok, err = _answers(solver, keys.station_run("st1", "st1-a"), lacking.model_dump_json().encode())
+        places = [json.loads(r.attachment.to_bytes()) for r in ok if r.attachment is not None]
+        assert err == [] and [(p["i"], p["kind"]) for p in places] == [(2, "samples"), (5, "events"), (8, "events")]
+        assert {(p["n"], p["sent"]) for p in places} == {(9, 3)}
+        assert decode_block(ok[0].payload.to_bytes())[0].block == 1
+        assert json.loads(ok[1].payload.to_bytes())["index"] == 2
+        events = RunSelection(events_only=True, held_segments=[0, 1, 2, 3])
+        ok, _ = _answers(solver, keys.station_run("st1", "st1-a"), events.model_dump_json().encode())
+        assert [json.loads(r.payload.to_bytes())["type"] for r in ok] == ["run_completed"]
+        ok, err = _answers(solver, keys.station_run("st1", "st1-a"), b"[1, 2]")
+        assert ok == [] and "is not a RunSelection" in err[0]
+        ok, _ = _answers(solver, keys.station_run("st1", "st1-a"), None)  # no selection: the whole run
+        assert len(ok) == 9
     finally:
         pub.close()

@@ -192,8 +192,8 @@ def test_a_station_back_within_the_rejoin_grace_keeps_its_run_and_one_still_gone
 
 
 def _listing(**runs: dict[str, object]) -> RetainedRuns:
-    return RetainedRuns(station="st1", runs=[RetainedRun(run_id=rid, complete=False, messages=3, size_bytes=10,
-                                                         **fields) for rid, fields in runs.items()])  # type: ignore[arg-type]
+    return RetainedRuns(station="st1", runs=[RetainedRun.model_validate(
+        {"run_id": rid, "complete": False, "messages": 3, "size_bytes": 10, **fields}) for rid, fields in runs.items()])
 
 
 def test_a_station_back_on_the_bus_says_by_its_retained_runs_which_of_its_runs_go_on() -> None:
@@ -210,3 +210,76 @@ def test_a_station_back_on_the_bus_says_by_its_retained_runs_which_of_its_runs_g
     assert "came back on the bus without run gone in its retention: it restarted" in reasons["gone"]
     assert "does not go on with run cut" in reasons["cut"] and "keeps the 3 messages" in reasons["cut"]
     assert asm.in_progress() == ["live", "new", "old"]  # running, or a station that does not say
+
+
+def _run_with_holes(asm: RunAssembler, run_id: str = "r1") -> list[object]:
+    """The run of ``_feed`` cut in two blocks, the second lost on the way; its segment 2 lost too."""
+    segs = _segments(run_id, 1 / RATE)
+    out: list[object] = [*asm.on_event("st1", _started(run_id))]
+    for s in segs[:2] + segs[3:]:
+        out += asm.on_event("st1", s)
+    seq = np.arange(0, 1836, dtype=np.int64)
+    data = np.random.default_rng(3).integers(-50, 50, size=(len(seq), 9)).astype(np.int32)
+    head = SampleBlockHeader(station="st1", run_id=run_id, slot=0, unit_serial="U1", block=0, count=900,
+                             rate_hz=RATE, t0_s=0.0)
+    out += asm.on_block("st1", head, seq[:900], data[:900])
+    out += asm.on_event("st1", RunCompleted(run_id=run_id, ended_at="t", segments=4, blocks={0: 2}))
+    rest = (head.model_copy(update={"block": 1, "count": 936}), seq[900:], data[900:])
+    return [*out, rest, segs[2]]
+
+
+def test_what_a_run_lacks_after_the_grace_is_asked_of_its_station_and_its_answer_completes_it(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    now = _clock(monkeypatch)
+    asm = RunAssembler(SolverConfig(grace_s=5.0))
+    *early, rest, seg = _run_with_holes(asm)
+    assert early == [] and asm.poll() == [] and asm.take_repairs() == []  # within the grace: on their way
+    now[0] += 6.0
+    assert asm.poll() == []
+    (ask,) = asm.take_repairs()
+    assert (ask.station, ask.run_id) == ("st1", "r1")
+    assert ask.held.held_segments == [0, 1, 3] and ask.held.held_blocks == {0: [(0, 1)]}
+    assert not ask.held.wants_segment(0) and ask.held.wants_segment(2) and ask.held.wants_block(0, 1)
+    now[0] += 6.0
+    assert asm.poll() == [] and asm.take_repairs() == []  # one ask out at a time
+    assert asm.on_event("st1", seg) == []  # the station's answer, taken in
+    (ready,) = asm.on_block("st1", *rest)
+    assert isinstance(ready, RunReady) and ready.datasets[0].problems == {}
+    assert asm.repair_answered("st1", "r1", True) == []
+
+
+def test_a_run_fails_naming_what_its_station_does_not_hold_or_did_not_send_in_time(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    now = _clock(monkeypatch)
+    asm = RunAssembler(SolverConfig(grace_s=5.0, repair_timeout_s=60.0))
+    _run_with_holes(asm, "held-not")
+    _run_with_holes(asm, "silent")
+    now[0] += 6.0
+    asm.poll()
+    asks = {a.run_id for a in asm.take_repairs()}
+    assert asks == {"held-not", "silent"}
+    (failed,) = asm.repair_answered("st1", "held-not", True, "station st1 retains no run 'held-not'")
+    assert isinstance(failed, RunFailed)
+    assert failed.reason.startswith("segment event(s) [2] were not received; slot 0: 1 of 2 sample blocks lost ([1])")
+    assert "station st1's retention does not hold them (station st1 retains no run 'held-not')" in failed.reason
+    assert asm.repair_answered("st1", "silent", False) == []  # no answer: asked again after the grace
+    now[0] += 6.0
+    asm.poll()
+    assert [a.run_id for a in asm.take_repairs()] == ["silent"]
+    asm.repair_answered("st1", "silent", False)
+    now[0] += 55.0
+    (late,) = asm.poll()
+    assert isinstance(late, RunFailed) and "did not send them within repair_timeout_s = 60 s" in late.reason
+
+
+def test_a_run_of_which_its_station_retains_more_than_came_is_asked_for_the_rest() -> None:
+    asm = RunAssembler()
+    asm.on_event("st1", _started("r1"))
+    asm.on_event("st1", _segments("r1", 1 / RATE)[0])
+    assert asm.judge_listing(_listing(r1={"running": True, "messages": 2})) == []
+    assert asm.take_repairs() == []  # all it retains came
+    asm.judge_listing(_listing(r1={"running": True, "messages": 5}))  # its end lost in a blip, say
+    (ask,) = asm.take_repairs()
+    assert ask.held.held_segments == [0]
+    assert asm.repair_answered("st1", "r1", True) == []  # not ended here: the rest comes as it is sent
+    assert asm.in_progress() == ["r1"]
