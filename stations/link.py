@@ -105,6 +105,9 @@ class StationLink:
         if report.final:
             self.retention.release(report.run_id)
         with self._reported:
+            known = self._reports.get(report.run_id)
+            if known is not None and known.final and not report.final:
+                return  # a fitted report sent again (the station was away) after the final word came
             self._reports[report.run_id] = report
             while len(self._reports) > 64:  # only the latest runs are waited for
                 del self._reports[next(iter(self._reports))]

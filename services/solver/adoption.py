@@ -3,7 +3,9 @@ its final report (``stations.retention``). The adopter asks every station for th
 when a solver leaves or a station comes back, and every ``adopt_interval_s``); it fetches the ones this
 solver owns and knows nothing of and replays them into the intake, the routine not running again, and sends
 again a final report that a station missed. It also sends the assembler's asks for the parts a run lacks
-(``Repair``: exactly the missing segments and blocks) and hands the answers back."""
+(``Repair``: exactly the missing segments and blocks) and hands the answers back, and judges the runs held for
+their verification by what their station retains (``services.solver.verification_hold``): a verification
+the station retains is fetched, one that will not come ends the wait."""
 
 from __future__ import annotations
 
@@ -12,17 +14,21 @@ import queue
 import threading
 import time
 from collections.abc import Callable
+from contextlib import suppress
 
 import zenoh
+from pydantic import ValidationError
 
 from services.solver.assembler import Repair
 from services.solver.config import SolverConfig
 from services.solver.counters import Counters
 from services.solver.intake import StationIntake
-from services.solver.ledger import RunLedger, RunState
+from services.solver.ledger import RunKey, RunLedger, RunState
 from services.solver.retrieval import RunRetrieval
+from services.solver.verification_hold import VerificationHold
 from shared.wire.keys import LineKeys
-from shared.wire.results import RetainedRun, RunReport
+from shared.wire.messages import EVENT, RunAborted, RunVerified
+from shared.wire.results import RetainedRun, RetainedRuns, RunReport, RunSelection
 
 log = logging.getLogger("linecal.solver")
 
@@ -30,8 +36,9 @@ log = logging.getLogger("linecal.solver")
 class Adopter:
     def __init__(self, session: zenoh.Session, config: SolverConfig, ledger: RunLedger, counters: Counters,
                  owns: Callable[[str, str], bool], publish: Callable[[RunReport], None],
-                 alive: Callable[[], str], die: Callable[[str], None]) -> None:
-        """``alive``: why the solver cannot go on ("" while it can: its session and its batch thread)."""
+                 alive: Callable[[], str], die: Callable[[str], None], hold: VerificationHold) -> None:
+        """``alive``: why the solver cannot go on ("" while it can: its session and its batch thread);
+        ``hold``: the runs waiting for their verification, judged by their station's listing too."""
         self.config = config
         self.keys = LineKeys(config.line)
         self._session = session
@@ -41,6 +48,7 @@ class Adopter:
         self._publish = publish
         self._alive = alive
         self._die = die
+        self._hold = hold
         self.intake: StationIntake | None = None
         self._retrieval: RunRetrieval | None = None
         #: Set to sweep the stations at once (a solver left, a station came back, a run taken up midway).
@@ -107,6 +115,7 @@ class Adopter:
         fetched = 0
         for listing in self._retrieval.listings():
             self.intake.listed(listing)  # its runs being assembled here are judged by it
+            self._judge_held(listing)
             for run in listing.runs:
                 try:
                     fetched += self._adopt(listing.station, run)
@@ -115,6 +124,44 @@ class Adopter:
                     log.exception("adopting run %s of station %s failed; it is asked for again at the next sweep",
                                   run.run_id, listing.station)
         return fetched
+
+    def _judge_held(self, listing: RetainedRuns) -> None:
+        """The station's runs waiting here for their verification, against what it retains: a verification
+        it retains is fetched, one that will not come ends the wait, a station back after a blip is sent the
+        ``fitted`` report again."""
+        assert self._retrieval is not None
+        kept = {r.run_id: r for r in listing.runs}
+        for key in self._ledger.held_keys(listing.station):
+            try:
+                said = self._hold.judge(key, kept.get(key[1]))
+                if said.resend:
+                    self._hold.fitted_again(key)
+                elif said.end:
+                    self._hold.end(key, said.end)
+                elif said.fetch:
+                    self._fetch_verification(key)
+            except Exception:  # that run only: it is judged again at the next sweep
+                log.exception("judging held run %s of station %s by its listing failed", key[1], key[0])
+
+    def _fetch_verification(self, key: RunKey) -> None:
+        """A held run its station retains complete: its last word (the verification, or an abort) fetched."""
+        assert self._retrieval is not None
+        got = self._retrieval.fetch(*key, RunSelection(events_only=True))
+        if got.messages is None:
+            self._counters.count("fetches_failed")
+            return
+        for kind, payload in got.messages:
+            if kind != "events":
+                continue
+            with suppress(ValidationError):
+                event = EVENT.validate_json(payload)
+                if isinstance(event, RunVerified) and event.run_id == key[1]:
+                    self._hold.on_verified(key[0], event, True)
+                    return
+                if isinstance(event, RunAborted) and event.run_id == key[1]:
+                    self._hold.on_aborted(key[0], event)
+                    return
+        self._hold.end(key, f"station {key[0]} retains run {key[1]} complete without a verification")
 
     def _adopt(self, station: str, run: RetainedRun) -> int:
         """One retained run: its final report sent again, or fetched and replayed if this solver should have

@@ -273,8 +273,8 @@ class RunAssembler:
         if not answered or not (missing := run.missing()):
             return []
         held = f" ({reason})" if reason else ""
-        return [self._fail(key, f"{missing}; station {station}'s retention does not hold them{held}; nothing is "
-                                "fitted for the run. Run the units again.")]
+        return [self._fail(key, f"{missing}; station {station}'s retention does not hold what is missing{held}; "
+                                "nothing is fitted for the run. Run the units again.")]
 
     def _fail(self, key: tuple[str, str], reason: str, aborted: bool = False) -> RunFailed:
         run = self._pop(key)

@@ -7,7 +7,7 @@ import threading
 NAMES = ("runs_fitted", "runs_filed", "runs_failed", "units_fitted", "units_filed", "units_rejected", "units_failed",
          "batches", "batches_split", "runs_fetched", "fetches_failed", "reports_repeated", "runs_not_owned",
          "runs_verified", "verifications_timed_out", "verifications_early", "verifications_ignored",
-         "repairs_answered", "repairs_unanswered")
+         "repairs_answered", "repairs_unanswered", "verifications_ended", "fitted_reports_repeated")
 
 
 class Counters:

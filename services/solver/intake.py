@@ -6,7 +6,8 @@ stops the service. A run's messages fetched again from its station (``replay``) 
 Messages of a run this solver does not own (``accept``) are not assembled, unless it assembles the run
 already (ownership moved while it ran: the new owner fetches the run, see ``services.solver.ownership``).
 A ``RunVerified`` (the verification phase, after the fit) is no part of the run's data: it goes to
-``on_verified`` (with whether it was fetched again), never to the assembler.
+``on_verified`` (with whether it was fetched again), never to the assembler; so does a ``RunAborted`` of a
+run assembled already (``on_aborted``: it will not be verified).
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from services.solver.presence import StationPresence
 from services.solver.retrieval import Fetched
 from shared.errors import DataError
 from shared.wire.keys import LineKeys, station_of
-from shared.wire.messages import EVENT, RunStarted, RunVerified
+from shared.wire.messages import EVENT, RunAborted, RunStarted, RunVerified
 from shared.wire.results import RetainedRuns
 from shared.wire.samples import decode_block
 
@@ -46,6 +47,7 @@ class StationIntake:
                  on_station: Callable[[str, bool], None] | None = None,
                  on_partial: Callable[[str, str], None] | None = None,
                  on_verified: Callable[[str, RunVerified, bool], None] | None = None,
+                 on_aborted: Callable[[str, RunAborted], None] | None = None,
                  presence: StationPresence | None = None,
                  on_repair: Callable[[Repair], None] | None = None) -> None:
         self.keys = LineKeys(config.line)
@@ -61,6 +63,7 @@ class StationIntake:
         self._on_station = on_station
         self._on_partial = on_partial
         self._on_verified = on_verified
+        self._on_aborted = on_aborted
         self._on_repair = on_repair
         #: Runs taken up here after their start (their owner went): the rest is fetched from the station.
         self.partial: OrderedDict[tuple[str, str], None] = OrderedDict()
@@ -262,6 +265,13 @@ class StationIntake:
                     self._on_verified(station, event, replayed)
                 except Exception:  # a bug downstream must not stop the intake
                     log.exception("handling the verification of run %s of station %s failed", event.run_id, station)
+            return []
+        if isinstance(event, RunAborted) and self.assembler.finished(station, event.run_id):
+            if self._on_aborted is not None:  # after its fit: the verification it will not send
+                try:
+                    self._on_aborted(station, event)
+                except Exception:  # a bug downstream must not stop the intake
+                    log.exception("handling the abort of run %s of station %s failed", event.run_id, station)
             return []
         if not self._wanted(station, event.run_id, replayed, isinstance(event, RunStarted)):
             return []

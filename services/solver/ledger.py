@@ -7,8 +7,9 @@ verifications, a delivery thread acknowledgements, the timer the verifications t
     (failed) --final-----------------------------------------> FINAL
 
 - HELD: fitted, with a verification phase: its records wait for the station's ``RunVerified`` (or the
-  timeout). A verification that comes before the run is held (a run fetched again, whose replay holds it) is
-  kept, bounded, and given to the run when it is held.
+  timeout, or the word that it will not come: the station restarted, or is gone). A verification that comes
+  before the run is held (a run fetched again, whose replay holds it) is kept, bounded, and given to the run
+  when it is held.
 - FILING: its records are with the delivery; it waits for the results service's acknowledgement of each unit.
 - FINAL: its final report (``filed`` or ``failed``) is kept, bounded, to send again to a station that missed it.
 
@@ -117,6 +118,15 @@ class RunLedger:
         with self._lock:
             return sorted(rid for _, rid in self._held)
 
+    def held_keys(self, station: str | None = None) -> list[RunKey]:
+        """The runs held for their verification (of ``station`` only, if given)."""
+        with self._lock:
+            return [k for k in self._held if station is None or k[0] == station]
+
+    def held(self, key: RunKey) -> Held | None:
+        with self._lock:
+            return self._held.get(key)
+
     def filing_runs(self) -> list[str]:
         with self._lock:
             return sorted(rid for _, rid in self._filing)
@@ -164,14 +174,20 @@ class RunLedger:
 
     def expire(self, now: float, timeout_s: float) -> list[tuple[RunKey, Held]]:
         """The held runs whose verification did not come within ``timeout_s`` of their fit, released."""
-        out: list[tuple[RunKey, Held]] = []
         with self._lock:
-            for key in [k for k, h in self._held.items() if now - h.fitted_at > timeout_s]:
-                held = self._held[key]
-                self._move(key, RunState.FILING)
-                self._filing[key] = Filing(dict(held.units))
-                out.append((key, held))
-        return out
+            return [(key, self._release(key)) for key in [k for k, h in self._held.items()
+                                                          if now - h.fitted_at > timeout_s]]
+
+    def release(self, key: RunKey) -> Held | None:
+        """A held run released to filing without its verification (it will not come); None if not held."""
+        with self._lock:
+            return self._release(key) if key in self._held else None
+
+    def _release(self, key: RunKey) -> Held:
+        held = self._held[key]
+        self._move(key, RunState.FILING)
+        self._filing[key] = Filing(dict(held.units))
+        return held
 
     def file(self, key: RunKey, units: dict[str, UnitReport], serials: set[str]) -> None:
         """The run's records are with the delivery: it waits for an acknowledgement of each of ``serials``."""

@@ -83,8 +83,11 @@ class SolverService:
         self.batcher = Batcher(config, self.fitter, default_product, self.counters, self._hand_over,
                                self._failed, self._die)
         self._ready = self.batcher.ready
+        self.presence = StationPresence()
+        self.hold = VerificationHold(config, self.ledger, self.counters, self._announce, self._file, self.owns,
+                                     self.presence)
         self.adopter = Adopter(session, config, self.ledger, self.counters, self.owns, self._publish,
-                               self._why_not_alive, self._die)
+                               self._why_not_alive, self._die, self.hold)
         # the solvers already on the line, before any message is taken: a run is owned by one of them
         self.solvers = LiveSolvers(config.worker)
         for reply in session.liveliness().get(self.keys.solvers_alive, timeout=5.0):
@@ -95,12 +98,11 @@ class SolverService:
                 self.solvers.joined(wid)
         self._solver_sub = session.liveliness().declare_subscriber(self.keys.solvers_alive, self._on_solver,
                                                                     history=True)
-        self.presence = StationPresence()
-        self.hold = VerificationHold(config, self.ledger, self.counters, self._announce, self._file, self.owns)
         self.intake = StationIntake(session, config, self._on_outcome, accept=self.owns,
                                     on_fatal=self._die, on_station=self._on_station,
                                     on_partial=lambda _st, _rid: self.adopter.request_sweep(),
-                                    on_verified=self.hold.on_verified, presence=self.presence,
+                                    on_verified=self.hold.on_verified, on_aborted=self.hold.on_aborted,
+                                    presence=self.presence,
                                     on_repair=self.adopter.repair)
         # announced last: a station that sees the token can rely on the subscriptions being there
         self._token = session.liveliness().declare_token(self.keys.solver_alive(config.worker))

@@ -4,6 +4,12 @@ the units and reads them back at the verification poses, and only its ``RunVerif
 ``verify_timeout_s`` without it) adds the ``verify_*`` checks to the records
 (``services/calibration/verification.py``) and releases them to filing. A ``RunVerified`` that comes before
 the fit is done (a run fetched again, whose replay holds it) waits in the ledger for the run.
+
+A verification that cannot come any more ends the hold at once, the units filed as not verified with the
+reason: the station came back on the bus without the run (it restarted after its routine), says it does
+not go on with it, retains it complete without a verification, aborted it, or left the bus and has not come
+back within ``rejoin_grace_s``. A station back after a blip is sent the ``fitted`` report again (it may have
+been lost while it was away).
 """
 
 from __future__ import annotations
@@ -12,6 +18,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Literal
 
 from services.calibration.verification import VERIFICATION_FILE, verification_csv, verify_unit
@@ -19,12 +26,13 @@ from services.solver.assembler import RunReady
 from services.solver.config import SolverConfig
 from services.solver.counters import Counters
 from services.solver.ledger import Held, RunKey, RunLedger, VerifyTurn
+from services.solver.presence import StationPresence
 from services.solver.records import parameters_to_write
 from shared.limits import Limits, Window
 from shared.product import Product
 from shared.records import CalibrationRecord, Verdict
-from shared.wire.messages import RunVerified, SlotVerification
-from shared.wire.results import RunReport, StoreRequest, UnitReport
+from shared.wire.messages import RunAborted, RunVerified, SlotVerification
+from shared.wire.results import RetainedRun, RunReport, StoreRequest, UnitReport
 
 log = logging.getLogger("linecal.solver")
 
@@ -32,15 +40,31 @@ log = logging.getLogger("linecal.solver")
 FileRun = Callable[[RunKey, RunReady, dict[str, UnitReport], list[StoreRequest], bool], None]
 
 
+@dataclass(frozen=True)
+class Listed:
+    """What a station's retained runs say of a held run: its verification is to be fetched (the station
+    retains the run complete), it will not come (``end``: why), or the ``fitted`` report is to be sent
+    again (the station came back while it waited for it); all False: wait on."""
+
+    fetch: bool = False
+    end: str = ""
+    resend: bool = False
+
+
 class VerificationHold:
     def __init__(self, config: SolverConfig, ledger: RunLedger, counters: Counters,
-                 report: Callable[[RunReport], None], file: FileRun, owns: Callable[[str, str], bool]) -> None:
+                 report: Callable[[RunReport], None], file: FileRun, owns: Callable[[str, str], bool],
+                 presence: StationPresence) -> None:
         self.config = config
         self._ledger = ledger
         self._counters = counters
         self._report = report
         self._file = file
         self._owns = owns
+        self._presence = presence
+        #: Per held run, how often its station had come on the bus when it was held (or last sent the report).
+        self._arrivals: dict[RunKey, int] = {}
+        self._lock = threading.Lock()
         self._closing = threading.Event()
         self._timer = threading.Thread(target=self._timeouts, name="solver verify timeouts", daemon=True)
         self._timer.start()
@@ -55,6 +79,8 @@ class VerificationHold:
                 serial = req.record.unit_serial
                 units[serial] = units[serial].model_copy(update={"parameters": params})
         given = sum(u.parameters is not None for u in units.values())
+        with self._lock:
+            self._arrivals[key] = self._presence.arrivals(key[0])
         early = self._ledger.hold(key, Held(run, product, units, requests, time.monotonic()))
         self._report(RunReport(station=key[0], run_id=key[1], status="fitted", units=list(units.values())))
         log.info("run %s of station %s fitted; %d of %d unit(s) given parameters, waiting for the station's "
@@ -74,9 +100,62 @@ class VerificationHold:
             self._counters.count("runs_verified")
             self._release(key, held, event)
 
+    def on_aborted(self, station: str, event: RunAborted) -> None:
+        """From the intake's thread: a station aborted a run after its fit (it will not verify it)."""
+        self.end((station, event.run_id), f"station {station} aborted run {event.run_id} during its verification "
+                                          f"({event.reason})")
+
+    def judge(self, key: RunKey, kept: RetainedRun | None) -> Listed:
+        """What the station's listing of its retained runs (``kept``: this run's entry, None if it is not
+        listed) says of the held run."""
+        station, run_id = key
+        with self._lock:
+            seen = self._arrivals.get(key)
+            now = self._presence.arrivals(station)
+            rejoined = seen is not None and now > seen
+            if rejoined:
+                self._arrivals[key] = now
+        if seen is None or self._ledger.held(key) is None:
+            return Listed()
+        if kept is None:
+            return Listed(end=f"station {station} came back on the bus without run {run_id} (it restarted after its "
+                              "routine): its verification will not come") if rejoined else Listed()
+        if kept.complete:
+            return Listed(fetch=True)
+        if kept.running is False:
+            return Listed(end=f"station {station} does not go on with run {run_id} (it restarted after its routine): "
+                              "its verification will not come")
+        return Listed(resend=rejoined)
+
+    def fitted_again(self, key: RunKey) -> None:
+        """Send the held run's ``fitted`` report again (its station may have missed it)."""
+        held = self._ledger.held(key)
+        if held is not None:
+            self._counters.count("fitted_reports_repeated")
+            self._report(RunReport(station=key[0], run_id=key[1], status="fitted", units=list(held.units.values())))
+
+    def end(self, key: RunKey, why: str) -> bool:
+        """The run's verification will not come (``why``): its units are filed as not verified now. False if
+        the run is not held (released already, or never held here)."""
+        held = self._ledger.release(key)
+        if held is None:
+            return False
+        self._counters.count("verifications_ended")
+        log.warning("run %s of station %s: %s; its units are filed as not verified", key[1], key[0], why)
+        self._release(key, held, None, why)
+        return True
+
     def _timeouts(self) -> None:
-        period_s = min(1.0, self.config.verify_timeout_s / 4)
+        period_s = min(1.0, self.config.verify_timeout_s / 4, self.config.rejoin_grace_s / 4)
         while not self._closing.wait(period_s):
+            for key in self._ledger.held_keys():
+                gone_s = self._presence.gone_for(key[0])
+                if gone_s is not None and gone_s > self.config.rejoin_grace_s:
+                    try:
+                        self.end(key, f"station {key[0]} left the bus during the verification of run {key[1]} and has "
+                                      f"not come back within rejoin_grace_s = {self.config.rejoin_grace_s:g} s")
+                    except Exception:  # that run only
+                        log.exception("filing run %s of station %s after its station left failed", key[1], key[0])
             for key, held in self._ledger.expire(time.monotonic(), self.config.verify_timeout_s):
                 self._counters.count("verifications_timed_out")
                 log.warning("run %s of station %s: no verification within %g s; its units are filed as not "
@@ -87,8 +166,11 @@ class VerificationHold:
                     log.exception("filing run %s of station %s after its verification timed out failed", key[1],
                                   key[0])
 
-    def _release(self, key: RunKey, held: Held, event: RunVerified | None) -> None:
-        """Add the verification to every verified unit's record, then hand the records over."""
+    def _release(self, key: RunKey, held: Held, event: RunVerified | None, why: str = "") -> None:
+        """Add the verification to every verified unit's record, then hand the records over; without one
+        (``event`` None), ``why`` none came (default: not within ``verify_timeout_s``)."""
+        with self._lock:
+            self._arrivals.pop(key, None)
         slots = {s.slot: s for s in event.slots} if event is not None else {}
         limits = held.product.limits().checks if held.product is not None else Limits().checks
         lsb = held.product.writer.output_lsb if held.product is not None and held.product.writer else None
@@ -100,7 +182,7 @@ class VerificationHold:
         expected = len(verify_doc.get("poses_deg", [])) if isinstance(verify_doc, dict) else 0
         for req in held.requests:
             rec = req.record
-            slot = self._verified_slot(key[0], rec, held, event, slots, output, expected)
+            slot = self._verified_slot(key[0], rec, held, event, slots, output, expected, why)
             if slot is None:  # it fails already: nothing was to be written
                 requests.append(req)
                 continue
@@ -132,7 +214,7 @@ class VerificationHold:
 
     def _verified_slot(self, station: str, rec: CalibrationRecord, held: Held, event: RunVerified | None,
                        slots: dict[int, SlotVerification], output: Literal["unit", "raw"],
-                       expected: int) -> SlotVerification | None:
+                       expected: int, why: str = "") -> SlotVerification | None:
         """What the station's verification says of the unit, or why it says nothing that counts (then its
         checks fail); None for a unit that was not to be written (it fails already)."""
         def unverified(reason: str) -> SlotVerification:
@@ -144,8 +226,8 @@ class VerificationHold:
                                   "written into the unit: it was not verified")
             return None
         if event is None:
-            return unverified(f"no verification from station {station} within {self.config.verify_timeout_s:g} s; "
-                              "the unit was not verified: test it again")
+            why = why or f"no verification from station {station} within {self.config.verify_timeout_s:g} s"
+            return unverified(f"{why}; the unit was not verified: test it again")
         slot = slots.get(rec.slot)
         if slot is None or slot.unit_serial != rec.unit_serial:
             found = (f"no slot {rec.slot}" if slot is None else

@@ -97,5 +97,5 @@ def test_blocks_no_retention_holds_fail_the_run_naming_them(make_line: Callable[
     report = _final(st, out.run_id)
     assert report.status == "failed", report
     assert "slot 0: 1 of " in report.reason and "sample blocks lost ([7])" in report.reason
-    assert "station unkept's retention does not hold them" in report.reason
+    assert "station unkept's retention does not hold what is missing" in report.reason
     assert records(line.out) == []

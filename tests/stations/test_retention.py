@@ -17,6 +17,7 @@ from shared.wire.results import RetainedRuns, RetentionNotice, RunReport, RunSel
 from shared.wire.samples import SampleBlockHeader, decode_block
 from stations.link import StationLink
 from stations.retention import RetentionConfig, RunRetention
+from tests.line.helpers import matched_publisher
 
 
 def _fill(r: RunRetention, run_id: str, n: int, size: int = 100) -> None:
@@ -182,5 +183,23 @@ def test_a_station_answers_exactly_the_part_of_a_run_a_solver_lacks(client: Call
         assert ok == [] and "is not a RunSelection" in err[0]
         ok, _ = _answers(solver, keys.station_run("st1", "st1-a"), None)  # no selection: the whole run
         assert len(ok) == 9
+    finally:
+        pub.close()
+
+
+def test_a_fitted_report_sent_again_after_the_final_word_does_not_replace_it(
+        client: Callable[[], zenoh.Session]) -> None:
+    keys = LineKeys("l")
+    pub = StationLink(client(), "l", "st1")
+    reports = matched_publisher(client(), keys.solver_reports)
+    try:
+        unit = UnitReport(unit_serial="U1", slot=0, verdict=Verdict.PASS, status="filed", ack="stored")
+        for status in ("fitted", "filed"):
+            reports.put(RunReport(station="st1", run_id="st1-a", status=status, units=[unit]).model_dump_json())
+        assert (rep := pub.wait_run_report("st1-a", 10)) is not None and rep.status == "filed"
+        reports.put(RunReport(station="st1", run_id="st1-a", status="fitted", units=[unit]).model_dump_json())
+        reports.put(RunReport(station="st1", run_id="st1-b", status="fitted", units=[unit]).model_dump_json())
+        assert pub.wait_run_report("st1-b", 10, final=False) is not None  # the one after it has come too
+        assert (rep := pub.wait_run_report("st1-a", 0)) is not None and rep.status == "filed"
     finally:
         pub.close()

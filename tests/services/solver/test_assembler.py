@@ -261,7 +261,7 @@ def test_a_run_fails_naming_what_its_station_does_not_hold_or_did_not_send_in_ti
     (failed,) = asm.repair_answered("st1", "held-not", True, "station st1 retains no run 'held-not'")
     assert isinstance(failed, RunFailed)
     assert failed.reason.startswith("segment event(s) [2] were not received; slot 0: 1 of 2 sample blocks lost ([1])")
-    assert "station st1's retention does not hold them (station st1 retains no run 'held-not')" in failed.reason
+    assert "st1's retention does not hold what is missing (station st1 retains no run 'held-not')" in failed.reason
     assert asm.repair_answered("st1", "silent", False) == []  # no answer: asked again after the grace
     now[0] += 6.0
     asm.poll()

@@ -21,13 +21,15 @@ from services.results.service import ResultsConfig, ResultsService
 from services.solver.assembler import RunAssembler, RunReady
 from services.solver.fitting import BatchFitter, FitSettings
 from services.solver.service import SolverConfig, SolverService
+from services.solver.verification_hold import Listed
 from shared.kinematics import mounting_matrix, sensor_to_world
 from shared.records import CalibrationRecord, Verdict, load_record
 from shared.sensor_model import SensorKind
 from shared.unit_dataset import GyroDataset, UnitDataset
 from shared.wire.keys import LineKeys
 from shared.wire.messages import RunCompleted, RunStarted, RunVerified, SlotInfo, SlotVerification, VerifyMean
-from shared.wire.results import RunReport
+from shared.wire.results import RetainedRun, RunReport
+from stations.link import StationLink
 from stations.routine import DEFAULT_VERIFY_POSES_DEG
 from tests.line.helpers import matched_publisher
 from tests.services.calibration.test_verification import FIELD, LSB, RATE_HZ, TRUE_B, TRUE_K, _slot
@@ -105,10 +107,10 @@ class Line:
 @pytest.fixture
 def line(client: Callable[[], zenoh.Session], tmp_path: Path, request: pytest.FixtureRequest,
          fitter_for: Callable[[FitSettings], BatchFitter]) -> Iterator[Line]:
-    timeout_s = getattr(request, "param", 600.0)
+    settings = {"verify_timeout_s": 600.0, **getattr(request, "param", {})}  # a test's own solver settings
     results = ResultsService(client(), ResultsConfig(line=LINE, out=tmp_path / "out", plots=False))
     solver = SolverService(client(), SolverConfig(line=LINE, warm_poses=45, batch_window_s=0.0,
-                                                  verify_timeout_s=timeout_s), fitter_for(FitSettings()))
+                                                  **settings), fitter_for(FitSettings()))
     reports: queue.Queue[RunReport] = queue.Queue()
     watcher = client()
     sub = watcher.declare_subscriber(KEYS.solver_reports,
@@ -185,7 +187,7 @@ def test_a_unit_read_after_its_write_is_scaled_by_the_products_lsb(line: Line) -
     assert unit.verdict is Verdict.FAIL and "unit.verify_accel_magnitude" in unit.failed_checks
 
 
-@pytest.mark.parametrize("line", [0.5], indirect=True)
+@pytest.mark.parametrize("line", [{"verify_timeout_s": 0.5}], indirect=True)
 def test_no_verification_in_time_files_the_units_as_not_verified(line: Line) -> None:
     line.solver._on_outcome(_run("r3"))
     line.report("r3", "fitted")
@@ -275,3 +277,85 @@ def test_a_passing_unit_whose_parameters_cannot_be_written_is_not_verified(line:
     unit = line.report("r10", "filed").units[0]
     assert unit.verdict is Verdict.FAIL and unit.failed_checks == ["unit.verification"]
     assert any("no parameters could be written into the unit" in r for r in unit.reasons)
+
+
+def _alive(line: Line, present: bool) -> bool:
+    return line.solver.intake.wait_until(lambda: (STATION in line.solver.status()["stations_alive"]) == present, 30)
+
+
+def test_a_station_started_again_after_its_routine_ends_the_held_run_at_once(
+        line: Line, client: Callable[[], zenoh.Session]) -> None:
+    first = StationLink(client(), LINE, STATION)  # the station that ran the routine
+    assert _alive(line, True)
+    line.solver._on_outcome(_run("r9"))
+    line.report("r9", "fitted")
+    first.close()  # killed while it verifies
+    assert _alive(line, False)
+    again = StationLink(client(), LINE, STATION)  # started again: it holds nothing of run r9
+    try:
+        final = line.report("r9", "filed", timeout_s=60)  # long before verify_timeout_s (600 s)
+        assert all(u.verdict is Verdict.FAIL and u.failed_checks == ["unit.verification"] for u in final.units)
+        why = final.units[0].reasons
+        assert any("station g1 came back on the bus without run r9" in r and "will not come" in r for r in why), why
+        [check] = [c for c in line.record("V0").checks if c.name == "verification"]
+        assert "came back on the bus without run r9" in check.detail
+        assert line.solver.status()["verifications_ended"] == 1
+    finally:
+        again.close()
+
+
+def _blip(link: StationLink) -> None:
+    """What a router restart looks like to the solver: the station's token goes and comes back, the station
+    (its retention) stays."""
+    link._token.undeclare()
+    link._token = link._session.liveliness().declare_token(KEYS.station(STATION, "alive"))
+
+
+def test_a_station_back_after_a_blip_gets_the_fit_again_and_its_verification_is_fetched_from_it(
+        line: Line, client: Callable[[], zenoh.Session]) -> None:
+    st = StationLink(client(), LINE, STATION)
+    try:
+        assert _alive(line, True)
+        line.solver._on_outcome(_run("r10"))
+        line.report("r10", "fitted")
+        # the run as its station retains it, waiting for its fit (its data are _run's, handed to the solver)
+        st.retention.add("r10", "events", RunCompleted(run_id="r10", ended_at="t1", segments=0, blocks={})
+                         .model_dump_json().encode())
+        st._own_runs["r10"] = None
+        _blip(st)  # the fitted report could have been lost while it was away: it is sent again
+        assert line.solver.intake.wait_until(lambda: line.solver.status()["fitted_reports_repeated"] == 1, 30)
+        assert line.report("r10", "fitted").units[0].parameters is not None
+        # its verification, published while the router was down: only its retention has it
+        st.retention.add("r10", "events", _verified("r10", _slots()).model_dump_json().encode(), ends_run=True)
+        line.solver.adopter.request_sweep()
+        final = line.report("r10", "filed")
+        assert [u.verdict for u in final.units] == [Verdict.UNRATED] * 2
+        assert line.record("V0").verification is not None and line.solver.status()["runs_verified"] == 1
+    finally:
+        st.close()
+
+
+def test_a_held_run_ends_when_its_station_says_it_does_not_go_on_with_it(line: Line) -> None:
+    line.solver._on_outcome(_run("r11"))
+    line.report("r11", "fitted")
+    key = (STATION, "r11")
+    listed = RetainedRun(run_id="r11", complete=False, messages=3, size_bytes=10)
+    assert line.solver.hold.judge(key, listed) == Listed()  # running, or a station that does not say
+    assert line.solver.hold.judge(key, None) == Listed()  # not seen coming back: no word on the run
+    said = line.solver.hold.judge(key, listed.model_copy(update={"running": False}))
+    assert "station g1 does not go on with run r11" in said.end
+    assert line.solver.hold.judge(key, listed.model_copy(update={"complete": True})).fetch
+
+
+@pytest.mark.parametrize("line", [{"rejoin_grace_s": 0.5}], indirect=True)
+def test_a_held_run_ends_when_its_station_stays_off_the_bus_past_the_rejoin_grace(
+        line: Line, client: Callable[[], zenoh.Session]) -> None:
+    st = StationLink(client(), LINE, STATION)
+    assert _alive(line, True)
+    line.solver._on_outcome(_run("r12"))
+    line.report("r12", "fitted")
+    st.close()  # and it does not come back
+    final = line.report("r12", "filed")
+    reasons = final.units[0].reasons
+    assert any("left the bus during the verification of run r12 and has not come back within rejoin_grace_s = 0.5 s"
+               in r for r in reasons), reasons
