@@ -104,6 +104,9 @@ class StationLink:
             return
         if report.final:
             self.retention.release(report.run_id)
+            if report.status == "failed" and report.run_id not in self._own_runs:  # nobody here waits for it
+                log.error("run %s of station %s (run before this station process started) failed in solver %s: %s",
+                          report.run_id, self.station, report.worker or "?", report.reason)
         with self._reported:
             known = self._reports.get(report.run_id)
             if known is not None and known.final and not report.final:

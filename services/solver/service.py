@@ -182,6 +182,7 @@ class SolverService:
                         "units_failed": counters["units_failed"],
                         "store": self.delivery.counters["rejected"]},  # refused here or by the results service
             "rejected_messages": dict(self.intake.rejected),
+            "runs_failed_latest": self.counters.failures(),  # with their reasons
             "intake": dict(self.intake.counters),
             "runs_waiting_for_acks": self.ledger.filing_runs(),
             "runs_verifying": self.ledger.held_runs(),
@@ -210,6 +211,7 @@ class SolverService:
 
     def _failed(self, station: str, run_id: str, reason: str, serials: list[str], aborted: bool = False) -> None:
         self.counters.count("runs_failed")
+        self.counters.failed(station, run_id, reason)
         log.warning("run %s of station %s not fitted: %s", run_id, station, reason)
         self._announce(RunReport(station=station, run_id=run_id, status="failed", reason=reason, serials=serials,
                                aborted=aborted))
@@ -288,6 +290,7 @@ class SolverService:
         if bad:
             self.counters.count("runs_failed")
             reason = "; ".join(f"unit {u.unit_serial} {u.status}: {'; '.join(u.reasons)}" for u in bad)
+            self.counters.failed(key[0], key[1], reason)
             log.warning("run %s of station %s: %d of %d unit(s) not filed: %s", key[1], key[0], len(bad), len(units),
                         reason)
             self._announce(RunReport(station=key[0], run_id=key[1], status="failed", reason=reason, units=units))

@@ -6,6 +6,7 @@ from __future__ import annotations
 import queue
 from collections.abc import Callable
 
+from services.solver.status import solver_status
 from shared.bus import BusConfig, open_session
 from shared.wire.keys import LineKeys
 from shared.wire.messages import GimbalState
@@ -40,10 +41,19 @@ def test_a_station_killed_mid_run_and_restarted(line: Line, record: Record) -> N
     assert again.exit_code(300) == 0, "\n".join(again.lines[-20:])
     assert other.exit_code(300) == 0, "\n".join(other.lines[-20:])
     assert line.solver is not None
-    line.solver.wait_for(r"run sim-01-\S+ (of station \S+ )?not fitted")  # the killed run, said by the solver
+    # the killed run ends once the station is back, its reason said by the solver, in its status and to the
+    # station started again
+    said = line.solver.wait_for(r"run sim-01-\S+ (of station \S+ )?not fitted")
+    assert "came back on the bus without run" in said, said
+    killed = said.split("run ", 1)[1].split(" ", 1)[0]
+    [status] = solver_status(BusConfig(connect=[f"tcp/127.0.0.1:{line.port}"]), "line-a")
+    assert [f["run_id"] for f in status["runs_failed_latest"]] == [killed], status["runs_failed_latest"]
+    assert any(f"run {killed} of station sim-01 (run before this station process started) failed" in ln
+               for ln in again.lines), again.lines[-20:]
     line.close()
     outcome = record(line.account("station killed", others=["sim-02"],
-                                  note="the killed run is reported not fitted by the solver"))
+                                  note="its units were never measured: the run fails once the station is back, "
+                                       "the solver (log and status) and the station started again say why"))
     _check(outcome)
     assert outcome.expected == 3 and outcome.filed == 2 and outcome.aborted == 1
 

@@ -6,6 +6,8 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
+import pytest
+
 from linecal.inprocess import InProcessLine
 from services.solver.config import SolverConfig
 from shared.bus import BusConfig, open_session
@@ -23,7 +25,7 @@ def _report_of(line: InProcessLine, station: str, timeout_s: float = 60.0) -> Ru
 
 
 def test_a_station_killed_mid_run_and_started_again_has_its_run_failed_once_it_is_back(
-        make_line: Callable[..., Any]) -> None:
+        make_line: Callable[..., Any], caplog: pytest.LogCaptureFixture) -> None:
     # the station's return ends the run, not a timer
     line = make_line(plots=False, solver=SolverConfig(grace_s=3.0, rejoin_grace_s=600.0))
     dying = line.add_station("dies", slots=1, time_scale=TIME_SCALE, seed=2)
@@ -39,7 +41,12 @@ def test_a_station_killed_mid_run_and_started_again_has_its_run_failed_once_it_i
         report = _report_of(line, "dies")
         assert report.status == "failed" and not report.aborted, report
         assert "came back on the bus without run" in report.reason and "it restarted" in report.reason
-        assert line.solver.status()["runs_in_progress"] == []
+        status = line.solver.status()
+        assert status["runs_in_progress"] == []
+        assert status["runs_failed_latest"] == [{"station": "dies", "run_id": report.run_id, "reason": report.reason}]
+        # the station started again says it too: nobody waits there for that run's report
+        assert again[0].wait_run_report(report.run_id, 30) is not None
+        assert f"run {report.run_id} of station dies (run before this station process started) failed" in caplog.text
     finally:
         for link in again:
             link.close()
