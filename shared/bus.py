@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Literal
 
@@ -59,17 +60,28 @@ def open_session(config: BusConfig) -> zenoh.Session:
 log = logging.getLogger("linecal.bus")
 
 
-def watch_bus(session: zenoh.Session, who: str) -> Any:
-    """Log one line when the process loses its router and one when it has it again (Zenoh reconnects by
-    itself). Returns the listener; keep it as long as the session."""
+def router_events(session: zenoh.Session, on_change: Callable[[bool, str], None]) -> Any:
+    """Call ``on_change(up, router id)`` when the session loses its router (``up`` False) and when it has one
+    again (Zenoh reconnects by itself), from Zenoh's thread. Returns the listener; keep it as long as the
+    session."""
 
     def on_event(event: Any) -> None:
         transport = getattr(event, "transport", None)
         if transport is None or str(getattr(transport, "whatami", "")).lower().find("router") < 0:
             return
-        if event.kind == zenoh.SampleKind.DELETE:
-            log.warning("%s lost the bus (router %s gone); waiting for it to come back", who, transport.zid)
-        else:
-            log.info("%s is on the bus (router %s)", who, transport.zid)
+        on_change(event.kind != zenoh.SampleKind.DELETE, str(transport.zid))
 
     return session.info.declare_transport_events_listener(on_event)
+
+
+def watch_bus(session: zenoh.Session, who: str) -> Any:
+    """Log one line when the process loses its router and one when it has it again. Returns the listener;
+    keep it as long as the session."""
+
+    def on_change(up: bool, router: str) -> None:
+        if up:
+            log.info("%s is on the bus (router %s)", who, router)
+        else:
+            log.warning("%s lost the bus (router %s gone); waiting for it to come back", who, router)
+
+    return router_events(session, on_change)

@@ -8,7 +8,8 @@ station's retention, exactly those segments and blocks (``services.solver.run_pa
 them, only when the station answers without them or does not answer within ``repair_timeout_s``.
 
 A station that leaves the bus (its token gone) keeps its runs for ``rejoin_grace_s``: a router restart or a
-network hiccup is not a crash. Back within it, its runs go on; still gone after it, they are failed. A
+network hiccup is not a crash. Back within it, its runs go on; still gone after it, they are failed (the
+grace counts only while the solver itself has its router). A
 station that came back says by its retained runs (``RetainedRuns``, asked for when it comes back) which runs
 it still makes: a run it retains no longer (it restarted) or says it does not go on with is failed at once.
 
@@ -80,6 +81,8 @@ class RunAssembler:
         #: Bytes of the blocks held for runs whose start has not come.
         self._unstarted_bytes = 0
         self._repairs: list[Repair] = []
+        #: The solver has no router: nobody's absence counts (``bus``).
+        self._offline = False
         self.counters = {"blocks": 0, "duplicate_blocks": 0, "late_blocks": 0, "runs_ready": 0, "runs_failed": 0,
                          "unstarted_blocks_dropped": 0}
 
@@ -195,6 +198,16 @@ class RunAssembler:
                 back.append(key[1])
         return back
 
+    def bus(self, up: bool) -> None:
+        """The solver lost its router (``up`` False) or has one again: the runs whose station is still gone
+        then have the whole rejoin grace from now."""
+        self._offline = not up
+        if up:
+            now = time.monotonic()
+            for run in self._runs.values():
+                if run.lost_at is not None:
+                    run.lost_at = now
+
     def judge_listing(self, listing: RetainedRuns) -> list[Outcome]:
         """A station's retained runs against its runs here: a run it does not go on with is failed now; one of
         which it retains more than came here (lost on the way: its end, segments, blocks) is asked for the rest."""
@@ -225,7 +238,7 @@ class RunAssembler:
         out: list[Outcome] = []
         for key, run in list(self._runs.items()):
             rid = key[1]
-            if run.lost_at is not None and now - run.lost_at > cfg.rejoin_grace_s:
+            if run.lost_at is not None and not self._offline and now - run.lost_at > cfg.rejoin_grace_s:
                 out.append(self._fail(key, f"station {run.station} left the bus during run {rid} and has not come "
                                            f"back within rejoin_grace_s = {cfg.rejoin_grace_s:g} s (crashed, or its "
                                            "network is down); nothing is fitted for it. Run the units again."))

@@ -103,6 +103,14 @@ class StationIntake:
             return False
         return True
 
+    def bus(self, up: bool) -> None:
+        """From Zenoh's thread: the solver lost its router (``up`` False) or has one again."""
+        self.presence.bus(up)
+        try:
+            self._queue.put_nowait(("bus", up))
+        except queue.Full:
+            self.rejected["overflow"] += 1
+
     def listed(self, listing: RetainedRuns) -> None:
         """A station's retained runs (from the adopter's sweep), for the assembler to judge its runs by."""
         try:
@@ -138,6 +146,10 @@ class StationIntake:
             outcomes: list[Outcome] = []
             if isinstance(item, tuple) and item[0] == "replay":
                 outcomes = self._replayed(item[1], item[2])
+            elif isinstance(item, tuple) and item[0] == "bus":
+                self.assembler.bus(item[1])
+                log.info("the solver has its router again: a station still gone has rejoin_grace_s from now"
+                         if item[1] else "the solver lost its router: until it is back, no station counts as gone")
             elif isinstance(item, tuple) and item[0] == "listing":
                 outcomes = self.assembler.judge_listing(item[1])
             elif isinstance(item, tuple) and item[0] == "repaired":

@@ -2,7 +2,8 @@
 each came on the bus. A token that goes is not yet a crash: a router restart or a network hiccup takes every
 token away for a moment, and the station, still running, comes back with its runs. Only a station still
 gone after ``rejoin_grace_s`` has lost its runs; one that came back tells by its retained runs which of its
-runs it still makes (``services.solver.assembler``, ``services.solver.verification_hold``)."""
+runs it still makes (``services.solver.assembler``, ``services.solver.verification_hold``). While the solver
+itself has no router, nobody's absence counts: the stations' grace starts again when it is back."""
 
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ class StationPresence:
         self._alive: set[str] = set()
         self._gone_since: dict[str, float] = {}
         self._arrivals: dict[str, int] = {}
+        self._offline = False
 
     def came(self, station: str) -> bool:
         """The station's token came; True if it comes back after it was seen leaving."""
@@ -31,6 +33,15 @@ class StationPresence:
             self._alive.discard(station)
             self._gone_since.setdefault(station, time.monotonic())
 
+    def bus(self, up: bool) -> None:
+        """The solver lost its router (``up`` False) or has one again: the stations still gone then have their
+        whole grace from now."""
+        with self._lock:
+            self._offline = not up
+            if up:
+                now = time.monotonic()
+                self._gone_since = dict.fromkeys(self._gone_since, now)
+
     def alive(self) -> list[str]:
         with self._lock:
             return sorted(self._alive)
@@ -42,7 +53,8 @@ class StationPresence:
             return self._arrivals.get(station, 0)
 
     def gone_for(self, station: str) -> float | None:
-        """Seconds since the station left the bus; None while it is on it (or was never seen leaving)."""
+        """Seconds since the station left the bus (or since the solver has its router again); None while it
+        is on it, was never seen leaving, or the solver itself is off the bus."""
         with self._lock:
-            since = self._gone_since.get(station)
+            since = None if self._offline else self._gone_since.get(station)
         return None if since is None else time.monotonic() - since

@@ -44,6 +44,7 @@ from services.solver.ownership import LiveSolvers
 from services.solver.presence import StationPresence
 from services.solver.records import make_record, unit_report
 from services.solver.verification_hold import VerificationHold
+from shared.bus import router_events
 from shared.product import Product, load_product
 from shared.records import CalibrationRecord, Verdict
 from shared.wire.keys import LineKeys, solver_of
@@ -104,6 +105,8 @@ class SolverService:
                                     on_verified=self.hold.on_verified, on_aborted=self.hold.on_aborted,
                                     presence=self.presence,
                                     on_repair=self.adopter.repair)
+        # while the solver has no router, the stations it cannot see are not gone
+        self._router = router_events(session, lambda up, _router: self.intake.bus(up))
         # announced last: a station that sees the token can rely on the subscriptions being there
         self._token = session.liveliness().declare_token(self.keys.solver_alive(config.worker))
         # then the runs the stations kept for a solver (after a restart: the ones this solver did not file)
@@ -306,6 +309,6 @@ class SolverService:
         self.intake.close()
         self.batcher.close()
         self.delivery.close()
-        for e in (self._reports, self._status, self._token, self._solver_sub):
+        for e in (self._reports, self._status, self._token, self._solver_sub, self._router):
             with suppress(zenoh.ZError):
                 e.undeclare()

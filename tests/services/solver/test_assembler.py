@@ -283,3 +283,19 @@ def test_a_run_of_which_its_station_retains_more_than_came_is_asked_for_the_rest
     assert ask.held.held_segments == [0]
     assert asm.repair_answered("st1", "r1", True) == []  # not ended here: the rest comes as it is sent
     assert asm.in_progress() == ["r1"]
+
+
+def test_while_the_solver_itself_has_no_router_no_station_counts_as_gone(monkeypatch: pytest.MonkeyPatch) -> None:
+    now = _clock(monkeypatch)
+    asm = RunAssembler(SolverConfig(rejoin_grace_s=30.0))
+    asm.on_event("st1", _started("r1"))
+    asm.station_lost("st1")  # the solver's router went: every station's token with it
+    asm.bus(False)
+    now[0] += 120.0
+    assert asm.poll() == []  # a long router outage: the station may be as well as ever
+    asm.bus(True)
+    now[0] += 29.0
+    assert asm.poll() == []  # its grace runs from the solver's return
+    now[0] += 2.0
+    (failed,) = asm.poll()
+    assert isinstance(failed, RunFailed) and "has not come back within rejoin_grace_s = 30 s" in failed.reason
