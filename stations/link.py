@@ -26,7 +26,7 @@ from shared.wire.messages import (
     RunVerified,
     Segment,
 )
-from shared.wire.results import RetainedRuns, RetentionNotice, RunReport, RunSelection
+from shared.wire.results import RetainedRuns, RetentionNotice, RunReport, RunSelection, RunsInProgress
 from shared.wire.samples import ENCODING as SAMPLES_ENCODING
 from shared.wire.samples import SampleBlockHeader, block_header, encode_block
 from stations.retention import MessageKind, RetentionConfig, RunRetention
@@ -152,10 +152,11 @@ class StationLink:
         key = str(query.key_expr)
         base = self.keys.station_runs(self.station)
         if key == base or key.endswith("/runs"):
-            runs = [r.model_copy(update={"running": not r.complete and r.run_id in self._own_runs})
-                    for r in self.retention.listing()]
+            runs = self.retention.listing()
             listing = RetainedRuns(station=self.station, runs=runs)
-            query.reply(base, listing.model_dump_json().encode(), encoding=zenoh.Encoding(ENCODING_JSON))
+            making = RunsInProgress(running=[r.run_id for r in runs if not r.complete and r.run_id in self._own_runs])
+            query.reply(base, listing.model_dump_json().encode(), encoding=zenoh.Encoding(ENCODING_JSON),
+                        attachment=making.model_dump_json().encode())
             return
         run_id = key.rsplit("/", 1)[-1]
         messages = self.retention.messages(run_id)

@@ -24,11 +24,11 @@ from services.solver.config import SolverConfig
 from services.solver.counters import Counters
 from services.solver.intake import StationIntake
 from services.solver.ledger import RunKey, RunLedger, RunState
-from services.solver.retrieval import RunRetrieval
+from services.solver.retrieval import RunRetrieval, StationListing
 from services.solver.verification_hold import VerificationHold
 from shared.wire.keys import LineKeys
 from shared.wire.messages import EVENT, RunAborted, RunVerified
-from shared.wire.results import RetainedRun, RetainedRuns, RunReport, RunSelection
+from shared.wire.results import RetainedRun, RunReport, RunSelection
 
 log = logging.getLogger("linecal.solver")
 
@@ -125,7 +125,7 @@ class Adopter:
                                   run.run_id, listing.station)
         return fetched
 
-    def _judge_held(self, listing: RetainedRuns) -> None:
+    def _judge_held(self, listing: StationListing) -> None:
         """The station's runs waiting here for their verification, against what it retains: a verification
         it retains is fetched, one that will not come ends the wait, a station back after a blip is sent the
         ``fitted`` report again."""
@@ -133,7 +133,7 @@ class Adopter:
         kept = {r.run_id: r for r in listing.runs}
         for key in self._ledger.held_keys(listing.station):
             try:
-                said = self._hold.judge(key, kept.get(key[1]))
+                said = self._hold.judge(key, kept.get(key[1]), listing.still_made(key[1]))
                 if said.resend:
                     self._hold.fitted_again(key)
                 elif said.end:

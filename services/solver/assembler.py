@@ -10,8 +10,8 @@ them, only when the station answers without them or does not answer within ``rep
 A station that leaves the bus (its token gone) keeps its runs for ``rejoin_grace_s``: a router restart or a
 network hiccup is not a crash. Back within it, its runs go on; still gone after it, they are failed (the
 grace counts only while the solver itself has its router). A
-station that came back says by its retained runs (``RetainedRuns``, asked for when it comes back) which runs
-it still makes: a run it retains no longer (it restarted) or says it does not go on with is failed at once.
+station that came back says by its retained runs (its listing, asked for when it comes back) which runs it
+still makes: a run it retains no longer (it restarted) or says it does not go on with is failed at once.
 
 Sample blocks of a run whose start has not come are held up to ``unstarted_max_bytes`` in all, whatever
 their age: past it the oldest such run's blocks are dropped, logged (a flood of blocks of runs that never
@@ -28,11 +28,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from services.solver.config import SolverConfig
+from services.solver.retrieval import StationListing
 from services.solver.run_datasets import unit_dataset
 from services.solver.run_parts import RunParts
 from shared.unit_dataset import UnitDataset
 from shared.wire.messages import RunAborted, RunCompleted, RunStarted, RunVerified, Segment
-from shared.wire.results import RetainedRuns, RunSelection
+from shared.wire.results import RunSelection
 from shared.wire.samples import SampleBlockHeader
 
 log = logging.getLogger("linecal.solver")
@@ -208,7 +209,7 @@ class RunAssembler:
                 if run.lost_at is not None:
                     run.lost_at = now
 
-    def judge_listing(self, listing: RetainedRuns) -> list[Outcome]:
+    def judge_listing(self, listing: StationListing) -> list[Outcome]:
         """A station's retained runs against its runs here: a run it does not go on with is failed now; one of
         which it retains more than came here (lost on the way: its end, segments, blocks) is asked for the rest."""
         retained = {r.run_id: r for r in listing.runs}
@@ -222,10 +223,11 @@ class RunAssembler:
                 out.append(self._fail(key, f"station {run.station} came back on the bus without run {key[1]} in its "
                                            "retention: it restarted, and the run's messages went with it; nothing "
                                            "is fitted for it. Run the units again."))
-            elif kept is not None and kept.running is False and not kept.complete:
+            elif kept is not None and listing.still_made(key[1]) is False and not kept.complete:
                 out.append(self._fail(key, f"station {run.station} does not go on with run {key[1]} (it restarted "
-                                           f"during the run and keeps the {kept.messages} messages published before); "
-                                           "the run is incomplete and nothing is fitted for it. Run the units again."))
+                                           f"during the run and keeps the {kept.messages} message(s) published "
+                                           "before); the run is incomplete and nothing is fitted for it. Run the units "
+                                           "again."))
             elif kept is not None and run.lost_at is None and (kept.complete or kept.messages > run.received()):
                 self._ask(key, run, now)  # the station retains more of it than came here: ask for the rest
         return out

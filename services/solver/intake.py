@@ -25,11 +25,10 @@ from pydantic import ValidationError
 from services.solver.assembler import Outcome, Repair, RunAssembler
 from services.solver.config import SolverConfig
 from services.solver.presence import StationPresence
-from services.solver.retrieval import Fetched
+from services.solver.retrieval import Fetched, StationListing
 from shared.errors import DataError
 from shared.wire.keys import LineKeys, station_of
 from shared.wire.messages import EVENT, RunAborted, RunStarted, RunVerified
-from shared.wire.results import RetainedRuns
 from shared.wire.samples import decode_block
 
 log = logging.getLogger("linecal.solver")
@@ -111,7 +110,7 @@ class StationIntake:
         except queue.Full:
             self.rejected["overflow"] += 1
 
-    def listed(self, listing: RetainedRuns) -> None:
+    def listed(self, listing: StationListing) -> None:
         """A station's retained runs (from the adopter's sweep), for the assembler to judge its runs by."""
         try:
             self._queue.put_nowait(("listing", listing))

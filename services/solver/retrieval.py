@@ -14,12 +14,25 @@ import zenoh
 from pydantic import ValidationError
 
 from shared.wire.keys import LineKeys
-from shared.wire.results import RetainedRuns, RunSelection
+from shared.wire.results import RetainedRun, RetainedRuns, RunSelection, RunsInProgress
 
 log = logging.getLogger("linecal.solver")
 
 #: A retained message: the key it was published on (``events`` or ``samples``) and its payload.
 Message = tuple[str, bytes]
+
+
+@dataclass(frozen=True)
+class StationListing:
+    """A station's retained runs, and which of them it still makes (None: a station that does not say)."""
+
+    station: str
+    runs: list[RetainedRun]
+    running: frozenset[str] | None = None
+
+    def still_made(self, run_id: str) -> bool | None:
+        """Whether the station goes on with the run; None if it does not say."""
+        return None if self.running is None else run_id in self.running
 
 
 @dataclass(frozen=True)
@@ -59,18 +72,32 @@ class RunRetrieval:
         self._timeout_s = timeout_s
         self._rejected = rejected
 
-    def listings(self) -> list[RetainedRuns]:
+    def listings(self) -> list[StationListing]:
         """Every station's listing of the runs it retains (the stations that answered in time)."""
-        out: list[RetainedRuns] = []
+        out: list[StationListing] = []
         for reply in self._session.get(self._keys.all_station_runs, timeout=self._timeout_s):
             if reply.ok is None:
                 continue
             try:
-                out.append(RetainedRuns.model_validate_json(reply.ok.payload.to_bytes()))
+                listing = RetainedRuns.model_validate_json(reply.ok.payload.to_bytes())
             except ValidationError as exc:
                 self._rejected["runs"] += 1
                 log.warning("rejected a run listing on %s: %s", reply.ok.key_expr, exc.errors()[0]["msg"])
+                continue
+            out.append(StationListing(listing.station, listing.runs, self._running(reply.ok)))
         return out
+
+    def _running(self, listing: zenoh.Sample) -> frozenset[str] | None:
+        """The runs a listing's station says it still makes (its attachment), or None if it does not say."""
+        att = listing.attachment
+        if att is None:
+            return None
+        try:
+            return frozenset(RunsInProgress.model_validate_json(att.to_bytes()).running)
+        except ValidationError as exc:  # the listing itself stands; only what it says of its runs is lost
+            self._rejected["runs"] += 1
+            log.warning("rejected the runs in progress attached to %s: %s", listing.key_expr, exc.errors()[0]["msg"])
+            return None
 
     def fetch(self, station: str, run_id: str, selection: RunSelection | None = None) -> Fetched:
         """Every message of a retained run in the station's order, or (``selection``) the part of it this

@@ -105,9 +105,9 @@ class VerificationHold:
         self.end((station, event.run_id), f"station {station} aborted run {event.run_id} during its verification "
                                           f"({event.reason})")
 
-    def judge(self, key: RunKey, kept: RetainedRun | None) -> Listed:
-        """What the station's listing of its retained runs (``kept``: this run's entry, None if it is not
-        listed) says of the held run."""
+    def judge(self, key: RunKey, kept: RetainedRun | None, made: bool | None = None) -> Listed:
+        """What the station's listing of its retained runs says of the held run: ``kept``, its entry (None if
+        it is not listed), and ``made``, whether the station says it goes on with it (None: it does not say)."""
         station, run_id = key
         with self._lock:
             seen = self._arrivals.get(key)
@@ -122,7 +122,7 @@ class VerificationHold:
                               "routine): its verification will not come") if rejoined else Listed()
         if kept.complete:
             return Listed(fetch=True)
-        if kept.running is False:
+        if made is False:
             return Listed(end=f"station {station} does not go on with run {run_id} (it restarted after its routine): "
                               "its verification will not come")
         return Listed(resend=rejoined)

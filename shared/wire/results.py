@@ -98,9 +98,6 @@ class RetainedRun(Frozen):
     complete: bool
     messages: int
     size_bytes: int
-    #: The station is still making the run (its routine or verification runs now); False: it will not go on
-    #: with it (it restarted, and kept the run from before); None: a station that does not say.
-    running: bool | None = None
 
 
 def _spans(numbers: Iterable[int]) -> list[tuple[int, int]]:
@@ -146,6 +143,16 @@ class RetainedRuns(Frozen):
 
     station: str
     runs: list[RetainedRun] = []
+
+
+class RunsInProgress(Frozen):
+    """The attachment of a station's reply on ``station/<sid>/runs``: which of the runs it lists it still
+    makes (its routine or its verification runs now, in this process); a listed run not among them it will
+    not go on with (it restarted, and kept the run from before). Beside the listing, not in it, so that a
+    solver older than this reads the listing as before; a reply without it is from a station that does not
+    say."""
+
+    running: list[str] = []
 
 
 class RetentionNotice(Frozen):

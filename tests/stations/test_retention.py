@@ -13,7 +13,14 @@ import zenoh
 from shared.records import Verdict
 from shared.wire.keys import LineKeys
 from shared.wire.messages import Pose, RunAborted, RunCompleted, Segment, SegmentKind
-from shared.wire.results import RetainedRuns, RetentionNotice, RunReport, RunSelection, UnitReport
+from shared.wire.results import (
+    RetainedRuns,
+    RetentionNotice,
+    RunReport,
+    RunSelection,
+    RunsInProgress,
+    UnitReport,
+)
 from shared.wire.samples import SampleBlockHeader, decode_block
 from stations.link import StationLink
 from stations.retention import RetentionConfig, RunRetention
@@ -141,10 +148,12 @@ def test_the_listing_says_which_retained_runs_the_station_still_makes(client: Ca
         pub.samples(_header("st1-now", 0), np.arange(2, dtype=np.int64), np.zeros((2, 9), dtype=np.int64))
         pub.retention.add("st1-before", "events", b"{}")  # kept from before a restart: not this process's run
         pub.event(RunAborted(run_id="st1-done", ended_at="2026-01-01T00:00:00Z", reason="test"))
-        [listing] = [RetainedRuns.model_validate_json(r.ok.payload.to_bytes())
-                     for r in solver.get(keys.all_station_runs, timeout=10) if r.ok is not None]
-        assert [(x.run_id, x.complete, x.running) for x in listing.runs] == [
-            ("st1-now", False, True), ("st1-before", False, False), ("st1-done", True, False)]
+        [reply] = [r.ok for r in solver.get(keys.all_station_runs, timeout=10) if r.ok is not None]
+        listing = RetainedRuns.model_validate_json(reply.payload.to_bytes())  # as a solver older than this reads it
+        assert [(x.run_id, x.complete) for x in listing.runs] == [
+            ("st1-now", False), ("st1-before", False), ("st1-done", True)]
+        assert reply.attachment is not None
+        assert RunsInProgress.model_validate_json(reply.attachment.to_bytes()).running == ["st1-now"]
     finally:
         pub.close()
 

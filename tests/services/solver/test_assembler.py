@@ -7,8 +7,9 @@ import pytest
 
 from services.solver.assembler import RunAssembler, RunFailed, RunReady
 from services.solver.config import SolverConfig
+from services.solver.retrieval import StationListing
 from shared.wire.messages import Pose, RunCompleted, RunStarted, Segment, SegmentKind, SlotInfo, SlotRange
-from shared.wire.results import RetainedRun, RetainedRuns
+from shared.wire.results import RetainedRun
 from shared.wire.samples import SampleBlockHeader
 
 RATE = 256.0
@@ -191,9 +192,12 @@ def test_a_station_back_within_the_rejoin_grace_keeps_its_run_and_one_still_gone
     assert "left the bus during run r1 and has not come back within rejoin_grace_s = 30 s" in failed.reason
 
 
-def _listing(**runs: dict[str, object]) -> RetainedRuns:
-    return RetainedRuns(station="st1", runs=[RetainedRun.model_validate(
-        {"run_id": rid, "complete": False, "messages": 3, "size_bytes": 10, **fields}) for rid, fields in runs.items()])
+def _listing(running: set[str] | None = None, **runs: dict[str, object]) -> StationListing:
+    """A station's listing of ``runs`` (each with its fields), saying ``running`` are still made (None: the
+    station does not say)."""
+    return StationListing("st1", [RetainedRun.model_validate({"run_id": rid, "complete": False, "messages": 1,
+                                                              "size_bytes": 10, **fields})
+                                  for rid, fields in runs.items()], None if running is None else frozenset(running))
 
 
 def test_a_station_back_on_the_bus_says_by_its_retained_runs_which_of_its_runs_go_on() -> None:
@@ -204,12 +208,15 @@ def test_a_station_back_on_the_bus_says_by_its_retained_runs_which_of_its_runs_g
     asm.station_lost("st1")
     asm.station_back("st1")
     asm.on_event("st1", _started("new"))  # a run begun after it came back is not judged by an older listing
-    failed = asm.judge_listing(_listing(cut={"running": False}, live={"running": True}, old={}))
+    assert asm.judge_listing(_listing(gone={}, old={}, live={}, cut={})) == []  # a station that does not say
+    assert asm.take_repairs() == []  # it retains no more of them than came here
+    failed = asm.judge_listing(_listing({"live"}, cut={"messages": 3}, live={}, old={"complete": True}))
     reasons = {f.run_id: f.reason for f in failed if isinstance(f, RunFailed)}
     assert set(reasons) == {"gone", "cut"}
     assert "came back on the bus without run gone in its retention: it restarted" in reasons["gone"]
-    assert "does not go on with run cut" in reasons["cut"] and "keeps the 3 messages" in reasons["cut"]
-    assert asm.in_progress() == ["live", "new", "old"]  # running, or a station that does not say
+    assert "does not go on with run cut" in reasons["cut"] and "keeps the 3 message(s)" in reasons["cut"]
+    assert asm.in_progress() == ["live", "new", "old"]  # still made, or ended at the station (asked for the rest)
+    assert [r.run_id for r in asm.take_repairs()] == ["old"]
 
 
 def _run_with_holes(asm: RunAssembler, run_id: str = "r1") -> list[object]:
@@ -276,9 +283,9 @@ def test_a_run_of_which_its_station_retains_more_than_came_is_asked_for_the_rest
     asm = RunAssembler()
     asm.on_event("st1", _started("r1"))
     asm.on_event("st1", _segments("r1", 1 / RATE)[0])
-    assert asm.judge_listing(_listing(r1={"running": True, "messages": 2})) == []
+    assert asm.judge_listing(_listing({"r1"}, r1={"messages": 2})) == []
     assert asm.take_repairs() == []  # all it retains came
-    asm.judge_listing(_listing(r1={"running": True, "messages": 5}))  # its end lost in a blip, say
+    asm.judge_listing(_listing({"r1"}, r1={"messages": 5}))  # its end lost in a blip, say
     (ask,) = asm.take_repairs()
     assert ask.held.held_segments == [0]
     assert asm.repair_answered("st1", "r1", True) == []  # not ended here: the rest comes as it is sent

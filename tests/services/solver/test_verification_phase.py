@@ -340,9 +340,10 @@ def test_a_held_run_ends_when_its_station_says_it_does_not_go_on_with_it(line: L
     line.report("r11", "fitted")
     key = (STATION, "r11")
     listed = RetainedRun(run_id="r11", complete=False, messages=3, size_bytes=10)
-    assert line.solver.hold.judge(key, listed) == Listed()  # running, or a station that does not say
+    assert line.solver.hold.judge(key, listed) == Listed()  # a station that does not say what it makes
+    assert line.solver.hold.judge(key, listed, True) == Listed()  # it is making it: its verification comes
     assert line.solver.hold.judge(key, None) == Listed()  # not seen coming back: no word on the run
-    said = line.solver.hold.judge(key, listed.model_copy(update={"running": False}))
+    said = line.solver.hold.judge(key, listed, False)
     assert "station g1 does not go on with run r11" in said.end
     assert line.solver.hold.judge(key, listed.model_copy(update={"complete": True})).fetch
 
