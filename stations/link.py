@@ -8,12 +8,15 @@ import json
 import logging
 import queue
 import threading
+from collections import OrderedDict
 from contextlib import suppress
 
 import numpy as np
 import zenoh
+from pydantic import ValidationError
 
-from shared.errors import BusError
+from shared.errors import BusError, DataError
+from shared.logtext import LOGGED_REASON, printable
 from shared.wire.keys import LineKeys
 from shared.wire.messages import (
     ENCODING_JSON,
@@ -24,15 +27,33 @@ from shared.wire.messages import (
     RunVerified,
     Segment,
 )
-from shared.wire.results import RetainedRuns, RetentionNotice, RunReport
+from shared.wire.results import RetainedRuns, RetentionNotice, RunReport, RunSelection, RunsInProgress
 from shared.wire.samples import ENCODING as SAMPLES_ENCODING
-from shared.wire.samples import SampleBlockHeader, encode_block
+from shared.wire.samples import SampleBlockHeader, block_header, encode_block
 from stations.retention import MessageKind, RetentionConfig, RunRetention
 
 log = logging.getLogger("linecal.station")
 
 #: Run queries waiting for the replay thread; one more is answered "busy" (the solver asks again).
 QUERY_QUEUE = 16
+#: Run ids this process published, remembered (far more than a retention holds).
+OWN_RUNS_KEPT = 1024
+
+
+def _wanted(selection: RunSelection, kind: MessageKind, payload: bytes) -> bool:
+    """Whether a retained message is in the part of the run a solver asked for."""
+    if kind == "samples":
+        try:
+            header, _ = block_header(payload)
+        except DataError:
+            return True  # not ours to judge here: the solver's intake says what is wrong with it
+        return selection.wants_block(header.slot, header.block)
+    if selection.held_segments:
+        with suppress(ValueError):
+            doc = json.loads(payload)
+            if isinstance(doc, dict) and doc.get("type") == "segment" and isinstance(doc.get("index"), int):
+                return selection.wants_segment(doc["index"])
+    return True
 
 
 class StationLink:
@@ -44,6 +65,9 @@ class StationLink:
         self.station = station
         #: From disk, if the station keeps its runs there: what it held when it stopped.
         self.retention = RunRetention(retention, self._on_drop, station)
+        #: Runs this process published (bounded): a retained run of another (kept from before a restart) is
+        #: not made any more.
+        self._own_runs: OrderedDict[str, None] = OrderedDict()
         self._queries: queue.Queue[zenoh.Query | None] = queue.Queue(maxsize=QUERY_QUEUE)
         self._replayer = threading.Thread(target=self._serve_queries, name=f"station {station} runs", daemon=True)
         self._replayer.start()
@@ -58,7 +82,6 @@ class StationLink:
             self._state = session.declare_publisher(
                 keys.station(station, "state"), encoding=zenoh.Encoding(ENCODING_JSON),
                 congestion_control=zenoh.CongestionControl.DROP)
-            self._token = session.liveliness().declare_token(keys.station(station, "alive"))
             # The solver's word on this station's runs: a run is only done once it is filed (or failed).
             self._reports: dict[str, RunReport] = self._kept_reports()
             self._reported = threading.Condition()
@@ -68,6 +91,9 @@ class StationLink:
                 congestion_control=zenoh.CongestionControl.DROP)
             # `runs/**` matches `runs` itself too: the listing and every run's replay
             self._runs = session.declare_queryable(keys.station(station, "runs/**"), self._on_query)
+            # declared last: a solver that sees the token (and asks for the retained runs, or sends a report)
+            # finds the station listening
+            self._token = session.liveliness().declare_token(keys.station(station, "alive"))
         except zenoh.ZError as exc:
             raise BusError(f"station {station}: cannot declare its publishers: {exc}") from exc
 
@@ -90,9 +116,15 @@ class StationLink:
             return
         if report.final:
             self.retention.release(report.run_id)
+            if report.status == "failed" and report.run_id not in self._own_runs:  # nobody here waits for it
+                log.error("run %s of station %s (run before this station process started) failed in solver %s: %s",
+                          report.run_id, self.station, report.worker or "?", printable(report.reason, LOGGED_REASON))
         else:  # its parameters, kept for a verification that a restart would interrupt
             self.retention.note_report(report.run_id, payload)
         with self._reported:
+            known = self._reports.get(report.run_id)
+            if known is not None and known.final and not report.final:
+                return  # a fitted report sent again (the station was away) after the final word came
             self._reports[report.run_id] = report
             while len(self._reports) > 64:  # only the latest runs are waited for
                 del self._reports[next(iter(self._reports))]
@@ -134,10 +166,12 @@ class StationLink:
         key = str(query.key_expr)
         base = self.keys.station_runs(self.station)
         if key == base or key.endswith("/runs"):
-            listing = RetainedRuns(station=self.station, runs=self.retention.listing())
+            runs = self.retention.listing()
+            listing = RetainedRuns(station=self.station, runs=runs)
+            making = RunsInProgress(running=[r.run_id for r in runs if not r.complete and r.run_id in self._own_runs])
             # defaults left out: a solver from before ``state`` and ``reason`` reads the listing of ordinary runs
             query.reply(base, listing.model_dump_json(exclude_defaults=True).encode(),
-                        encoding=zenoh.Encoding(ENCODING_JSON))
+                        encoding=zenoh.Encoding(ENCODING_JSON), attachment=making.model_dump_json().encode())
             return
         run_id = key.rsplit("/", 1)[-1]
         messages = self.retention.messages(run_id)
@@ -145,11 +179,26 @@ class StationLink:
             query.reply_err(f"station {self.station} retains no run {run_id!r} (filed, dropped or never run); "
                             f"`{base}` lists the runs it retains".encode())
             return
+        asked = query.payload.to_bytes() if query.payload is not None else b""
+        try:
+            wanted = RunSelection.model_validate_json(asked) if asked else None
+        except ValidationError as exc:
+            query.reply_err(f"station {self.station}: the query's selection of run {run_id} is not a RunSelection "
+                            f"({exc.errors()[0]['msg']}); send none for the whole run".encode())
+            return
+        places = [i for i, (kind, payload) in enumerate(messages) if wanted is None or _wanted(wanted, kind, payload)]
+        if not places:
+            query.reply_err(f"station {self.station} retains nothing of run {run_id} beyond what the query holds "
+                            f"({len(messages)} messages retained)".encode())
+            return
         reply_key = self.keys.station_run(self.station, run_id)
         n = len(messages)
-        for i, (kind, payload) in enumerate(messages):
-            # the attachment says where the message goes and its place: the querier restores the order
-            query.reply(reply_key, payload, attachment=json.dumps({"i": i, "n": n, "kind": kind}).encode(),
+        for i in places:
+            kind, payload = messages[i]
+            # the attachment says where the message goes, its place in the run and how many are sent: the
+            # querier restores the order and knows when it has them all
+            query.reply(reply_key, payload, attachment=json.dumps({"i": i, "n": n, "kind": kind,
+                                                                   "sent": len(places)}).encode(),
                         encoding=zenoh.Encoding(SAMPLES_ENCODING if kind == "samples" else ENCODING_JSON))
 
     def solver_present(self, timeout_s: float = 2.0) -> bool:
@@ -173,6 +222,10 @@ class StationLink:
 
     def _publish(self, run_id: str, kind: MessageKind, payload: bytes, ends_run: bool = False,
                  verify_next: bool = False) -> None:
+        if run_id not in self._own_runs:
+            self._own_runs[run_id] = None
+            while len(self._own_runs) > OWN_RUNS_KEPT:
+                self._own_runs.popitem(last=False)
         # kept first (on disk too, with a retention dir): a message the bus failed to carry can still be fetched
         self.retention.add(run_id, kind, payload, ends_run=ends_run, verify_next=verify_next)
         self._put(self._samples if kind == "samples" else self._events, payload)

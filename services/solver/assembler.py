@@ -1,32 +1,42 @@
 """Runs from the bus to the report's datasets: follows each run's events and sample blocks.
 
-Static poses are the ``static`` segments, and the still windows before and after a rotation whose step
-says ``still_as_static`` (their samples are as still, their pose is the step's): those windows serve
-both the gyro's stationary means (eq. 8) and the accelerometer and magnetometer fits (eq. 6).
+A run becomes datasets (``services.solver.run_datasets``) only when it is complete: its ``RunCompleted``
+arrived, every segment the routine announced was received and every sample block of every slot is there
+(block numbers 0..n-1, in any order, duplicates ignored); an incomplete run is never fitted. What a run
+still lacks ``grace_s`` after its end (lost on the way: a router restart, blocks dropped) is asked of its
+station's retention, exactly those segments and blocks (``services.solver.run_parts``); a run fails, naming
+them, only when the station answers without them or does not answer within ``repair_timeout_s``.
 
-A run becomes datasets only when it is complete: its ``RunCompleted`` arrived, every segment the
-routine announced was received and every sample block of every slot is there (block numbers 0..n-1,
-in any order, duplicates ignored). Lost blocks are waited for a grace period, then the run is failed
-with the missing block numbers; an incomplete run is never fitted.
+A station that leaves the bus (its token gone) keeps its runs for ``rejoin_grace_s``: a router restart or a
+network hiccup is not a crash. Back within it, its runs go on; still gone after it, they are failed (the
+grace counts only while the solver itself has its router). A
+station that came back says by its retained runs (its listing, asked for when it comes back) which runs it
+still makes: a run it retains no longer (it restarted) or says it does not go on with is failed at once.
+
+Sample blocks of a run whose start has not come are held up to ``unstarted_max_bytes`` in all, whatever
+their age: past it the oldest such run's blocks are dropped, logged (a flood of blocks of runs that never
+start cannot grow the solver without bound).
 """
 
 from __future__ import annotations
 
+import logging
 import time
 from collections import OrderedDict
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
-from services.calibration.crosscheck import sample_period
-from shared.sensor_model import SensorKind
-from shared.unit_dataset import GyroDataset, SegmentTime, Stillness, Timing, UnitDataset
-from shared.wire.messages import RunAborted, RunCompleted, RunStarted, RunVerified, Segment, SegmentKind
+from services.solver.config import SolverConfig
+from services.solver.retrieval import StationListing
+from services.solver.run_datasets import unit_dataset
+from services.solver.run_parts import RunParts
+from shared.unit_dataset import UnitDataset
+from shared.wire.messages import RunAborted, RunCompleted, RunStarted, RunVerified, Segment
+from shared.wire.results import RunSelection
 from shared.wire.samples import SampleBlockHeader
 
-_AXIS = {"x": 0, "y": 1, "z": 2}
-_COLS = {SensorKind.ACCEL: slice(0, 3), SensorKind.GYRO: slice(3, 6), SensorKind.MAG: slice(6, 9)}
-
+log = logging.getLogger("linecal.solver")
 
 @dataclass(frozen=True)
 class RunReady:
@@ -50,16 +60,13 @@ class RunFailed:
 Outcome = RunReady | RunFailed
 
 
-@dataclass
-class _Run:
+@dataclass(frozen=True)
+class Repair:
+    """An ask for the parts a run lacks, to its station's retention: every part but those ``held``."""
+
     station: str
-    started: RunStarted | None = None
-    segments: dict[int, Segment] = field(default_factory=dict)
-    blocks: dict[int, dict[int, tuple[np.ndarray, np.ndarray]]] = field(default_factory=dict)
-    completed: RunCompleted | None = None
-    completed_at: float = 0.0
-    lost_at: float | None = None
-    last_seen: float = field(default_factory=time.monotonic)
+    run_id: str
+    held: RunSelection
 
 
 #: Run ids remembered after a run ended, so late messages of it are recognised (bounded: oldest forgotten).
@@ -67,14 +74,18 @@ _FINISHED_KEPT = 10_000
 
 
 class RunAssembler:
-    def __init__(self, grace_s: float = 5.0, idle_timeout_s: float = 600.0) -> None:
-        self.grace_s = grace_s
-        #: A run that receives nothing for this long is failed: its station is alive but silent (hung).
-        self.idle_timeout_s = idle_timeout_s
+    def __init__(self, config: SolverConfig | None = None) -> None:
+        self.config = config or SolverConfig()
         # Runs are keyed by station and run id: one station's messages never touch another's run.
-        self._runs: dict[tuple[str, str], _Run] = {}
+        self._runs: dict[tuple[str, str], RunParts] = {}
         self._finished: OrderedDict[tuple[str, str], None] = OrderedDict()
-        self.counters = {"blocks": 0, "duplicate_blocks": 0, "late_blocks": 0, "runs_ready": 0, "runs_failed": 0}
+        #: Bytes of the blocks held for runs whose start has not come.
+        self._unstarted_bytes = 0
+        self._repairs: list[Repair] = []
+        #: The solver has no router: nobody's absence counts (``bus``).
+        self._offline = False
+        self.counters = {"blocks": 0, "duplicate_blocks": 0, "late_blocks": 0, "runs_ready": 0, "runs_failed": 0,
+                         "unstarted_blocks_dropped": 0}
 
     def in_progress(self) -> list[str]:
         return sorted(rid for _, rid in self._runs)
@@ -90,11 +101,17 @@ class RunAssembler:
     def knows(self, station: str, run_id: str) -> bool:
         return self.has(station, run_id) or self.finished(station, run_id)
 
-    def _run(self, station: str, run_id: str) -> _Run | None:
+    def _run(self, station: str, run_id: str) -> RunParts | None:
         if (station, run_id) in self._finished:
             return None
-        run = self._runs.setdefault((station, run_id), _Run(station))
+        run = self._runs.setdefault((station, run_id), RunParts(station))
         run.last_seen = time.monotonic()
+        return run
+
+    def _pop(self, key: tuple[str, str]) -> RunParts:
+        run = self._runs.pop(key)
+        if run.started is None:
+            self._unstarted_bytes -= run.size_bytes
         return run
 
     def _finish(self, key: tuple[str, str]) -> None:
@@ -113,7 +130,29 @@ class RunAssembler:
             self.counters["duplicate_blocks"] += 1
             return []
         per_slot[header.block] = (seq, data)
+        size = seq.nbytes + data.nbytes
+        run.size_bytes += size
+        if run.started is None:
+            self._unstarted_bytes += size
+            if self._unstarted_bytes > self.config.unstarted_max_bytes:
+                self._drop_unstarted()
+                if (station, header.run_id) not in self._runs:
+                    return []
         return self._try_finish((station, header.run_id))
+
+    def _drop_unstarted(self) -> None:
+        """Drop the blocks of the runs without a start, oldest first, until they fit ``unstarted_max_bytes``."""
+        limit = self.config.unstarted_max_bytes
+        for key in [k for k, r in self._runs.items() if r.started is None]:
+            if self._unstarted_bytes <= limit:
+                return
+            run = self._pop(key)  # not finished: if its start comes after all, what it lacks is fetched again
+            n = sum(len(b) for b in run.blocks.values())
+            self.counters["unstarted_blocks_dropped"] += n
+            log.warning("dropped %d sample block(s) (%.1f MiB) of run %s of station %s: its start never came, and "
+                        "the blocks of runs without a start exceed unstarted_max_bytes = %d bytes; if the run is "
+                        "real, its start and blocks can still be fetched from the station's retention", n,
+                        run.size_bytes / 2**20, key[1], key[0], limit)
 
     def on_event(self, station: str, event: RunStarted | Segment | RunCompleted | RunAborted | RunVerified
                  ) -> list[Outcome]:
@@ -126,236 +165,150 @@ class RunAssembler:
             if event.station != station:
                 return [self._fail((station, event.run_id), f"run {event.run_id} was announced for station "
                                                              f"{event.station!r} under station {station!r}'s key")]
+            if run.started is None:  # its blocks are no longer those of a run without a start
+                self._unstarted_bytes -= run.size_bytes
             run.started = event
         elif isinstance(event, Segment):
             run.segments[event.index] = event
         elif isinstance(event, RunCompleted):
+            if run.completed is None:  # a replay brings it again: its grace runs from the first
+                run.completed_at = time.monotonic()
             run.completed = event
-            run.completed_at = time.monotonic()
         else:
             return [self._fail((station, event.run_id), f"the station aborted the run: {event.reason}", aborted=True)]
         return self._try_finish((station, event.run_id))
 
-    def station_lost(self, station: str) -> bool:
-        """The station's liveliness token went away. Its unfinished runs are failed by ``poll`` unless their
-        last messages, which may still be on their way, arrive within the grace period. True if it had any."""
+    def station_lost(self, station: str) -> list[str]:
+        """The station's token went away: its runs wait ``rejoin_grace_s`` for it to come back (``poll`` fails
+        them after it). The ids of the runs it had here."""
         now = time.monotonic()
-        lost = False
-        for run in self._runs.values():
-            if run.station == station and run.completed is None:
+        runs = [(key, run) for key, run in self._runs.items() if run.station == station]
+        for _, run in runs:
+            if run.lost_at is None:
                 run.lost_at = now
-                lost = True
-        return lost
+        return [key[1] for key, _ in runs]
 
-    def poll(self) -> list[Outcome]:
-        """Fail runs whose missing blocks, or whose end after their station left, did not come in time."""
+    def station_back(self, station: str) -> list[str]:
+        """The station's token came again: its runs go on. The ids of the runs it had here; its retained runs
+        (``judge_listing``) then say which of them it still makes."""
+        back = []
+        for key, run in self._runs.items():
+            if run.station == station:
+                run.lost_at = None
+                run.rejoined = True
+                back.append(key[1])
+        return back
+
+    def bus(self, up: bool) -> None:
+        """The solver lost its router (``up`` False) or has one again: the runs whose station is still gone
+        then have the whole rejoin grace from now."""
+        self._offline = not up
+        if up:
+            now = time.monotonic()
+            for run in self._runs.values():
+                if run.lost_at is not None:
+                    run.lost_at = now
+
+    def judge_listing(self, listing: StationListing) -> list[Outcome]:
+        """A station's retained runs against its runs here: a run it does not go on with is failed now; one of
+        which it retains more than came here (lost on the way: its end, segments, blocks) is asked for the rest."""
+        retained = {r.run_id: r for r in listing.runs}
         now = time.monotonic()
         out: list[Outcome] = []
         for key, run in list(self._runs.items()):
+            if run.station != listing.station:
+                continue
+            kept = retained.get(key[1])
+            if kept is None and run.rejoined:
+                out.append(self._fail(key, f"station {run.station} came back on the bus without run {key[1]} in its "
+                                           "retention: it restarted, and the run's messages went with it; nothing "
+                                           "is fitted for it. Run the units again."))
+            elif kept is not None and listing.still_made(key[1]) is False and not kept.complete:
+                out.append(self._fail(key, f"station {run.station} does not go on with run {key[1]} (it restarted "
+                                           f"during the run and keeps the {kept.messages} message(s) published "
+                                           "before); the run is incomplete and nothing is fitted for it. Run the units "
+                                           "again."))
+            elif kept is not None and run.lost_at is None and (kept.complete or kept.messages > run.received()):
+                self._ask(key, run, now)  # the station retains more of it than came here: ask for the rest
+        return out
+
+    def poll(self) -> list[Outcome]:
+        """Ask the stations for what their ended runs lack (``take_repairs``); fail the runs whose parts did
+        not come in time, whose station is gone past the rejoin grace, or that went silent."""
+        now = time.monotonic()
+        cfg = self.config
+        out: list[Outcome] = []
+        for key, run in list(self._runs.items()):
             rid = key[1]
-            if run.completed is not None and now - run.completed_at > self.grace_s:
-                out.append(self._fail(key, self._missing(run) or "the run's events are incomplete"))
-            elif run.completed is None and run.lost_at is not None and now - run.lost_at > self.grace_s:
-                out.append(self._fail(key, f"station {run.station} left the bus before the run completed "
-                                           "(crashed or disconnected); nothing is fitted for it. Run the units again."))
-            elif now - run.last_seen > self.idle_timeout_s:
+            if run.lost_at is not None and not self._offline and now - run.lost_at > cfg.rejoin_grace_s:
+                out.append(self._fail(key, f"station {run.station} left the bus during run {rid} and has not come "
+                                           f"back within rejoin_grace_s = {cfg.rejoin_grace_s:g} s (crashed, or its "
+                                           "network is down); nothing is fitted for it. Run the units again."))
+            elif run.completed is not None and run.repair_since is not None \
+                    and now - run.repair_since > cfg.repair_timeout_s:
+                out.append(self._fail(key, f"{run.missing()}; station {run.station} did not send them within "
+                                           f"repair_timeout_s = {cfg.repair_timeout_s:g} s of being asked; nothing is "
+                                           "fitted for the run. Run the units again."))
+            elif run.completed is not None and now - run.completed_at > cfg.grace_s:
+                self._ask(key, run, now)  # what is still missing after the grace is not on its way: ask for it
+            elif now - run.last_seen > cfg.idle_timeout_s:
                 out.append(self._fail(key, f"nothing was received for run {rid} of station {run.station} for "
-                                           f"{self.idle_timeout_s:g} s while the station stayed on the bus (hung or "
+                                           f"{cfg.idle_timeout_s:g} s while the station stayed on the bus (hung or "
                                            "its messages are lost); nothing is fitted for it. Run the units again."))
         return out
 
+    def _ask(self, key: tuple[str, str], run: RunParts, now: float) -> None:
+        """Ask the run's station for what the run lacks, unless an ask is out, its station is off the bus, or
+        it was asked less than ``grace_s`` ago."""
+        if run.repair_out or run.lost_at is not None or now - run.repair_asked_at < self.config.grace_s:
+            return
+        if run.repair_since is None:
+            run.repair_since = now
+        run.repair_out = True
+        run.repair_asked_at = now
+        self._repairs.append(Repair(run.station, key[1], run.held()))
+
+    def take_repairs(self) -> list[Repair]:
+        """The asks for missing parts made since the last call, for the adopter to send."""
+        out, self._repairs = self._repairs, []
+        return out
+
+    def repair_answered(self, station: str, run_id: str, answered: bool, reason: str = "") -> list[Outcome]:
+        """The station's answer to an ask, after its messages were taken in. ``answered``: it sent what it
+        retains of the run (or said it retains none: ``reason``); an ended run fails if it still lacks parts
+        then. Not answered: it is asked again (an ended run until ``repair_timeout_s``)."""
+        key = (station, run_id)
+        run = self._runs.get(key)
+        if run is None:  # completed by the answer, or ended otherwise
+            return []
+        run.repair_out = False
+        if run.completed is None:  # still on its way (asked for what a blip lost): the rest comes as it is sent
+            run.repair_since = None
+            return []
+        if not answered or not (missing := run.missing()):
+            return []
+        held = f" ({reason})" if reason else ""
+        return [self._fail(key, f"{missing}; station {station}'s retention does not hold what is missing{held}; "
+                                "nothing is fitted for the run. Run the units again.")]
+
     def _fail(self, key: tuple[str, str], reason: str, aborted: bool = False) -> RunFailed:
-        run = self._runs.pop(key)
+        run = self._pop(key)
         self._finish(key)
         run_id = key[1]
         self.counters["runs_failed"] += 1
-        serials = [s.unit_serial for s in run.started.slots] if run.started else []
-        return RunFailed(run.station, run_id, serials, reason, aborted)
-
-    def _missing(self, run: _Run) -> str:
-        if run.started is None or run.completed is None:
-            return "the run's start or end event was not received"
-        problems = []
-        expected = run.started.segments_expected
-        if run.completed.segments != expected:
-            problems.append(f"the station measured {run.completed.segments} of {expected} segments")
-        got = sorted(run.segments)
-        if got != list(range(run.completed.segments)):
-            lost = sorted(set(range(run.completed.segments)) - set(got))
-            problems.append(f"segment event(s) {lost[:10]} were not received")
-        for slot, n in run.completed.blocks.items():
-            have = run.blocks.get(int(slot), {})
-            lost = sorted(set(range(n)) - set(have))
-            if lost:
-                problems.append(f"slot {slot}: {len(lost)} of {n} sample blocks lost ({lost[:10]})")
-        return "; ".join(problems)
+        return RunFailed(run.station, run_id, run.serials(), reason, aborted)
 
     def _try_finish(self, key: tuple[str, str]) -> list[Outcome]:
         run = self._runs[key]
         if run.started is None or run.completed is None:
             return []
-        missing = self._missing(run)
+        missing = run.missing()
         if missing:
             # segments the station never measured will not come: fail now; lost blocks may still arrive
-            if run.completed.segments != run.started.segments_expected:
-                return [self._fail(key, missing)]
-            return []
-        datasets = [self._dataset(run, slot.slot) for slot in run.started.slots]
-        del self._runs[key]
+            return [self._fail(key, missing)] if run.measured_short() else []
+        datasets = [unit_dataset(run.started, run.segments, run.blocks.get(slot.slot, {}), slot.slot)
+                    for slot in run.started.slots]
+        self._pop(key)
         self._finish(key)
         self.counters["runs_ready"] += 1
         return [RunReady(run.started, run.completed, datasets, time.monotonic())]
-
-    def _dataset(self, run: _Run, slot: int) -> UnitDataset:
-        assert run.started is not None
-        info = next(s for s in run.started.slots if s.slot == slot)  # slot comes from run.started.slots
-        blocks = run.blocks.get(slot, {})
-        if blocks:
-            seq = np.concatenate([blocks[i][0] for i in sorted(blocks)])
-            data = np.concatenate([blocks[i][1] for i in sorted(blocks)])
-            order = np.argsort(seq, kind="stable")
-            seq, data = seq[order], data[order]
-        else:
-            seq, data = np.zeros(0, dtype=np.int64), np.zeros((0, 9), dtype=np.int64)
-        ranges = {SensorKind.ACCEL: info.accel_range, SensorKind.GYRO: info.gyro_range,
-                  SensorKind.MAG: info.mag_range}
-        problems: dict[SensorKind, str] = {}
-
-        def samples(seg: Segment) -> np.ndarray:
-            r = next((r for r in seg.ranges if r.slot == slot), None)
-            if r is None:
-                problems.setdefault(SensorKind.ACCEL, f"segment {seg.index} names no sample range for slot {slot}")
-                problems.setdefault(SensorKind.MAG, problems[SensorKind.ACCEL])
-                problems.setdefault(SensorKind.GYRO, problems[SensorKind.ACCEL])
-                return data[:0]
-            lo, hi = np.searchsorted(seq, [r.first_seq, r.end_seq])
-            return data[lo:hi]
-
-        def saturated(kind: SensorKind, x: np.ndarray, where: str) -> None:
-            rails = ranges[kind]
-            if rails is not None and kind not in problems:
-                cols = x[:, _COLS[kind]]
-                hit = np.any((cols <= rails[0]) | (cols >= rails[1]), axis=0)
-                if hit.any():
-                    axes = ", ".join("xyz"[i] for i in np.flatnonzero(hit))
-                    problems[kind] = (f"{kind.value} axis {axes} saturated at the ADC rails {list(rails)} {where}; "
-                                      "a clipped sample carries no gain information. Lower the range setting "
-                                      "or the rotation speed.")
-
-        segs = [run.segments[i] for i in sorted(run.segments)]
-        timing = _timing(segs, slot, 1.0 / info.rate_hz)
-        period_s = timing.period_s
-        still: list[Stillness] = []  # every static pose and still window
-
-        def stillness(seg: Segment, x: np.ndarray) -> None:
-            r = next((r for r in seg.ranges if r.slot == slot), None)
-            if r is not None and len(x) >= 2:
-                still.append(Stillness(segment=seg.index, kind=seg.kind.value, mid_seq=(r.first_seq + r.end_seq) / 2,
-                                       gyro_mean=x[:, 3:6].mean(axis=0), gyro_sd=x[:, 3:6].std(axis=0, ddof=1),
-                                       accel_sd=x[:, 0:3].std(axis=0, ddof=1), samples=len(x)))
-
-        as_static = _still_as_static_steps(run.started)
-        poses, accel, mag, accel_sd, mag_sd, counts = [], [], [], [], [], []
-        for seg in segs:
-            window = seg.kind in (SegmentKind.STILL_BEFORE, SegmentKind.STILL_AFTER) and seg.step in as_static
-            if seg.kind is not SegmentKind.STATIC and not window:
-                continue
-            x = samples(seg)
-            if len(x) == 0:
-                problems.setdefault(SensorKind.ACCEL, f"no samples at pose {seg.index}")
-                problems.setdefault(SensorKind.MAG, f"no samples at pose {seg.index}")
-                continue
-            saturated(SensorKind.ACCEL, x, f"at pose {seg.index}")
-            saturated(SensorKind.MAG, x, f"at pose {seg.index}")
-            if not window:  # a still window's stillness is taken with its rotation below
-                stillness(seg, x)
-            poses.append([seg.pose.pan_deg, seg.pose.roll_deg, seg.pose.tilt_deg])
-            accel.append(x[:, 0:3].mean(axis=0))
-            mag.append(x[:, 6:9].mean(axis=0))
-            spread = x[:, 0:9].std(axis=0, ddof=1) if len(x) >= 2 else np.full(9, np.nan)
-            accel_sd.append(spread[0:3])
-            mag_sd.append(spread[6:9])
-            counts.append(len(x))
-        gyro: dict[int, GyroDataset] = {}
-        by_step: dict[int, dict[SegmentKind, Segment]] = {}
-        for seg in segs:
-            if seg.kind is not SegmentKind.STATIC:
-                by_step.setdefault(seg.step, {})[seg.kind] = seg
-        for parts in by_step.values():
-            before, rot, after = (parts.get(k) for k in
-                                  (SegmentKind.STILL_BEFORE, SegmentKind.ROTATION, SegmentKind.STILL_AFTER))
-            if before is None or rot is None or after is None or rot.rotation_axis is None:
-                problems[SensorKind.GYRO] = "a gyro rotation lacks its stationary segment before or after"
-                continue
-            axis = _AXIS[rot.rotation_axis]
-            xb, xr, xa = samples(before), samples(rot), samples(after)
-            r = next((r for r in rot.ranges if r.slot == slot), None)
-            if r is None:
-                continue
-            if len(xr) != r.end_seq - r.first_seq:
-                problems[SensorKind.GYRO] = (f"rotation {rot.rotation_axis}: {r.end_seq - r.first_seq - len(xr)} "
-                                             "samples missing (device gaps); the integral of eq. 7 needs them all")
-            if len(xb) < 2 or len(xa) < 2:
-                problems[SensorKind.GYRO] = f"rotation {rot.rotation_axis}: no stationary samples before or after"
-                continue
-            saturated(SensorKind.GYRO, xr, f"during rotation {rot.rotation_axis}")
-            stillness(before, xb)
-            stillness(after, xa)
-            g = slice(3, 6)
-            f = np.r_[0:3, 6:9]  # accelerometer and magnetometer columns
-            still_dev = np.vstack([xb[:, g] - xb[:, g].mean(axis=0), xa[:, g] - xa[:, g].mean(axis=0)])
-            gyro[axis] = GyroDataset(
-                axis=axis, raw=np.vstack([xb[:, g].mean(axis=0), xr[:, g], xa[:, g].mean(axis=0)]).astype(float),
-                angle_deg=float(rot.rotation_angle_deg or 0.0), period_s=period_s,
-                noise_sd=still_dev.std(axis=0, ddof=1),
-                field_raw=np.vstack([xb[:, f].mean(axis=0), xr[:, f], xa[:, f].mean(axis=0)]).astype(float),
-                still_counts=(len(xb), len(xa)), period_sd_s=timing.measured_sd_s or 0.0,
-                field_still_sd=np.vstack([xb[:, f].std(axis=0, ddof=1), xa[:, f].std(axis=0, ddof=1)]),
-            )
-        return UnitDataset(
-            unit_serial=info.unit_serial, slot=slot, poses_deg=np.asarray(poses, dtype=float).reshape(-1, 3),
-            accel=np.asarray(accel, dtype=float).reshape(-1, 3), mag=np.asarray(mag, dtype=float).reshape(-1, 3),
-            gyro=gyro, rate_hz=info.rate_hz, ranges=ranges, problems=problems,
-            mounting_deg=run.started.mounting_deg, stillness=tuple(still), timing=timing, counter=info.counter,
-            accel_pose_sd=np.asarray(accel_sd, dtype=float).reshape(-1, 3),
-            mag_pose_sd=np.asarray(mag_sd, dtype=float).reshape(-1, 3),
-            pose_counts=np.asarray(counts, dtype=float),
-        )
-
-
-def static_pose_count(started: RunStarted) -> int:
-    """The static poses the run's accelerometer and magnetometer datasets will have, from its start alone:
-    every segment but the rotations' three, and the still windows of ``still_as_static`` steps."""
-    steps = started.routine.get("steps", [])
-    rotations = sum(1 for step in (steps if isinstance(steps, list) else [])
-                    if isinstance(step, dict) and step.get("kind") == "rotation")
-    return max(started.segments_expected - 3 * rotations, 0) + 2 * len(_still_as_static_steps(started))
-
-
-def _still_as_static_steps(started: RunStarted) -> set[int]:
-    """The routine's rotation steps whose still windows are static poses too (``still_as_static``): the
-    station's routine as announced at the start of the run."""
-    steps = started.routine.get("steps", [])
-    return {i for i, step in enumerate(steps if isinstance(steps, list) else [])
-            if isinstance(step, dict) and step.get("kind") == "rotation" and step.get("still_as_static") is True}
-
-
-def _timing(segs: list[Segment], slot: int, nominal_period_s: float) -> Timing:
-    """The slot's sample period from the segments' clock marks, and every segment's duration."""
-    seq: list[float] = []
-    t: list[float] = []
-    times = []
-    for seg in segs:
-        r = next((r for r in seg.ranges if r.slot == slot), None)
-        if r is None:
-            continue
-        times.append(SegmentTime(segment=seg.index, kind=seg.kind.value, samples=r.end_seq - r.first_seq,
-                                 expected_s=seg.expected_s))
-        if seg.t_first_s is not None and seg.t_end_s is not None:
-            seq += [r.first_seq, r.end_seq]
-            t += [seg.t_first_s, seg.t_end_s]
-    est = sample_period(np.asarray(seq), np.asarray(t)) if seq else None
-    if est is None:
-        return Timing(nominal_period_s=nominal_period_s, segments=tuple(times))
-    return Timing(nominal_period_s=nominal_period_s, measured_period_s=est.period_s, measured_sd_s=est.sd_s,
-                  marks=est.marks, segments=tuple(times))

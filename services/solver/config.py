@@ -21,8 +21,20 @@ class SolverConfig(Frozen):
     #: fit, and the runs that end during a batch's fit make the next batch.
     batch_units: int = Field(default=64, ge=1)
     batch_window_s: float = Field(default=0.0, ge=0)
-    #: How long a completed run may wait for lost sample blocks before it is failed.
+    #: How long a completed run waits for sample blocks and segments still on their way before its station
+    #: is asked for what it lacks (and how long between two asks).
     grace_s: float = Field(default=5.0, gt=0)
+    #: How long a station may take to send the blocks and segments a run lacks once asked; then the run
+    #: fails naming them.
+    repair_timeout_s: float = Field(default=60.0, gt=0)
+    #: A station that leaves the bus keeps its runs this long: back within it (a router restart, a network
+    #: hiccup), they go on and what they missed is fetched from its retention; still gone, they are failed.
+    rejoin_grace_s: float = Field(default=30.0, gt=0)
+    #: A run that receives nothing for this long while its station stays on the bus is failed (hung).
+    idle_timeout_s: float = Field(default=600.0, gt=0)
+    #: Sample blocks of runs whose start has not come are held up to this many bytes in all (decoded: 44
+    #: bytes a sample); past it the oldest such run's blocks are dropped, logged.
+    unstarted_max_bytes: int = Field(default=64 * 1024 * 1024, ge=0)
     #: Directory where records wait for the results service's acknowledgement (survives a restart).
     spool: Path | None = None
     #: Build the solvers for this many poses at start-up (the routine's static pose count).

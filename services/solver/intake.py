@@ -6,7 +6,8 @@ stops the service. A run's messages fetched again from its station (``replay``) 
 Messages of a run this solver does not own (``accept``) are not assembled, unless it assembles the run
 already (ownership moved while it ran: the new owner fetches the run, see ``services.solver.ownership``).
 A ``RunVerified`` (the verification phase, after the fit) is no part of the run's data: it goes to
-``on_verified`` (with whether it was fetched again), never to the assembler.
+``on_verified`` (with whether it was fetched again), never to the assembler; so does a ``RunAborted`` of a
+run assembled already (``on_aborted``: it will not be verified).
 """
 
 from __future__ import annotations
@@ -21,11 +22,14 @@ from collections.abc import Callable
 import zenoh
 from pydantic import ValidationError
 
-from services.solver.assembler import Outcome, RunAssembler
+from services.solver.assembler import Outcome, Repair, RunAssembler
+from services.solver.config import SolverConfig
+from services.solver.presence import StationPresence
+from services.solver.retrieval import Fetched, StationListing
 from shared.errors import DataError
 from shared.logtext import LOGGED_REASON, printable
 from shared.wire.keys import LineKeys, station_of
-from shared.wire.messages import EVENT, RunStarted, RunVerified
+from shared.wire.messages import EVENT, RunAborted, RunStarted, RunVerified
 from shared.wire.samples import decode_block
 
 log = logging.getLogger("linecal.solver")
@@ -37,17 +41,21 @@ QUEUE_MAX = 20_000
 
 
 class StationIntake:
-    def __init__(self, session: zenoh.Session, line: str, on_outcome: Callable[[Outcome], None],
-                 grace_s: float = 5.0, accept: Callable[[str, str], bool] | None = None,
+    def __init__(self, session: zenoh.Session, config: SolverConfig, on_outcome: Callable[[Outcome], None],
+                 accept: Callable[[str, str], bool] | None = None,
                  on_fatal: Callable[[str], None] | None = None,
                  on_station: Callable[[str, bool], None] | None = None,
                  on_partial: Callable[[str, str], None] | None = None,
                  on_verified: Callable[[str, RunVerified, bool], None] | None = None,
+                 on_aborted: Callable[[str, RunAborted], None] | None = None,
+                 presence: StationPresence | None = None,
+                 on_repair: Callable[[Repair], None] | None = None,
                  on_started: Callable[[RunStarted], None] | None = None) -> None:
-        self.keys = LineKeys(line)
-        self.assembler = RunAssembler(grace_s)
+        self.keys = LineKeys(config.line)
+        self.config = config
+        self.assembler = RunAssembler(config)
         self.rejected: Counter[str] = Counter()
-        self.stations_alive: set[str] = set()
+        self.presence = presence or StationPresence()
         #: Messages of runs another solver owns (not assembled here), and messages fetched again.
         self.counters = {"not_owned": 0, "replayed": 0}
         self._on_outcome = on_outcome
@@ -57,6 +65,8 @@ class StationIntake:
         self._on_partial = on_partial
         self._on_verified = on_verified
         self._on_started = on_started
+        self._on_aborted = on_aborted
+        self._on_repair = on_repair
         #: Runs taken up here after their start (their owner went): the rest is fetched from the station.
         self.partial: OrderedDict[tuple[str, str], None] = OrderedDict()
         self._queue: queue.Queue[object] = queue.Queue(maxsize=QUEUE_MAX)
@@ -86,6 +96,30 @@ class StationIntake:
             return False
         return True
 
+    def repaired(self, repair: Repair, got: Fetched, timeout_s: float = 30.0) -> bool:
+        """The station's answer to an ask for what a run lacks (``Repair``): its messages are taken in, then
+        the run is judged; False if the intake stayed full for ``timeout_s`` (the run is asked for again)."""
+        try:
+            self._queue.put(("repaired", repair, got), timeout=timeout_s)
+        except queue.Full:
+            return False
+        return True
+
+    def bus(self, up: bool) -> None:
+        """From Zenoh's thread: the solver lost its router (``up`` False) or has one again."""
+        self.presence.bus(up)
+        try:
+            self._queue.put_nowait(("bus", up))
+        except queue.Full:
+            self.rejected["overflow"] += 1
+
+    def listed(self, listing: StationListing) -> None:
+        """A station's retained runs (from the adopter's sweep), for the assembler to judge its runs by."""
+        try:
+            self._queue.put_nowait(("listing", listing))
+        except queue.Full:  # the next sweep brings it again
+            self.rejected["overflow"] += 1
+
     def wait_until(self, predicate: Callable[[], bool], timeout_s: float) -> bool:
         """Block until ``predicate()`` holds (checked after every message the intake handles)."""
         with self._handled:
@@ -114,6 +148,14 @@ class StationIntake:
             outcomes: list[Outcome] = []
             if isinstance(item, tuple) and item[0] == "replay":
                 outcomes = self._replayed(item[1], item[2])
+            elif isinstance(item, tuple) and item[0] == "bus":
+                self.assembler.bus(item[1])
+                log.info("the solver has its router again: a station still gone has rejoin_grace_s from now"
+                         if item[1] else "the solver lost its router: until it is back, no station counts as gone")
+            elif isinstance(item, tuple) and item[0] == "listing":
+                outcomes = self.assembler.judge_listing(item[1])
+            elif isinstance(item, tuple) and item[0] == "repaired":
+                outcomes = self._repaired(item[1], item[2])
             elif isinstance(item, tuple):
                 try:
                     outcomes = self._handle(*item)
@@ -121,6 +163,11 @@ class StationIntake:
                     log.exception("handling a message on %s failed; it is dropped", item[1].key_expr)
                     self.rejected["internal"] += 1
             outcomes += self.assembler.poll()
+            for repair in self.assembler.take_repairs():
+                if self._on_repair is not None:
+                    self._on_repair(repair)
+                else:  # nobody to ask: the run waits for its repair timeout
+                    self.assembler.repair_answered(repair.station, repair.run_id, False)
             with self._handled:
                 self._handled.notify_all()
             for outcome in outcomes:
@@ -146,6 +193,14 @@ class StationIntake:
                 self.rejected["internal"] += 1
         return outcomes
 
+    def _repaired(self, repair: Repair, got: Fetched) -> list[Outcome]:
+        outcomes = self._replayed(repair.station, got.messages) if got.messages is not None else []
+        if got.messages is not None:
+            log.info("run %s of station %s: its station sent %d message(s) for what the run lacked",
+                     repair.run_id, repair.station, len(got.messages))
+        answered = got.messages is not None or got.answered
+        return outcomes + self.assembler.repair_answered(repair.station, repair.run_id, answered, got.reason)
+
     def _handle(self, kind: str, sample: zenoh.Sample) -> list[Outcome]:
         key = str(sample.key_expr)
         station = station_of(key)
@@ -154,21 +209,31 @@ class StationIntake:
             return []
         if kind == "alive":
             alive = sample.kind != zenoh.SampleKind.DELETE
-            if not alive:
-                self.stations_alive.discard(station)
-                lost = self.assembler.station_lost(station)
-                if lost:  # its last messages may still be on their way (another channel than the token)
-                    log.info("station %s left the bus before its run's end arrived here; waiting %g s for the "
-                             "last messages, then the run is failed", station, self.assembler.grace_s)
-                else:
-                    log.info("station %s left the bus", station)
+            if alive:
+                self._came(station)
             else:
-                self.stations_alive.add(station)
-                log.info("station %s is on the bus", station)
+                self._left(station)
             if self._on_station is not None:
                 self._on_station(station, alive)
             return []
         return self._message(kind, key, station, sample.payload.to_bytes())
+
+    def _left(self, station: str) -> None:
+        self.presence.left(station)
+        if runs := self.assembler.station_lost(station):  # a router restart or a hiccup looks the same at first
+            log.info("station %s left the bus; its run(s) %s wait %g s (rejoin_grace_s) for it to come back", station,
+                     ", ".join(runs), self.config.rejoin_grace_s)
+        else:
+            log.info("station %s left the bus", station)
+
+    def _came(self, station: str) -> None:
+        back = self.presence.came(station)
+        runs = self.assembler.station_back(station) if back else []
+        if runs:
+            log.info("station %s is back on the bus; its run(s) %s go on (what they missed is asked of its retention)",
+                     station, ", ".join(runs))
+        else:
+            log.info("station %s is back on the bus" if back else "station %s is on the bus", station)
 
     def _wanted(self, station: str, run_id: str, replayed: bool, starts: bool = False) -> bool:
         if replayed:  # fetched for this solver; a run that ended here is not taken again
@@ -214,6 +279,13 @@ class StationIntake:
                     self._on_verified(station, event, replayed)
                 except Exception:  # a bug downstream must not stop the intake
                     log.exception("handling the verification of run %s of station %s failed", event.run_id, station)
+            return []
+        if isinstance(event, RunAborted) and self.assembler.finished(station, event.run_id):
+            if self._on_aborted is not None:  # after its fit: the verification it will not send
+                try:
+                    self._on_aborted(station, event)
+                except Exception:  # a bug downstream must not stop the intake
+                    log.exception("handling the abort of run %s of station %s failed", event.run_id, station)
             return []
         if not self._wanted(station, event.run_id, replayed, isinstance(event, RunStarted)):
             return []

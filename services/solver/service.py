@@ -32,7 +32,7 @@ from contextlib import suppress
 import zenoh
 
 from services.solver.adoption import Adopter
-from services.solver.assembler import Outcome, RunFailed, RunReady, static_pose_count
+from services.solver.assembler import Outcome, RunFailed, RunReady
 from services.solver.batching import Batcher
 from services.solver.config import SolverConfig
 from services.solver.counters import Counters
@@ -41,8 +41,11 @@ from services.solver.fitting import BatchFitter, UnitFit
 from services.solver.intake import StationIntake
 from services.solver.ledger import RunKey, RunLedger
 from services.solver.ownership import LiveSolvers
+from services.solver.presence import StationPresence
 from services.solver.records import make_record, unit_report
+from services.solver.run_datasets import static_pose_count
 from services.solver.verification_hold import VerificationHold
+from shared.bus import router_events
 from shared.logtext import LOGGED_REASON, printable
 from shared.product import Product, load_product
 from shared.records import CalibrationRecord, Verdict
@@ -82,8 +85,11 @@ class SolverService:
         self.batcher = Batcher(config, self.fitter, default_product, self.counters, self._hand_over,
                                self._failed, self._die)
         self._ready = self.batcher.ready
+        self.presence = StationPresence()
+        self.hold = VerificationHold(config, self.ledger, self.counters, self._announce, self._file, self.owns,
+                                     self.presence)
         self.adopter = Adopter(session, config, self.ledger, self.counters, self.owns, self._publish,
-                               self._why_not_alive, self._die)
+                               self._why_not_alive, self._die, self.hold)
         # the solvers already on the line, before any message is taken: a run is owned by one of them
         self.solvers = LiveSolvers(config.worker)
         for reply in session.liveliness().get(self.keys.solvers_alive, timeout=5.0):
@@ -94,12 +100,15 @@ class SolverService:
                 self.solvers.joined(wid)
         self._solver_sub = session.liveliness().declare_subscriber(self.keys.solvers_alive, self._on_solver,
                                                                     history=True)
-        self.hold = VerificationHold(config, self.ledger, self.counters, self._announce, self._file, self.owns)
-        self.intake = StationIntake(session, config.line, self._on_outcome, config.grace_s, accept=self.owns,
+        self.intake = StationIntake(session, config, self._on_outcome, accept=self.owns,
                                     on_fatal=self._die, on_station=self._on_station,
-                                    on_partial=lambda _st, _rid: self.adopter.sweep.set(),
-                                    on_verified=self.hold.on_verified,
+                                    on_partial=lambda _st, _rid: self.adopter.request_sweep(),
+                                    on_verified=self.hold.on_verified, on_aborted=self.hold.on_aborted,
+                                    presence=self.presence,
+                                    on_repair=self.adopter.repair,
                                     on_started=lambda started: self.batcher.prepare(static_pose_count(started)))
+        # while the solver has no router, the stations it cannot see are not gone
+        self._router = router_events(session, lambda up, _router: self.intake.bus(up))
         # announced last: a station that sees the token can rely on the subscriptions being there
         self._token = session.liveliness().declare_token(self.keys.solver_alive(config.worker))
         # then the runs the stations kept for a solver (after a restart: the ones this solver did not file)
@@ -120,7 +129,7 @@ class SolverService:
             if self.solvers.left(wid):
                 log.warning("solver %s left the line; its runs are taken over (live: %s)", wid,
                             ", ".join(sorted(self.solvers.snapshot())))
-                self.adopter.sweep.set()  # fetch the runs this solver owns now from the stations
+                self.adopter.request_sweep()  # fetch the runs this solver owns now from the stations
         elif self.solvers.joined(wid):
             log.info("solver %s joined the line; it owns its share of the runs from now on (live: %s)", wid,
                      ", ".join(sorted(self.solvers.snapshot())))
@@ -158,7 +167,7 @@ class SolverService:
 
     def _on_station(self, station: str, alive: bool) -> None:
         if alive:  # a station back on the bus may hold runs nobody filed
-            self.adopter.sweep.set()
+            self.adopter.request_sweep()
 
     def adopt(self) -> int:
         """Ask the stations for their retained runs now (``services.solver.adoption``); the runs fetched."""
@@ -178,12 +187,13 @@ class SolverService:
                         "units_failed": counters["units_failed"],
                         "store": self.delivery.counters["rejected"]},  # refused here or by the results service
             "rejected_messages": dict(self.intake.rejected),
+            "runs_failed_latest": self.counters.failures(),  # with their reasons
             "intake": dict(self.intake.counters),
             "runs_waiting_for_acks": self.ledger.filing_runs(),
             "runs_verifying": self.ledger.held_runs(),
             "assembler": dict(self.intake.assembler.counters),
             "runs_in_progress": self.intake.assembler.in_progress(),
-            "stations_alive": sorted(self.intake.stations_alive),
+            "stations_alive": self.presence.alive(),
             "batch_sizes": list(self.batcher.batch_sizes),
             "deliveries": {**self.delivery.counters, "pending": self.delivery.pending},
             "latency_ready_to_ack_s": {"median": lat[len(lat) // 2] if lat else None,
@@ -206,6 +216,7 @@ class SolverService:
 
     def _failed(self, station: str, run_id: str, reason: str, serials: list[str], aborted: bool = False) -> None:
         self.counters.count("runs_failed")
+        self.counters.failed(station, run_id, reason)
         log.warning("run %s of station %s not fitted: %s", printable(run_id), printable(station),
                     printable(reason, LOGGED_REASON))
         self._announce(RunReport(station=station, run_id=run_id, status="failed", reason=reason, serials=serials,
@@ -288,6 +299,7 @@ class SolverService:
         if bad:
             self.counters.count("runs_failed")
             reason = "; ".join(f"unit {u.unit_serial} {u.status}: {'; '.join(u.reasons)}" for u in bad)
+            self.counters.failed(key[0], key[1], reason)
             log.warning("run %s of station %s: %d of %d unit(s) not filed: %s", key[1], key[0], len(bad), len(units),
                         printable(reason, LOGGED_REASON))
             self._announce(RunReport(station=key[0], run_id=key[1], status="failed", reason=reason, units=units))
@@ -303,6 +315,6 @@ class SolverService:
         self.intake.close()
         self.batcher.close()
         self.delivery.close()
-        for e in (self._reports, self._status, self._token, self._solver_sub):
+        for e in (self._reports, self._status, self._token, self._solver_sub, self._router):
             with suppress(zenoh.ZError):
                 e.undeclare()

@@ -6,6 +6,7 @@ from __future__ import annotations
 import queue
 from collections.abc import Callable
 
+from services.solver.status import solver_status
 from shared.bus import BusConfig, open_session
 from shared.wire.keys import LineKeys
 from shared.wire.messages import GimbalState
@@ -40,13 +41,17 @@ def test_a_station_killed_mid_run_and_restarted(line: Line, record: Record) -> N
     assert again.exit_code(300) == 0, "\n".join(again.lines[-20:])
     assert other.exit_code(300) == 0, "\n".join(other.lines[-20:])
     assert line.solver is not None
-    line.solver.wait_for(r"run sim-01-\S+ (of station \S+ )?not fitted")  # the killed run, said by the solver
-    # and by the station started again, which finds it on its disk
+    # the killed run ends once the station is back: the station started again finds it on its disk and
+    # aborts it, the solver says why in its log and its status
+    said = line.solver.wait_for(r"run sim-01-\S+ (of station \S+ )?not fitted")
+    killed = said.split("run ", 1)[1].split(" ", 1)[0]
     again.wait_for(r"run sim-01-\S+ aborted: the station was started again during the run's routine")
+    [status] = solver_status(BusConfig(connect=[f"tcp/127.0.0.1:{line.port}"]), "line-a")
+    assert [f["run_id"] for f in status["runs_failed_latest"]] == [killed], status["runs_failed_latest"]
     line.close()
     outcome = record(line.account("station killed", others=["sim-02"],
-                                  note="the killed run is reported not fitted by the solver, and aborted by the "
-                                       "station started again"))
+                                  note="its units were never measured: the station started again aborts the run "
+                                       "it finds on its disk, the solver (log and status) says why"))
     _check(outcome)
     assert outcome.expected == 3 and outcome.filed == 2 and outcome.aborted == 1
 
@@ -135,7 +140,7 @@ def test_the_router_killed_mid_run_and_restarted(line: Line, record: Record) -> 
     codes = line.wait_stations()
     line.close()
     outcome = record(line.account("router killed", others=[],
-                                  note="sample blocks sent while it was down are gone: those runs are not fitted"))
+                                  note="what the stations sent while it was down is fetched from their retention"))
     _check(outcome)
-    assert outcome.expected == 2 and outcome.filed + outcome.aborted == 2
-    assert all(code in (0, 1) for code in codes.values()), codes
+    assert outcome.expected == outcome.filed == 2, outcome
+    assert codes == {"sim-01": 0, "sim-02": 0}, codes

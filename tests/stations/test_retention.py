@@ -15,13 +15,21 @@ import zenoh
 from shared.errors import ConfigError, DataError
 from shared.records import Verdict
 from shared.wire.keys import LineKeys
-from shared.wire.messages import RunAborted, RunCompleted
-from shared.wire.results import RetainedRuns, RetentionNotice, RunReport, UnitReport
+from shared.wire.messages import Pose, RunAborted, RunCompleted, Segment, SegmentKind
+from shared.wire.results import (
+    RetainedRuns,
+    RetentionNotice,
+    RunReport,
+    RunSelection,
+    RunsInProgress,
+    UnitReport,
+)
 from shared.wire.samples import SampleBlockHeader, decode_block
 from stations.link import StationLink
 from stations.retention import RetentionConfig, RunRetention
 from stations.retention_format import RecordKind, encode_header, encode_preamble, encode_record
 from tests.faults.mounts import fill, tmpfs
+from tests.line.helpers import matched_publisher
 
 
 def _fill(r: RunRetention, run_id: str, n: int, size: int = 100) -> None:
@@ -250,3 +258,75 @@ def test_an_older_stations_listing_reads_and_ordinary_runs_are_listed_as_before(
         '{"station": "st1", "runs": [{"run_id": "r1", "complete": true, "messages": 3, "size_bytes": 9}]}')
     assert old.runs[0].state == "" and old.runs[0].reason == ""
     assert '"state"' not in old.model_dump_json(exclude_defaults=True)
+def test_the_listing_says_which_retained_runs_the_station_still_makes(client: Callable[[], zenoh.Session]) -> None:
+    keys = LineKeys("l")
+    pub = StationLink(client(), "l", "st1")
+    solver = client()
+    try:
+        pub.samples(_header("st1-now", 0), np.arange(2, dtype=np.int64), np.zeros((2, 9), dtype=np.int64))
+        pub.retention.add("st1-before", "events", b"{}")  # kept from before a restart: not this process's run
+        pub.event(RunAborted(run_id="st1-done", ended_at="2026-01-01T00:00:00Z", reason="test"))
+        [reply] = [r.ok for r in solver.get(keys.all_station_runs, timeout=10) if r.ok is not None]
+        listing = RetainedRuns.model_validate_json(reply.payload.to_bytes())  # as a solver older than this reads it
+        assert [(x.run_id, x.complete) for x in listing.runs] == [
+            ("st1-now", False), ("st1-before", False), ("st1-done", True)]
+        assert reply.attachment is not None
+        assert RunsInProgress.model_validate_json(reply.attachment.to_bytes()).running == ["st1-now"]
+    finally:
+        pub.close()
+
+
+def _answers(session: zenoh.Session, key: str, payload: bytes | None) -> tuple[list[zenoh.Sample], list[str]]:
+    ok, err = [], []
+    for r in session.get(key, payload=payload, timeout=10, consolidation=zenoh.ConsolidationMode.NONE):
+        if r.ok is not None:
+            ok.append(r.ok)
+        elif r.err is not None:
+            err.append(r.err.payload.to_string())
+    return ok, err
+
+
+def test_a_station_answers_exactly_the_part_of_a_run_a_solver_lacks(client: Callable[[], zenoh.Session]) -> None:
+    keys = LineKeys("l")
+    pub = StationLink(client(), "l", "st1")
+    solver = client()
+    try:
+        seq = np.arange(2, dtype=np.int64)
+        for b in range(4):
+            pub.samples(_header("st1-a", b), seq + 2 * b, np.zeros((2, 9), dtype=np.int64))
+            pub.event(Segment(run_id="st1-a", index=b, step=0, kind=SegmentKind.STATIC, pose=Pose(), ranges=[]))
+        pub.event(RunCompleted(run_id="st1-a", ended_at="2026-01-01T00:00:00Z", segments=4, blocks={0: 4}))
+        lacking = RunSelection.holding(segments=[0, 1, 3], blocks={0: [0, 2, 3]})
+        ok, err = _answers(solver, keys.station_run("st1", "st1-a"), lacking.model_dump_json().encode())
+        places = [json.loads(r.attachment.to_bytes()) for r in ok if r.attachment is not None]
+        assert err == [] and [(p["i"], p["kind"]) for p in places] == [(2, "samples"), (5, "events"), (8, "events")]
+        assert {(p["n"], p["sent"]) for p in places} == {(9, 3)}
+        assert decode_block(ok[0].payload.to_bytes())[0].block == 1
+        assert json.loads(ok[1].payload.to_bytes())["index"] == 2
+        events = RunSelection(events_only=True, held_segments=[0, 1, 2, 3])
+        ok, _ = _answers(solver, keys.station_run("st1", "st1-a"), events.model_dump_json().encode())
+        assert [json.loads(r.payload.to_bytes())["type"] for r in ok] == ["run_completed"]
+        ok, err = _answers(solver, keys.station_run("st1", "st1-a"), b"[1, 2]")
+        assert ok == [] and "is not a RunSelection" in err[0]
+        ok, _ = _answers(solver, keys.station_run("st1", "st1-a"), None)  # no selection: the whole run
+        assert len(ok) == 9
+    finally:
+        pub.close()
+
+
+def test_a_fitted_report_sent_again_after_the_final_word_does_not_replace_it(
+        client: Callable[[], zenoh.Session]) -> None:
+    keys = LineKeys("l")
+    pub = StationLink(client(), "l", "st1")
+    reports = matched_publisher(client(), keys.solver_reports)
+    try:
+        unit = UnitReport(unit_serial="U1", slot=0, verdict=Verdict.PASS, status="filed", ack="stored")
+        for status in ("fitted", "filed"):
+            reports.put(RunReport(station="st1", run_id="st1-a", status=status, units=[unit]).model_dump_json())
+        assert (rep := pub.wait_run_report("st1-a", 10)) is not None and rep.status == "filed"
+        reports.put(RunReport(station="st1", run_id="st1-a", status="fitted", units=[unit]).model_dump_json())
+        reports.put(RunReport(station="st1", run_id="st1-b", status="fitted", units=[unit]).model_dump_json())
+        assert pub.wait_run_report("st1-b", 10, final=False) is not None  # the one after it has come too
+        assert (rep := pub.wait_run_report("st1-a", 0)) is not None and rep.status == "filed"
+    finally:
+        pub.close()

@@ -1,54 +1,54 @@
-"""The adopter's answers to what a station lists: a station started again while the solver holds its run for
-the verification lists the run as ``verifying``, and is sent the run's ``fitted`` report again (it may have
-missed it while it was down), so that it can write and verify the units."""
+"""Adoption from the stations' retention, against a station that answers badly: one malformed answer costs
+only its own run, the runs listed after it are still fetched."""
 
 from __future__ import annotations
 
+import json
 import queue
 from collections.abc import Callable
-from pathlib import Path
 
 import zenoh
 
 from services.solver.fitting import BatchFitter, FitSettings
 from services.solver.service import SolverConfig, SolverService
 from shared.wire.keys import LineKeys
-from shared.wire.results import RunReport
-from stations.link import StationLink
-from stations.retention import RetentionConfig
-from tests.services.solver.test_verification_replay import LINE, RUN, STATION, _run_messages
+from shared.wire.messages import RunAborted
+from shared.wire.results import RetainedRun, RetainedRuns
+
+LINE = "ad"
+KEYS = LineKeys(LINE)
+STATION = "st"
 
 
-def test_a_station_started_again_in_its_verification_is_sent_the_fit_again(
-        client: Callable[[], zenoh.Session], tmp_path: Path, fitter_for: Callable[[FitSettings], BatchFitter]) -> None:
-    keys = LineKeys(LINE)
-    kept = RetentionConfig(dir=tmp_path / "retention")
-    fitted: queue.Queue[RunReport] = queue.Queue()
-    watcher = client()
+def test_a_malformed_replay_costs_only_its_run_and_the_sweep_goes_on(
+        client: Callable[[], zenoh.Session], fitter_for: Callable[[FitSettings], BatchFitter]) -> None:
+    asked: queue.Queue[str] = queue.Queue()
+    listing = RetainedRuns(station=STATION, runs=[
+        RetainedRun(run_id=rid, complete=True, messages=1, size_bytes=100) for rid in ("st-bad", "st-good")])
+    aborted = RunAborted(run_id="st-good", ended_at="t", reason="operator").model_dump_json().encode()
 
-    def on_report(sample: zenoh.Sample) -> None:
-        report = RunReport.model_validate_json(sample.payload.to_bytes())
-        if report.status == "fitted":
-            fitted.put(report)
+    def answer(query: zenoh.Query) -> None:  # a station whose replay of one run has a list for its place
+        key = str(query.key_expr)
+        if key.endswith("/runs"):
+            query.reply(KEYS.station_runs(STATION), listing.model_dump_json().encode())
+            return
+        rid = key.rsplit("/", 1)[-1]
+        asked.put(rid)
+        place = [0, 1, "events"] if rid == "st-bad" else {"i": 0, "n": 1, "kind": "events"}
+        query.reply(key, aborted if rid == "st-good" else b"{}", attachment=json.dumps(place).encode())
 
-    sub = watcher.declare_subscriber(keys.solver_reports, on_report)
-    solver = SolverService(client(), SolverConfig(line=LINE, warm_poses=45, batch_window_s=0.0),
+    station = client()
+    runs = station.declare_queryable(KEYS.station(STATION, "runs/**"), answer)
+    solver = SolverService(client(), SolverConfig(line=LINE, warm_poses=9, adopt_interval_s=600),
                            fitter_for(FitSettings()))
-    station = StationLink(client(), LINE, STATION, kept)
-    again: StationLink | None = None
     try:
-        _run_messages(station, verified=False)  # the routine is done; the station waits for the fit
-        first = fitted.get(timeout=60)
-        assert first.units[0].parameters is not None
-        assert [(r.run_id, r.state) for r in station.retention.listing()] == [(RUN, "verifying")]
-        station.close()  # killed in the wait: its runs stay on disk
-        again = StationLink(client(), LINE, STATION, kept)  # on the bus again: the solver looks at its runs
-        repeated = fitted.get(timeout=60)
-        assert repeated.run_id == RUN and repeated.units == first.units and repeated.worker == solver.worker
-        assert solver.status()["reports_repeated"] >= 1
-        assert again.wait_run_report(RUN, 30, final=False) is not None
+        got = [asked.get(timeout=60), asked.get(timeout=60)]
+        assert got == ["st-bad", "st-good"]
+        # the good run was fetched and taken in: its abort fails it; the bad one is counted, not fatal
+        assert solver.intake.wait_until(lambda: solver.status()["runs_failed"] == 1, 30), solver.status()
+        status = solver.status()
+        assert status["runs_fetched"] == 1 and status["fetches_failed"] == 1
+        assert solver.intake.rejected["replay"] == 1 and status["fatal"] is None
     finally:
-        sub.undeclare()
         solver.close()
-        if again is not None:
-            again.close()
+        runs.undeclare()

@@ -6,7 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.solver.assembler import RunAssembler, RunReady, static_pose_count
+from services.solver.assembler import RunAssembler, RunReady
+from services.solver.run_datasets import static_pose_count
 from shared.wire.messages import Pose, RunCompleted, RunStarted, Segment, SegmentKind, SlotInfo, SlotRange
 from shared.wire.samples import SampleBlockHeader
 
