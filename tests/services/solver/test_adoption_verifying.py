@@ -45,7 +45,7 @@ def test_a_station_started_again_in_its_verification_is_sent_the_fit_again(
         again = StationLink(client(), LINE, STATION, kept)  # on the bus again: the solver looks at its runs
         repeated = fitted.get(timeout=60)
         assert repeated.run_id == RUN and repeated.units == first.units and repeated.worker == solver.worker
-        assert solver.status()["reports_repeated"] >= 1
+        assert solver.status()["fitted_reports_repeated"] >= 1
         assert again.wait_run_report(RUN, 30, final=False) is not None
     finally:
         sub.undeclare()
