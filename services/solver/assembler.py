@@ -219,16 +219,19 @@ class RunAssembler:
             if run.station != listing.station:
                 continue
             kept = retained.get(key[1])
+            # a station that keeps its runs on disk keeps a run whose routine ended through its restart: it
+            # takes up the verification, and the run's data are all there to be fetched
+            routine_done = kept is not None and (kept.complete or kept.state == "verifying")
             if kept is None and run.rejoined:
                 out.append(self._fail(key, f"station {run.station} came back on the bus without run {key[1]} in its "
                                            "retention: it restarted, and the run's messages went with it; nothing "
                                            "is fitted for it. Run the units again."))
-            elif kept is not None and listing.still_made(key[1]) is False and not kept.complete:
+            elif kept is not None and listing.still_made(key[1]) is False and not routine_done:
                 out.append(self._fail(key, f"station {run.station} does not go on with run {key[1]} (it restarted "
                                            f"during the run and keeps the {kept.messages} message(s) published "
                                            "before); the run is incomplete and nothing is fitted for it. Run the units "
                                            "again."))
-            elif kept is not None and run.lost_at is None and (kept.complete or kept.messages > run.received()):
+            elif kept is not None and run.lost_at is None and (routine_done or kept.messages > run.received()):
                 self._ask(key, run, now)  # the station retains more of it than came here: ask for the rest
         return out
 

@@ -45,13 +45,16 @@ def test_a_station_killed_mid_run_and_restarted(line: Line, record: Record) -> N
     # aborts it, the solver says why in its log and its status
     said = line.solver.wait_for(r"run sim-01-\S+ (of station \S+ )?not fitted")
     killed = said.split("run ", 1)[1].split(" ", 1)[0]
-    again.wait_for(r"run sim-01-\S+ aborted: the station was started again during the run's routine")
+    # the station started again aborts it, unless the solver, seeing it does not go on, failed it first
+    again.wait_for(r"run sim-01-\S+ aborted: the station was started again during the run's routine|"
+                   r"run sim-01-\S+ of station sim-01 \(run before this station process started\) failed in solver")
     [status] = solver_status(BusConfig(connect=[f"tcp/127.0.0.1:{line.port}"]), "line-a")
     assert [f["run_id"] for f in status["runs_failed_latest"]] == [killed], status["runs_failed_latest"]
     line.close()
     outcome = record(line.account("station killed", others=["sim-02"],
-                                  note="its units were never measured: the station started again aborts the run "
-                                       "it finds on its disk, the solver (log and status) says why"))
+                                  note="its units were never measured: the run ends once the station is back "
+                                       "(it finds the run on its disk and aborts it, or the solver fails it "
+                                       "seeing it does not go on), the solver's log and status say why"))
     _check(outcome)
     assert outcome.expected == 3 and outcome.filed == 2 and outcome.aborted == 1
 

@@ -39,9 +39,9 @@ def _lose(station: Station, lost: Callable[[str, bytes], bool], unretained: bool
             return
         real_put(pub, payload)
 
-    def add(run_id: str, kind: Any, payload: bytes, *, ends_run: bool = False) -> None:
+    def add(run_id: str, kind: Any, payload: bytes, *, ends_run: bool = False, verify_next: bool = False) -> None:
         if not (unretained and lost(kind, payload)):
-            real_add(run_id, kind, payload, ends_run=ends_run)
+            real_add(run_id, kind, payload, ends_run=ends_run, verify_next=verify_next)
 
     link._put = put  # type: ignore[method-assign]
     link.retention.add = add  # type: ignore[method-assign]
