@@ -10,21 +10,18 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 
+from shared.frozen import Frozen
 from shared.records import COVERAGE_FACTOR, LimitCheck, SensorCalibration, Verdict
 from shared.sensor_model import GainModel, SensorKind
-
-
-class _Model(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
 
 
 def _finite(value: float | None) -> float | None:
     return value if value is not None and math.isfinite(value) else None
 
 
-class Window(_Model):
+class Window(Frozen):
     """A closed interval; either end may be open (``None``)."""
 
     low: float | None = None
@@ -51,7 +48,7 @@ def not_done(name: str, reason: str, unit: str = "") -> LimitCheck:
     return LimitCheck(name=name, value=None, passed=None, unit=unit, detail=reason)
 
 
-class SensorLimits(_Model):
+class SensorLimits(Frozen):
     """Windows on one sensor's fitted numbers (output units) and ceilings on its residuals and uncertainty."""
 
     #: Nominal gain (output units per raw count) and the relative tolerance around it: every diagonal gain
@@ -128,7 +125,7 @@ class SensorLimits(_Model):
         return checks
 
 
-class CheckLimits(_Model):
+class CheckLimits(Frozen):
     """Limits of the independent checks: evidence from the gimbal's kinematics, the other sensors and the
     clock, not from a fit's agreement with itself. Defaults suit a MEMS IMU on the report's gimbal."""
 
@@ -158,7 +155,7 @@ class CheckLimits(_Model):
     verify_gyro_rest_max_dps: float = Field(default=1.0, gt=0)
 
 
-class Limits(_Model):
+class Limits(Frozen):
     """Limits of every sensor kind and of the independent checks. The defaults only catch a broken fit."""
 
     accel: SensorLimits = SensorLimits(gain=Window(low=0.0), rms_max=0.1, max_abs_residual_max=0.3)

@@ -15,8 +15,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
+from shared.frozen import Frozen
 from shared.wire.results import RetainedRun
 
 log = logging.getLogger("linecal.station")
@@ -25,12 +26,11 @@ log = logging.getLogger("linecal.station")
 MessageKind = Literal["events", "samples"]
 
 
-class RetentionConfig(BaseModel):
+class RetentionConfig(Frozen):
     """How much of its runs a station keeps for re-delivery. A run of the report's routine with two IMUs
     at 256 Hz is about 2.3 MB; the defaults keep the latest four runs, so a solver may be down for
     about three cycles (plus the one in progress) before a run is lost."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
     max_runs: int = Field(default=4, ge=1)
     max_bytes: int = Field(default=64 * 1024 * 1024, ge=1024)
 

@@ -1,7 +1,8 @@
 """The shape of the code, from the AST of every module: imports run downhill only (shared/ at the bottom;
 stations/ and services/ above it, never importing each other; linecal/ above them; bench/ on top), no module
 imports itself round a circle (lazy imports inside functions count too: they hide a loop, they do not break
-it), no file outside tests/ and bench/ is over 500 lines and no class over 300."""
+it), no file outside tests/ and bench/ is over 500 lines and no class over 300, and every pydantic model is
+frozen and strict through the one base, ``shared.frozen.Frozen``."""
 
 from __future__ import annotations
 
@@ -129,6 +130,20 @@ def test_files_and_classes_are_small() -> None:
                     big.append(f"{path.relative_to(ROOT)}: class {node.name} {size} lines (at most "
                                f"{MAX_CLASS_LINES})")
     assert not big, "\n".join(big)
+
+
+def test_models_derive_from_the_one_frozen_base() -> None:
+    # a class on pydantic's BaseModel itself is a second, private copy of shared.frozen.Frozen (or a model
+    # that may change after it is made, or take a field nobody declared)
+    private = []
+    for name, path in MODULES.items():
+        if name == "shared.frozen":
+            continue
+        for node in ast.walk(_tree(path)):
+            if isinstance(node, ast.ClassDef) and any(ast.unparse(b).split(".")[-1] == "BaseModel"
+                                                      for b in node.bases):
+                private.append(f"{path.relative_to(ROOT)}:{node.lineno}: class {node.name}")
+    assert not private, "models on BaseModel instead of shared.frozen.Frozen:\n" + "\n".join(private)
 
 
 def test_the_checks_see_every_package() -> None:

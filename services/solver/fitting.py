@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 
 from services.calibration.evidence import rotation_checks, unit_checks
 from services.calibration.field import FieldFitter, FieldJob
@@ -13,6 +13,7 @@ from services.calibration.gyro import GyroFitter, GyroJob
 from services.calibration.rotations import RigAccuracy, bias_track, eq7_rotations
 from services.calibration.turn import FieldCalibration, MeasuredTurn
 from shared.calibration import gain_and_bias
+from shared.frozen import Frozen
 from shared.limits import Limits, rate
 from shared.records import FitFailure, LimitCheck, SensorCalibration, SensorResult
 from shared.sensor_model import GainModel, SensorKind
@@ -20,13 +21,12 @@ from shared.site import NORMAL_GRAVITY_SD_MPS2, Site
 from shared.unit_dataset import UnitDataset
 
 
-class FitSettings(BaseModel):
+class FitSettings(Frozen):
     """How the line calibrates: field magnitudes (eq. 5), gain models and PASS/FAIL limits.
 
     With a ``site`` the accelerometer's ``m`` is the site's normal gravity (``shared/site.py``) and every
     record names the site and that value; without one ``accel_field`` is used as given."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
     #: Local gravity in m/s^2 (the report uses 9.8; set your site's value, or give the site).
     accel_field: float = Field(default=9.81, gt=0)
     #: Standard uncertainty of that gravity (m/s^2); None: the site model's (NORMAL_GRAVITY_SD_MPS2) with a

@@ -25,18 +25,15 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
+from shared.frozen import Frozen
 from shared.wire.messages import Pose
 
 GimbalAxis = Literal["pan", "roll", "tilt"]
 
 
-class _Fault(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-
-class ServoShort(_Fault):
+class ServoShort(Frozen):
     name: Literal["servo-short"] = "servo-short"
     #: The roll axis: the shipped routines' x and z rotations turn it (their pan is a pose, never a rotation).
     gimbal_axis: GimbalAxis = "roll"
@@ -44,7 +41,7 @@ class ServoShort(_Fault):
     min_span_deg: float = Field(default=120.0, gt=0)
 
 
-class MovedPose(_Fault):
+class MovedPose(Frozen):
     name: Literal["moved-pose"] = "moved-pose"
     pose: Pose = Pose(roll_deg=45.0, tilt_deg=45.0)
     gimbal_axis: GimbalAxis = "roll"
@@ -55,26 +52,26 @@ class MovedPose(_Fault):
     visits: int = Field(default=0, ge=0)
 
 
-class RateError(_Fault):
+class RateError(Frozen):
     name: Literal["rate-error"] = "rate-error"
     slot: int = Field(default=0, ge=0)
     fraction: float = Field(default=0.02, gt=-0.5, lt=0.5)
 
 
-class MountedRotated(_Fault):
+class MountedRotated(Frozen):
     name: Literal["mounted-rotated"] = "mounted-rotated"
     slot: int = Field(default=0, ge=0)
     rotation_deg: tuple[float, float, float] = (0.0, 0.0, 90.0)
 
 
-class Lag(_Fault):
+class Lag(Frozen):
     name: Literal["lag"] = "lag"
     lag_s: float = Field(default=5.0, gt=0)
     gimbal_axis: GimbalAxis = "roll"
     min_span_deg: float = Field(default=120.0, gt=0)
 
 
-class CalWriteCorrupt(_Fault):
+class CalWriteCorrupt(Frozen):
     name: Literal["cal-write-corrupt"] = "cal-write-corrupt"
     slot: int = Field(default=0, ge=0)
     #: Which of the write's 36 values (per sensor accel, mag, gyro: K row-major 9, then b 3).

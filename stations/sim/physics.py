@@ -24,8 +24,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
+from shared.frozen import Frozen
 from shared.sensor_model import FloatArray
 from stations.clock import Clock
 from stations.gimbal import AXIS_NAMES, GimbalConfig
@@ -36,8 +37,7 @@ _REST_DEG = 1e-7
 _REST_DPS = 1e-6
 
 
-class ServoModel(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
+class ServoModel(Frozen):
     slew_dps: float = Field(gt=0)
     natural_hz: float = Field(default=10.0, gt=0)
     #: Damping ratio: under 1 the servo overshoots and rings after the pulse stops.

@@ -11,16 +11,13 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
+from shared.frozen import Frozen
 from shared.sensor_model import FloatArray
 
 
-class _Model(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-
-class SensorTruth(_Model):
+class SensorTruth(Frozen):
     """``c = K u - b``: the gain matrix (diagonal unless cross-axis terms are set) and bias."""
 
     gain: list[list[float]]
@@ -37,7 +34,7 @@ class SensorTruth(_Model):
         return np.asarray(self.bias, dtype=float)
 
 
-class UnitTruth(_Model):
+class UnitTruth(Frozen):
     """One unit. ``gyro.bias`` is the gyro bias when the unit is put in its slot (the start of its run);
     afterwards it drifts: ``b(t) = bias + drift t + warmup (1 - exp(-t / tau)) + random walk``."""
 
@@ -66,7 +63,7 @@ class UnitTruth(_Model):
                           + warm * np.asarray(self.gyro_warmup_dps), dtype=float)
 
 
-class Environment(_Model):
+class Environment(Frozen):
     gravity_mps2: float = 9.81
     #: Magnitude of the local magnetic field in the units the magnetometer is calibrated to (1 by default).
     field_magnitude: float = 1.0
@@ -74,7 +71,7 @@ class Environment(_Model):
     inclination_deg: float = 70.0
 
 
-class UnitSpread(_Model):
+class UnitSpread(Frozen):
     """How simulated units differ from nominal (defaults near MPU-9250 accel/gyro, HMC5883L mag)."""
 
     accel_counts_per_g: float = 16384.0  # +-2 g, 16 bit

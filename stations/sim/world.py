@@ -12,10 +12,11 @@ from pathlib import Path
 from typing import Literal, Protocol
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
 from shared.atomic import write_text_atomic
 from shared.errors import ConfigError
+from shared.frozen import Frozen
 from stations.clock import Clock, ScaledClock, VirtualClock
 from stations.gimbal import AXIS_NAMES, AngleOutOfRangeError, GimbalConfig
 from stations.imu.framed import FrameFormat
@@ -41,7 +42,7 @@ class SimDevice(Protocol):
     def read_available(self) -> bytes: ...
 
 
-class SimConfig(BaseModel):
+class SimConfig(Frozen):
     """The ``[simulator]`` section of a station file: fake hardware behind ``linecalsim://`` ports.
 
     The simulated hardware does not share the fits' assumptions; each difference is on by default and
@@ -64,7 +65,6 @@ class SimConfig(BaseModel):
     is in its ``UnitTruth`` (``truth_out``).
     """
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
     seed: int = 0
     #: Simulated seconds per real second at most (the agent's sleeps are paced to it).
     time_scale: float = Field(default=1.0, gt=0)
