@@ -194,6 +194,7 @@ class FieldFitter:
                 K0[j] = np.diag(Kj) if Kj.ndim == 1 else Kj
                 b0[j] = np.asarray(job.initial[1], dtype=float)
                 on_ellipsoid[j] = True
+        refusals: list[str | None] = []
         for j, job in enumerate(jobs):
             what = f"{job.sensor.value} dataset"
             refusal = unexcited(ratio[j], directions[j], what)
@@ -204,23 +205,37 @@ class FieldFitter:
                     "many orientations. Check that the sensor was still at every pose and that no pose is "
                     "an outlier."
                 )
-            if refusal is None and model is GainModel.FULL:
-                n = len(job.raw)
-                J0 = field_jacobian(raw[j:j + 1, :n], K0[j:j + 1], b0[j:j + 1], model)[0]
-                why = unexcited_cross_axis(J0, model, what)
-                refusal = FitRefusedError(why) if why is not None else None
-            if refusal is not None:
-                results[j] = FieldOutcome(FitFailure(sensor=job.sensor, model=model, reason=str(refusal)), None)
+            refusals.append(None if refusal is None else str(refusal))
+        if model is GainModel.FULL:  # the cross-axis terms' excitation at the guess, every candidate at once
+            cand = [j for j in range(B) if refusals[j] is None]
+            if cand:
+                J0 = field_jacobian(raw[cand], K0[cand], b0[cand], model) * w[cand][..., None]
+                for j, inflation in zip(cand, cross_axis_inflation(J0), strict=True):
+                    refusals[j] = cross_axis_refusal(inflation, f"{jobs[j].sensor.value} dataset")
+        for j, job in enumerate(jobs):
+            reason = refusals[j]
+            if reason is not None:
+                results[j] = FieldOutcome(FitFailure(sensor=job.sensor, model=model, reason=reason), None)
         live = [j for j in range(B) if results[j] is None]
         if live:
             sol = self._solve(model, n_b, raw[live], w[live], m[live], K0[live], b0[live])
+            fitted = {live[k]: got for k, got in enumerate(sol) if not isinstance(got, str)}
             for k, j in enumerate(live):
                 got = sol[k]
-                results[j] = (
-                    FieldOutcome(FitFailure(sensor=jobs[j].sensor, model=model,
-                                            reason=f"{jobs[j].sensor.value} dataset: {got}"), None)
-                    if isinstance(got, str) else self._record(jobs[j], *got)
-                )
+                if isinstance(got, str):
+                    results[j] = FieldOutcome(FitFailure(sensor=jobs[j].sensor, model=model,
+                                                         reason=f"{jobs[j].sensor.value} dataset: {got}"), None)
+            if fitted:
+                rows = list(fitted)
+                # The Jacobian at every optimum (padding rows zeroed), its cross-axis excitation and the
+                # inverse information (J^T J)^+ of the budget, for the group's fitted units at once.
+                K = np.stack([got[0] for got in fitted.values()])
+                b = np.stack([got[1] for got in fitted.values()])
+                J = field_jacobian(raw[rows], K, b, model) * w[rows][..., None]
+                inflation = cross_axis_inflation(J) if model is GainModel.FULL else np.zeros((len(rows), 0))
+                info_inv = np.linalg.pinv(np.swapaxes(J, 1, 2) @ J)
+                for i, (j, got) in enumerate(fitted.items()):
+                    results[j] = self._record(jobs[j], *got, J[i, :len(jobs[j].raw)], inflation[i], info_inv[i])
         return [r for r in results if r is not None]
 
     def _solve(
@@ -252,17 +267,19 @@ class FieldFitter:
 
     def _record(
         self, job: FieldJob, K: FloatArray, b: FloatArray, residuals: FloatArray, status: str, iterations: int,
+        J: FloatArray, inflation: FloatArray, info_inv: FloatArray,
     ) -> FieldOutcome:
+        """One unit's record from its optimum, with the Jacobian ``J`` (N, p) there, its cross-axis
+        ``inflation`` (full model; ``cross_axis_inflation``) and the inverse information ``(J^T J)^+``."""
         model = job.model
         raw = np.asarray(job.raw, dtype=float)
         n = len(raw)
         residuals = residuals[:n]
-        J = field_jacobian(raw[None], K[None], b[None], model)[0]
-        refusal = unexcited_cross_axis(J, model, f"{job.sensor.value} dataset")
+        refusal = cross_axis_refusal(inflation, f"{job.sensor.value} dataset") if model is GainModel.FULL else None
         if refusal is not None:
             return FieldOutcome(FitFailure(sensor=job.sensor, model=model, reason=refusal), None)
         budget = field_budget(J, residuals, raw, K, b, model, job.m, job.field_sd, job.field_source,
-                              job.pose_sd, job.pose_n)
+                              job.pose_sd, job.pose_n, info_inv=info_inv)
         rms = float(np.sqrt(np.mean(residuals**2)))
         max_abs = float(np.max(np.abs(residuals)))
         gain: list[float | None] | list[list[float]]
@@ -286,17 +303,23 @@ class FieldFitter:
 MAX_CROSS_AXIS_INFLATION = 400.0
 
 
-def unexcited_cross_axis(J: FloatArray, model: GainModel, what: str) -> str | None:
-    """Why the full model cannot be fitted from these poses, or None: its cross-axis terms need the field
-    between two axes at some poses (a routine of poses along the axes alone leaves them unobservable)."""
-    if model is not GainModel.FULL:
-        return None
-    norms = np.linalg.norm(J, axis=0)
-    if np.any(norms == 0):
-        inflation = np.full(J.shape[1], np.inf)
-    else:
-        Jn = J / norms
-        inflation = np.diag(np.linalg.pinv(Jn.T @ Jn))
+def cross_axis_inflation(J: FloatArray) -> FloatArray:
+    """Every parameter's variance inflation (B, p) from the Jacobians ``J`` (B, N, p) of ``B`` units (a row of
+    zeros, a pose of zero weight, counts for nothing): the diagonal of ``(Jn^T Jn)^+`` with ``Jn`` the columns
+    of ``J`` scaled to unit norm, 1 for an orthogonal design; infinite for a unit with a column of zeros."""
+    norms = np.linalg.norm(J, axis=1)
+    inflation = np.full(norms.shape, np.inf)
+    ok = np.all(norms != 0, axis=1)
+    if np.any(ok):
+        Jn = J[ok] / norms[ok][:, None, :]
+        inflation[ok] = np.diagonal(np.linalg.pinv(np.swapaxes(Jn, 1, 2) @ Jn), axis1=1, axis2=2)
+    return inflation
+
+
+def cross_axis_refusal(inflation: FloatArray, what: str) -> str | None:
+    """Why the full model cannot be fitted from these poses, or None, from its parameters' variance
+    inflations (``cross_axis_inflation``): its cross-axis terms need the field between two axes at some poses
+    (a routine of poses along the axes alone leaves them unobservable)."""
     worst = 3 + int(np.argmax(inflation[3:6]))
     if inflation[worst] <= MAX_CROSS_AXIS_INFLATION:
         return None

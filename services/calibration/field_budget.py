@@ -74,11 +74,13 @@ class FieldBudget:
 
 def field_budget(J: FloatArray, resid: FloatArray, raw: FloatArray, K: FloatArray, b: FloatArray,
                  model: GainModel, m: float, field_sd: float, field_source: str,
-                 pose_sd: FloatArray | None, pose_n: FloatArray | None) -> FieldBudget:
-    """The budget of one unit: ``J`` (N, p), residuals (N,), raw means (N, 3) at the optimum ``K``, ``b``."""
+                 pose_sd: FloatArray | None, pose_n: FloatArray | None,
+                 info_inv: FloatArray | None = None) -> FieldBudget:
+    """The budget of one unit: ``J`` (N, p), residuals (N,), raw means (N, 3) at the optimum ``K``, ``b``;
+    ``info_inv`` is ``(J^T J)^+`` where the caller has it already (a batch's, computed at once)."""
     n, p = J.shape
     dof = n - p
-    info_inv = np.linalg.pinv(J.T @ J)
+    info: FloatArray = np.asarray(np.linalg.pinv(J.T @ J) if info_inv is None else info_inv, dtype=float)
     terms: list[Term] = []
     chi2: float | None = None
     if pose_sd is not None and pose_n is not None:
@@ -89,11 +91,11 @@ def field_budget(J: FloatArray, resid: FloatArray, raw: FloatArray, K: FloatArra
         noise_var = np.sum((along * sd) ** 2 / counts, axis=1)
         quiet = sd < 0.5
         q_var = np.sum(along**2 * np.where(quiet, 1.0 / 12.0, 0.0), axis=1)
-        sandwich = info_inv @ (J.T * noise_var) @ J @ info_inv
+        sandwich = info @ (J.T * noise_var) @ J @ info
         terms.append(_term_of_covariance(
             "noise", f"white noise of the {n} pose means, measured on their samples (raw sd / sqrt(count))",
             sandwich, model))
-        q_cov = info_inv @ _rounding(J, along, raw, quiet) @ info_inv
+        q_cov = info @ _rounding(J, along, raw, quiet) @ info
         terms.append(_term_of_covariance(
             "quantisation", "the ADC step where the noise is under half a count (1/sqrt(12) count); zero where "
             "the noise dithers it", q_cov, model))
@@ -103,7 +105,7 @@ def field_budget(J: FloatArray, resid: FloatArray, raw: FloatArray, K: FloatArra
         cov_random = sandwich + q_cov
         if dof > 0 and chi2 > chi2_upper(dof):
             excess = max(float(resid @ resid) / dof - float(np.mean(expected)), 0.0) * student_inflation(dof) ** 2
-            misfit_cov = excess * info_inv
+            misfit_cov = excess * info
             terms.append(_term_of_covariance(
                 "misfit", f"residuals beyond the noise (chi-square {chi2:.1f} on {dof} degrees of freedom, over its "
                 f"95 % point {chi2_upper(dof):.1f}): the model or the poses do not describe every mean",
@@ -115,7 +117,7 @@ def field_budget(J: FloatArray, resid: FloatArray, raw: FloatArray, K: FloatArra
     else:
         inflation = student_inflation(dof)
         s2 = float(resid @ resid) / dof if dof > 0 else float("nan")
-        cov_random = s2 * inflation**2 * info_inv
+        cov_random = s2 * inflation**2 * info
         terms.append(_term_of_covariance(
             "noise", f"noise and misfit together, from the residuals ({dof} degrees of freedom, widened to "
             "Student's t): the file holds no per-pose noise", cov_random, model))
