@@ -13,7 +13,7 @@ every gain (3, or 3x3 for the full model) and bias.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,14 +34,15 @@ class Term:
     bias_sd: FloatArray  # (3,)
 
     @staticmethod
-    def from_perturbations(name: str, detail: str, dK: Iterable[FloatArray], db: Iterable[FloatArray]) -> Term:
-        """The term of independent perturbations ``dK[i]``, ``db[i]`` (each one standard uncertainty)."""
-        var_K = np.zeros((3, 3))
-        var_b = np.zeros(3)
-        for k, b in zip(dK, db, strict=True):
-            var_K = var_K + np.asarray(k, dtype=float) ** 2
-            var_b = var_b + np.asarray(b, dtype=float) ** 2
-        return Term(name, detail, np.sqrt(var_K), np.sqrt(var_b))
+    def from_perturbations(name: str, detail: str, dK: Sequence[FloatArray] | FloatArray,
+                           db: Sequence[FloatArray] | FloatArray) -> Term:
+        """The term of independent perturbations ``dK[i]``, ``db[i]`` (each one standard uncertainty; a
+        sequence, or a stack (P, 3, 3) and (P, 3))."""
+        k = np.asarray(dK, dtype=float).reshape(-1, 3, 3)
+        b = np.asarray(db, dtype=float).reshape(-1, 3)
+        if len(k) != len(b):
+            raise ValueError(f"{len(k)} gain perturbations and {len(b)} bias perturbations; expected one of each")
+        return Term(name, detail, np.sqrt(np.sum(k**2, axis=0)), np.sqrt(np.sum(b**2, axis=0)))
 
     @staticmethod
     def zero(name: str, detail: str) -> Term:

@@ -183,17 +183,20 @@ class GyroFitter:
                 gains[(a.job, a.axis)] = kj
                 converged[a.job] = converged.get(a.job, True) and bool(okj)
                 solves.setdefault(a.job, []).append((str(stj), int(itj)))
+        by_job: dict[int, list[_Axis]] = {}  # each unit's rotations, by axis (``_prepare``'s order)
+        for a in axes:
+            by_job.setdefault(a.job, []).append(a)
         full_jobs = [i for i, j in enumerate(jobs) if j.model is GainModel.FULL and i not in failures]
         full_K: dict[int, FloatArray | None] = {}
         if full_jobs:
-            full_K, full_solves = self._solve_full(full_jobs, axes)
+            full_K, full_solves = self._solve_full(full_jobs, by_job)
             solves.update({i: [s] for i, s in full_solves.items()})  # the full model's own solve
         results: list[SensorCalibration | FitFailure] = []
         for i, job in enumerate(jobs):
             if i in failures:
                 results.append(FitFailure(sensor=SensorKind.GYRO, model=job.model, reason=failures[i]))
                 continue
-            mine = [a for a in axes if a.job == i]
+            mine = by_job.get(i, [])
             solved = converged.get(i, False) and (job.model is GainModel.DIAGONAL or full_K.get(i) is not None)
             if not solved:
                 results.append(FitFailure(
@@ -252,13 +255,13 @@ class GyroFitter:
         return (sol.theta[:, 0] * np.array(scales)).tolist(), sol.converged, sol.status, sol.iterations
 
     def _solve_full(
-        self, jobs: list[int], axes: list[_Axis]
+        self, jobs: list[int], by_job: dict[int, list[_Axis]]
     ) -> tuple[dict[int, FloatArray | None], dict[int, tuple[str, int]]]:
         """``K S = D`` (module doc) with ``D = [r_a n_a]``: nine equations in nine unknowns, solved exactly."""
         gains: dict[int, FloatArray | None] = {}
         solves: dict[int, tuple[str, int]] = {}
         for i in jobs:
-            mine = sorted((a for a in axes if a.job == i), key=lambda a: a.axis)
+            mine = sorted(by_job[i], key=lambda a: a.axis)
             S = np.column_stack([a.integral for a in mine])
             D = np.column_stack([a.rotation.angle_deg * _axis_vector(a) for a in mine])
             if np.linalg.cond(S) > 1e8:

@@ -49,10 +49,11 @@ class RotationInputs:
     period_s: float
 
 
-def _directions(cov: FloatArray) -> list[FloatArray]:
-    """Independent one-sd tilts of an axis from its direction's covariance (its eigenvectors, scaled)."""
-    lam, V = np.linalg.eigh((cov + cov.T) / 2)
-    return [V[:, k] * np.sqrt(lam[k]) for k in range(3) if lam[k] > 0]
+def _directions(covs: FloatArray) -> list[list[FloatArray]]:
+    """Independent one-sd tilts of each axis from its direction's covariance (R, 3, 3): its eigenvectors,
+    scaled."""
+    lam, V = np.linalg.eigh((covs + np.swapaxes(covs, 1, 2)) / 2)
+    return [[V[r, :, k] * np.sqrt(lam[r, k]) for k in range(3) if lam[r, k] > 0] for r in range(len(covs))]
 
 
 def gyro_budget(K: FloatArray, rotations: list[RotationInputs], ubar: FloatArray, ubar_sem: FloatArray,
@@ -61,60 +62,63 @@ def gyro_budget(K: FloatArray, rotations: list[RotationInputs], ubar: FloatArray
     bias and ``ubar_sem`` its noise; ``curvature`` the bias's second derivative per axis (raw counts/s^2),
     None if unknown."""
     full = model is GainModel.FULL
-    if full:
-        S = np.column_stack([r.S for r in sorted(rotations, key=lambda r: r.axis)])
-        S_inv = np.linalg.inv(S)
     mine = sorted(rotations, key=lambda r: r.axis)
+    by_axis = {r.axis: r for r in mine}
+    if full:
+        S_inv = np.linalg.inv(np.column_stack([r.S for r in mine]))
 
-    def from_dD_dS(dD: FloatArray, dS: FloatArray) -> FloatArray:
-        """``dK`` of a perturbation of the rotations' ``D`` and ``S`` (full), or of one axis (diagonal)."""
-        if full:
-            return np.asarray((dD - K @ dS) @ S_inv, dtype=float)
-        dK = np.zeros((3, 3))
-        for r in mine:
-            a = r.axis
-            if dD[a, a] or dS[a, a]:
-                dK[a, a] = K[a, a] * (dD[a, a] / r.r_deg - dS[a, a] / r.S[a])
+    def perturbed(cols: list[tuple[int, FloatArray]], of_D: bool) -> FloatArray:
+        """``dK`` (P, 3, 3) of perturbations each of one column: ``(a, v)`` sets the column ``a`` (the rotation
+        about axis ``a``) of ``dD`` (``of_D``) or of ``dS`` to ``v``, the other held."""
+        if full:  # dK = (dD - K dS) S^-1, every perturbation at once
+            d = np.zeros((len(cols), 3, 3))
+            for k, (a, v) in enumerate(cols):
+                d[k, :, a] = v
+            return np.asarray((d if of_D else -(K @ d)) @ S_inv, dtype=float)
+        dK = np.zeros((len(cols), 3, 3))
+        for k, (a, v) in enumerate(cols):  # diagonal: k_a = r_a / S_aa moves with its own entries alone
+            r, x = by_axis[a], v[a]
+            if x:
+                dK[k, a, a] = K[a, a] * (x / r.r_deg if of_D else -(x / r.S[a]))
         return dK
 
-    def term(name: str, detail: str, perturbations: list[tuple[FloatArray, FloatArray]],
-             extra_db: list[FloatArray] | None = None) -> Term:
-        dK = [from_dD_dS(dD, dS) for dD, dS in perturbations]
-        db = [k @ ubar for k in dK]
-        extra = extra_db or []
-        return Term.from_perturbations(name, detail, dK + [np.zeros((3, 3))] * len(extra), db + extra)
+    def term(name: str, detail: str, cols: list[tuple[int, FloatArray]], of_D: bool,
+             extra_db: FloatArray | None = None) -> Term:
+        """The term of the perturbations ``cols`` (``perturbed``) and of ``extra_db``: the bias's alone."""
+        dK = perturbed(cols, of_D)
+        db = dK @ ubar
+        if extra_db is not None:
+            dK = np.concatenate([dK, np.zeros((len(extra_db), 3, 3))])
+            db = np.concatenate([db, extra_db])
+        return Term.from_perturbations(name, detail, dK, db)
 
-    def col(a: int, v: FloatArray) -> FloatArray:
-        m = np.zeros((3, 3))
-        m[:, a] = v
-        return m
-
-    z = np.zeros((3, 3))
-    noise = [(z, col(r.axis, np.eye(3)[k] * r.S_noise_sd[k])) for r in mine for k in range(3)
-             if full or k == r.axis]
+    eye = np.eye(3)
+    noise = [(r.axis, eye[k] * r.S_noise_sd[k]) for r in mine for k in range(3) if full or k == r.axis]
     terms = [term("noise", "white rate noise of the rotation samples and of eq. 8's still means, and of the "
-                           "bias's still means", noise, [K @ (np.eye(3)[i] * ubar_sem[i]) for i in range(3)])]
-    angle = [(col(r.axis, r.n * r.r_sd_deg), z) for r in mine]
+                           "bias's still means", noise, False, (K * ubar_sem).T)]
+    angle = [(r.axis, r.n * r.r_sd_deg) for r in mine]
     sources = "; ".join(f"{'xyz'[r.axis]} {r.r_deg:.3f} deg +- {r.r_sd_deg:.3f} ({r.r_source})" for r in mine)
-    terms.append(term("angle", f"the angle each rotation turned: {sources}", angle))
+    terms.append(term("angle", f"the angle each rotation turned: {sources}", angle, True))
     if full:
-        axis = [(col(r.axis, d * r.r_deg), z) for r in mine for d in _directions(r.n_cov)]
+        tilts = _directions(np.stack([r.n_cov for r in mine]))
+        axis = [(r.axis, d * r.r_deg) for r, ds in zip(mine, tilts, strict=True) for d in ds]
         terms.append(term("axis", "the direction each rotation turned about: " + "; ".join(
-            f"{'xyz'[r.axis]} +- {np.degrees(np.sqrt(max(np.trace(r.n_cov), 0) / 2)):.3f} deg" for r in mine), axis))
+            f"{'xyz'[r.axis]} +- {np.degrees(np.sqrt(max(np.trace(r.n_cov), 0) / 2)):.3f} deg" for r in mine),
+            axis, True))
     dK_T = -K * period_rel_sd
     terms.append(Term.from_perturbations("period", f"eq. 7's sample period, {period_rel_sd:.2g} relative",
                                          [dK_T], [dK_T @ ubar]))
     if curvature is None:
         terms.append(Term.zero("drift", "not estimated: too few still means over the run to see the bias curve"))
     else:
-        drift = [(z, col(r.axis, np.eye(3)[k] * abs(curvature[k]) * chord_gap(r))) for r in mine
-                 for k in range(3) if full or k == r.axis]
+        drift = [(r.axis, eye[k] * abs(curvature[k]) * chord_gap(r)) for r in mine for k in range(3)
+                 if full or k == r.axis]
         terms.append(term("drift", "the bias's curvature over each rotation, which eq. 8's straight line between "
-                                   "the still windows' middles leaves in the integral", drift))
-    q = [(z, col(r.axis, np.eye(3)[k] * r.period_s * np.sqrt(r.rows / 12 + 2 * (r.rows / 2) ** 2 / 12)))
+                                   "the still windows' middles leaves in the integral", drift, False))
+    q = [(r.axis, eye[k] * r.period_s * np.sqrt(r.rows / 12 + 2 * (r.rows / 2) ** 2 / 12))
          for r in mine for k in range(3) if r.quantised[k] and (full or k == r.axis)]
     terms.append(term("quantisation", "the ADC step where the rate noise is under half a count (zero where the "
-                                      "noise dithers it)", q))
+                                      "noise dithers it)", q, False))
     return terms
 
 
