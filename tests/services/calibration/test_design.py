@@ -32,6 +32,7 @@ from shared.records import SensorCalibration
 from shared.sensor_model import FloatArray, SensorKind
 from stations.gimbal import GimbalConfig
 from stations.routine import GridStep, PosesStep, RotationStep, Routine, SensorNoise, load_routine, plan_routine
+from tests.conftest import SharedFits
 
 FITS = 1500
 SEED = 20260613
@@ -82,8 +83,8 @@ def _static(r: Routine) -> tuple[list[tuple[float, float, float]], list[float]]:
     return poses, seconds
 
 
-def _field_fits(rng: np.random.Generator, kind: SensorKind, r: Routine, K: FloatArray, b: FloatArray,
-                world: FloatArray, m: float, noise: float) -> tuple[FloatArray, FloatArray]:
+def _field_fits(fitter: FieldFitter, rng: np.random.Generator, kind: SensorKind, r: Routine, K: FloatArray,
+                b: FloatArray, world: FloatArray, m: float, noise: float) -> tuple[FloatArray, FloatArray]:
     """Estimates (FITS, 6): gains then biases, of the real batched fit of synthetic datasets."""
     poses, seconds = _static(r)
     d = np.array([(_R(2, pan) @ _R(0, roll) @ _R(1, tilt)).T @ world for pan, roll, tilt in poses])
@@ -92,7 +93,7 @@ def _field_fits(rng: np.random.Generator, kind: SensorKind, r: Routine, K: Float
     # the mean of n samples of white noise (output units), then eq. 1 inverted to raw counts
     noisy = c[None] + rng.normal(size=(FITS, *c.shape)) * (noise / np.sqrt(n))[None, :, None]
     raw = np.linalg.solve(K, (noisy + b).transpose(0, 2, 1)).transpose(0, 2, 1)
-    results = FieldFitter().fit([FieldJob(kind, u, field=m) for u in raw])
+    results = fitter.fit([FieldJob(kind, u, field=m) for u in raw])
     est = []
     for res in results:
         assert isinstance(res, SensorCalibration), getattr(res, "reason", res)
@@ -125,7 +126,8 @@ def _report(r: Routine) -> dict[str, object]:
     return routine_prediction(r, GIMBAL, NOISE, None, None, 1, nominal=unit)
 
 
-def _field_spread(rng: np.random.Generator, kind: SensorKind, r: Routine) -> tuple[FloatArray, FloatArray]:
+def _field_spread(fitter: FieldFitter, rng: np.random.Generator, kind: SensorKind,
+                  r: Routine) -> tuple[FloatArray, FloatArray]:
     """The empirical sd of the relative gains and of the biases (output units) of the field fits."""
     if kind is SensorKind.ACCEL:
         K, b = ACCEL_K, ACCEL_B
@@ -134,12 +136,12 @@ def _field_spread(rng: np.random.Generator, kind: SensorKind, r: Routine) -> tup
         K, b = MAG_K, MAG_B
         inc = np.radians(70.0)
         world, m, noise = np.array([np.cos(inc), 0.0, -np.sin(inc)]), 1.0, NOISE.mag
-    est, true = _field_fits(rng, kind, r, K, b, world, m, noise)
+    est, true = _field_fits(fitter, rng, kind, r, K, b, world, m, noise)
     spread = est.std(axis=0, ddof=1)
     return spread[:3] / true[:3], spread[3:]
 
 
-def _gyro_spread(rng: np.random.Generator, r: Routine) -> tuple[FloatArray, FloatArray]:
+def _gyro_spread(fitter: GyroFitter, rng: np.random.Generator, r: Routine) -> tuple[FloatArray, FloatArray]:
     """The empirical sd of the relative gyro gains and of the gyro biases (deg/s) of eq. 7-8's fits."""
     plan = plan_routine(r, GIMBAL)
     K = GYRO_K
@@ -167,7 +169,7 @@ def _gyro_spread(rng: np.random.Generator, r: Routine) -> tuple[FloatArray, Floa
         for j in range(FITS):
             units[j][axis] = GyroRotation(raw[j], 180.0, T, sd[j], still_counts=(still, still))
     est_k, est_b = [], []
-    for res in GyroFitter().fit([GyroJob(u) for u in units]):
+    for res in fitter.fit([GyroJob(u) for u in units]):
         assert isinstance(res, SensorCalibration), getattr(res, "reason", res)
         est_k.append(res.gain)
         est_b.append(res.bias)
@@ -186,7 +188,8 @@ class Comparison:
 
 
 @pytest.fixture(scope="module", params=list(ROUTINES))
-def comparison(request: pytest.FixtureRequest) -> Comparison:
+def comparison(request: pytest.FixtureRequest, shared_fits: SharedFits) -> Comparison:
+    """The routine's comparison, fitted on the session's solvers (one fit at a time, as they ask)."""
     name: str = request.param
     r = ROUTINES[name]()
     report = _report(r)
@@ -194,10 +197,13 @@ def comparison(request: pytest.FixtureRequest) -> Comparison:
     sd: dict[str, dict[str, list[float]]] = report["predicted_sd"]  # type: ignore[assignment]
     predicted: dict[str, FloatArray] = {}
     empirical: dict[str, FloatArray] = {}
-    for i, kind in enumerate((SensorKind.ACCEL, SensorKind.MAG)):
-        rng = np.random.default_rng([SEED, i + 1])
-        empirical[f"{kind.value} gain"], empirical[f"{kind.value} bias"] = _field_spread(rng, kind, r)
-    empirical["gyro gain"], empirical["gyro bias"] = _gyro_spread(np.random.default_rng([SEED, 3]), r)
+    with shared_fits.lock:
+        for i, kind in enumerate((SensorKind.ACCEL, SensorKind.MAG)):
+            rng = np.random.default_rng([SEED, i + 1])
+            spread = _field_spread(shared_fits.field, rng, kind, r)
+            empirical[f"{kind.value} gain"], empirical[f"{kind.value} bias"] = spread
+        spread = _gyro_spread(shared_fits.gyro, np.random.default_rng([SEED, 3]), r)
+        empirical["gyro gain"], empirical["gyro bias"] = spread
     for sensor in ("accel", "mag", "gyro"):
         predicted[f"{sensor} gain"] = np.asarray(rel[sensor], dtype=float)
         predicted[f"{sensor} bias"] = np.asarray(sd[sensor]["bias"], dtype=float)
