@@ -50,9 +50,6 @@ class FieldCalibration:
     def theta(self) -> FloatArray:
         return np.asarray(theta_of(self.K[None], self.b[None], self.model)[0], dtype=float)
 
-    def with_theta(self, theta: FloatArray) -> tuple[FloatArray, FloatArray]:
-        return gains_of(theta[None], self.model)[0], theta[-3:]
-
 
 @dataclass(frozen=True)
 class MeasuredTurn:
@@ -73,47 +70,56 @@ class MeasuredTurn:
         return float(np.hypot(self.noise_sd_deg, self.calibration_sd_deg))
 
 
-def _turned_deg(c: FloatArray, n: FloatArray) -> float:
+def _turned_deg(c: FloatArray, n: FloatArray) -> FloatArray:
     """Angle (deg) the sensor turned about the unit axis ``n``: a fixed field seen from a sensor turning by
     +theta turns by -theta in its frame. The field's part along the axis stays put, so the angle is taken in
-    the plane perpendicular to ``n``; unwrapped along the rows, the ends are the still means."""
-    p = c - np.outer(c @ n, n)
-    e1 = p[0] / np.linalg.norm(p[0])
+    the plane perpendicular to ``n``; unwrapped along the rows, the ends are the still means. A stack:
+    rows ``c`` (B, N, 3) and axes ``n`` (B, 3) give (B,) angles."""
+    p = c - (c @ n[:, :, None]) * n[:, None, :]
+    e1 = p[:, 0] / np.linalg.norm(p[:, 0], axis=-1, keepdims=True)
     e2 = np.cross(n, e1)
-    phi = np.unwrap(np.arctan2(p @ e2, p @ e1))
-    return float(-np.degrees(phi[-1] - phi[0]))
+    phi = np.unwrap(np.arctan2((p @ e2[:, :, None])[..., 0], (p @ e1[:, :, None])[..., 0]), axis=-1)
+    return np.asarray(-np.degrees(phi[:, -1] - phi[:, 0]), dtype=float)
 
 
 def _normal(c: FloatArray, axis: int) -> tuple[FloatArray, FloatArray]:
     """The rotation axis as the normal of the plane through the calibrated rows, and its direction's
     covariance (3x3): the rows' scatter off the plane over their spread along each in-plane direction (a
-    half turn spreads less across its chord than along it, so the axis is less sure in that direction)."""
-    centred = c - c.mean(axis=0)
+    half turn spreads less across its chord than along it, so the axis is less sure in that direction).
+    A stack: rows ``c`` (B, N, 3) give axes (B, 3) and covariances (B, 3, 3)."""
+    centred = c - c.mean(axis=1, keepdims=True)
     _, sing, vt = np.linalg.svd(centred, full_matrices=False)
-    n = vt[2] * (1.0 if vt[2][axis] >= 0 else -1.0)
-    dof = max(len(c) - 3, 1)
-    out_sd = float(sing[2] / np.sqrt(dof))  # per-row scatter off the plane
-    cov = sum((out_sd / s) ** 2 * np.outer(v, v) if s > 0 else np.full((3, 3), np.inf)
-              for s, v in zip(sing[:2], vt[:2], strict=True))
-    return n, np.asarray(cov, dtype=float)
+    n = vt[:, 2] * np.where(vt[:, 2, axis] >= 0, 1.0, -1.0)[:, None]
+    dof = max(c.shape[1] - 3, 1)
+    out_sd = sing[:, 2] / np.sqrt(dof)  # per-row scatter off the plane
+    cov = np.zeros((len(c), 3, 3))
+    for k in range(2):
+        s, v = sing[:, k], vt[:, k]
+        spread = np.divide(out_sd, s, out=np.zeros_like(s), where=s > 0) ** 2
+        cov = cov + np.where((s > 0)[:, None, None], spread[:, None, None] * v[:, :, None] * v[:, None, :], np.inf)
+    return n, cov
 
 
 def _along(ends: FloatArray, axis: int) -> FloatArray:
-    """The axis of a rotation the field does not turn (it lies along it): the mean direction of its ends."""
-    d = ends / np.linalg.norm(ends, axis=1, keepdims=True)
-    n = d.mean(axis=0)
-    n = n / np.linalg.norm(n)
-    return np.asarray(n * (1.0 if n[axis] >= 0 else -1.0), dtype=float)
+    """The axis of a rotation the field does not turn (it lies along it): the mean direction of its ends.
+    A stack: ends (B, 2, 3) give axes (B, 3)."""
+    d = ends / np.linalg.norm(ends, axis=-1, keepdims=True)
+    n = d.mean(axis=1)
+    n = n / np.linalg.norm(n, axis=-1, keepdims=True)
+    return np.asarray(n * np.where(n[:, axis] >= 0, 1.0, -1.0)[:, None], dtype=float)
 
 
 def _jacobian(f: Callable[[FloatArray], FloatArray], x: FloatArray, step: FloatArray) -> FloatArray:
-    """Central differences of ``f`` at ``x`` (outputs, inputs)."""
-    cols = []
-    for i in range(len(x)):
-        e = np.zeros_like(x)
-        e[i] = step[i]
-        cols.append((f(x + e) - f(x - e)) / (2 * step[i]))
-    return np.column_stack(cols)
+    """Central differences of ``f`` at ``x`` (outputs, inputs); ``f`` maps a stack of inputs (M, inputs) to
+    its outputs (M, outputs), so every perturbed input is evaluated in one call."""
+    E = np.diag(step)
+    F = f(np.concatenate([x + E, x - E]))
+    return np.asarray(((F[:len(x)] - F[len(x):]) / (2 * step)[:, None]).T, dtype=float)
+
+
+def _calibrated(raw: FloatArray, theta: FloatArray, model: GainModel) -> FloatArray:
+    """Raw rows (N, 3) calibrated by each of a stack of parameters (M, p): (M, N, 3)."""
+    return np.asarray(raw @ np.swapaxes(gains_of(theta, model), 1, 2) - theta[:, None, -3:], dtype=float)
 
 
 def _still_noise(rows: FloatArray) -> FloatArray:
@@ -155,10 +161,10 @@ def measure_turn(rows: FloatArray, axis: int, sensor: str, cal: FieldCalibration
     if share < MIN_SHARE[sensor]:
         return (f"the {sensor} field is {share:.2f} perpendicular to the rotation axis (needs {MIN_SHARE[sensor]}): "
                 "the rotation hardly turns it")
-    n_trace, n_cov = _normal(c, axis)
+    n_trace, n_cov = (v[0] for v in _normal(c[None], axis))
     ref_ends = None if reference is None else reference.ends @ reference.cal.K.T - reference.cal.b
-    n = n_trace if ref_ends is None else _along(ref_ends, axis)
-    angle = _turned_deg(c, n)
+    n = n_trace if ref_ends is None else _along(ref_ends[None], axis)[0]
+    angle = float(_turned_deg(c[None], n[None])[0])
 
     # (a) the still means' noise: each end's raw mean, sd / sqrt(count) per axis (and the reference's)
     sd = np.asarray(still_sd, dtype=float) if still_sd is not None else np.tile(_still_noise(rows), (2, 1))
@@ -171,11 +177,12 @@ def measure_turn(rows: FloatArray, axis: int, sensor: str, cal: FieldCalibration
         x_sem = np.r_[x_sem, np.asarray(reference.sem, dtype=float).ravel()]
 
     def angle_of_ends(v: FloatArray) -> FloatArray:
-        r = rows.copy()
-        r[[0, -1]] = v[:6].reshape(2, 3)
+        r = np.repeat(rows[None], len(v), axis=0)
+        r[:, 0], r[:, -1] = v[:, 0:3], v[:, 3:6]
         ct = r @ cal.K.T - cal.b
-        nt = n if reference is None else _along(v[6:].reshape(2, 3) @ reference.cal.K.T - reference.cal.b, axis)
-        return np.asarray([_turned_deg(ct, nt)], dtype=float)
+        nt = np.broadcast_to(n, (len(v), 3)) if reference is None else \
+            _along(v[:, 6:].reshape(-1, 2, 3) @ reference.cal.K.T - reference.cal.b, axis)
+        return _turned_deg(ct, nt)[:, None]
 
     if np.all(np.isfinite(x_sem)) and np.all(x_sem > 0):
         g = _jacobian(angle_of_ends, x, np.maximum(x_sem, 1e-9))[0]
@@ -188,19 +195,18 @@ def measure_turn(rows: FloatArray, axis: int, sensor: str, cal: FieldCalibration
     parts: list[tuple[FieldCalibration, Callable[[FloatArray], FloatArray]]] = []
 
     def own(t: FloatArray) -> FloatArray:
-        K, b = cal.with_theta(t)
-        ct = rows @ K.T - b
+        ct = _calibrated(rows, t, cal.model)
         nt_trace = _normal(ct, axis)[0]
-        return np.asarray(np.r_[_turned_deg(ct, nt_trace if reference is None else n), nt_trace], dtype=float)
+        return np.column_stack([_turned_deg(ct, nt_trace if reference is None else np.broadcast_to(n, (len(t), 3))),
+                                nt_trace])
 
     parts.append((cal, own))
     if reference is not None:
         ref = reference
 
         def of_reference(t: FloatArray) -> FloatArray:
-            K, b = ref.cal.with_theta(t)
-            nt = _along(ref.ends @ K.T - b, axis)
-            return np.asarray(np.r_[_turned_deg(c, nt), nt], dtype=float)
+            nt = _along(_calibrated(ref.ends, t, ref.cal.model), axis)
+            return np.column_stack([_turned_deg(np.broadcast_to(c, (len(t), *c.shape)), nt), nt])
 
         parts.append((ref.cal, of_reference))
     for which, f in parts:
