@@ -47,10 +47,11 @@ class LimitCheck(Frozen):
 
 def nan_to_none(value: Any) -> Any:
     """A number that is not finite becomes ``None`` (JSON null), in nested lists too."""
+    if isinstance(value, list):  # a list's numbers here, not one call each: every record's budget goes through
+        return [nan_to_none(v) if isinstance(v, list) else
+                None if isinstance(v, float) and not math.isfinite(v) else v for v in value]
     if isinstance(value, float) and not math.isfinite(value):
         return None
-    if isinstance(value, list):
-        return [nan_to_none(v) for v in value]
     return value
 
 
