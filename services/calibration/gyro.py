@@ -152,11 +152,13 @@ class _Axis:
     noise: FloatArray  # white-noise sd per raw sample and axis
 
 
+_SENSOR_AXES = np.eye(3)
+
+
 def _axis_vector(a: _Axis) -> FloatArray:
     if a.rotation.axis_vector is not None:
         return np.asarray(a.rotation.axis_vector, dtype=float)
-    e: FloatArray = np.eye(3)[a.axis]
-    return e
+    return np.asarray(_SENSOR_AXES[a.axis], dtype=float).copy()
 
 
 class GyroFitter:
@@ -183,17 +185,20 @@ class GyroFitter:
                 gains[(a.job, a.axis)] = kj
                 converged[a.job] = converged.get(a.job, True) and bool(okj)
                 solves.setdefault(a.job, []).append((str(stj), int(itj)))
+        by_job: dict[int, list[_Axis]] = {}  # each unit's rotations, by axis (``_prepare``'s order)
+        for a in axes:
+            by_job.setdefault(a.job, []).append(a)
         full_jobs = [i for i, j in enumerate(jobs) if j.model is GainModel.FULL and i not in failures]
         full_K: dict[int, FloatArray | None] = {}
         if full_jobs:
-            full_K, full_solves = self._solve_full(full_jobs, axes)
+            full_K, full_solves = self._solve_full(full_jobs, by_job)
             solves.update({i: [s] for i, s in full_solves.items()})  # the full model's own solve
         results: list[SensorCalibration | FitFailure] = []
         for i, job in enumerate(jobs):
             if i in failures:
                 results.append(FitFailure(sensor=SensorKind.GYRO, model=job.model, reason=failures[i]))
                 continue
-            mine = [a for a in axes if a.job == i]
+            mine = by_job.get(i, [])
             solved = converged.get(i, False) and (job.model is GainModel.DIAGONAL or full_K.get(i) is not None)
             if not solved:
                 results.append(FitFailure(
@@ -252,13 +257,13 @@ class GyroFitter:
         return (sol.theta[:, 0] * np.array(scales)).tolist(), sol.converged, sol.status, sol.iterations
 
     def _solve_full(
-        self, jobs: list[int], axes: list[_Axis]
+        self, jobs: list[int], by_job: dict[int, list[_Axis]]
     ) -> tuple[dict[int, FloatArray | None], dict[int, tuple[str, int]]]:
         """``K S = D`` (module doc) with ``D = [r_a n_a]``: nine equations in nine unknowns, solved exactly."""
         gains: dict[int, FloatArray | None] = {}
         solves: dict[int, tuple[str, int]] = {}
         for i in jobs:
-            mine = sorted((a for a in axes if a.job == i), key=lambda a: a.axis)
+            mine = sorted(by_job[i], key=lambda a: a.axis)
             S = np.column_stack([a.integral for a in mine])
             D = np.column_stack([a.rotation.angle_deg * _axis_vector(a) for a in mine])
             if np.linalg.cond(S) > 1e8:
@@ -271,7 +276,7 @@ class GyroFitter:
         self, job: GyroJob, mine: list[_Axis], gains: dict[tuple[int, int], float], K: FloatArray | None,
         status: str, iterations: int,
     ) -> SensorCalibration:
-        stationary = np.vstack([np.vstack([a.raw[0], a.raw[-1]]) for a in mine])
+        stationary = np.array([row for a in mine for row in (a.raw[0], a.raw[-1])])
         bias_raw = stationary.mean(axis=0)
         model = GainModel.DIAGONAL if K is None else GainModel.FULL
         gain: list[float | None] | list[list[float]]
@@ -323,14 +328,21 @@ def _inputs(a: _Axis) -> RotationInputs:
         r_source=rot.angle_source, n=_axis_vector(a), n_cov=_axis_cov(a),
         duration_s=(len(a.raw) - 2) * rot.period_s, rows=len(a.raw) - 2, period_s=rot.period_s,
         still_s=tuple(n * rot.period_s for n in (rot.still_counts or (0, 0))),  # type: ignore[arg-type]
-        quantised=np.asarray(a.noise < 0.5) & _integer_counts(a.raw))
+        quantised=_quantised(a))
 
 
 def _axis_cov(a: _Axis) -> FloatArray:
     if a.rotation.axis_cov is not None:
         return np.asarray(a.rotation.axis_cov, dtype=float)
     n = _axis_vector(a)
-    return np.asarray(a.rotation.axis_sd_rad**2 * (np.eye(3) - np.outer(n, n)), dtype=float)
+    return np.asarray(a.rotation.axis_sd_rad**2 * (_SENSOR_AXES - np.outer(n, n)), dtype=float)
+
+
+def _quantised(a: _Axis) -> np.ndarray:
+    """Per gyro axis, whether the ADC step stays in the rotation's samples: the noise is under half a count
+    and the samples are whole counts (the latter only looked at where some axis is that quiet)."""
+    quiet = np.asarray(a.noise < 0.5)
+    return quiet & _integer_counts(a.raw) if quiet.any() else quiet
 
 
 def _integer_counts(raw: FloatArray) -> bool:

@@ -50,9 +50,6 @@ class FieldCalibration:
     def theta(self) -> FloatArray:
         return np.asarray(theta_of(self.K[None], self.b[None], self.model)[0], dtype=float)
 
-    def with_theta(self, theta: FloatArray) -> tuple[FloatArray, FloatArray]:
-        return gains_of(theta[None], self.model)[0], theta[-3:]
-
 
 @dataclass(frozen=True)
 class MeasuredTurn:
@@ -76,59 +73,53 @@ class MeasuredTurn:
 def _turned_deg(c: FloatArray, n: FloatArray) -> FloatArray:
     """Angle (deg) the sensor turned about the unit axis ``n``: a fixed field seen from a sensor turning by
     +theta turns by -theta in its frame. The field's part along the axis stays put, so the angle is taken in
-    the plane perpendicular to ``n``; unwrapped along the rows, the ends are the still means. Many at once:
-    ``c`` (m, rows, 3) and ``n`` (m, 3) give (m,)."""
-    p = c - np.einsum("mri,mi->mr", c, n)[..., None] * n[:, None, :]
-    e1 = p[:, 0] / np.linalg.norm(p[:, 0], axis=1, keepdims=True)
+    the plane perpendicular to ``n``; unwrapped along the rows, the ends are the still means. A stack:
+    rows ``c`` (B, N, 3) and axes ``n`` (B, 3) give (B,) angles."""
+    p = c - (c @ n[:, :, None]) * n[:, None, :]
+    e1 = p[:, 0] / np.linalg.norm(p[:, 0], axis=-1, keepdims=True)
     e2 = np.cross(n, e1)
-    phi = np.unwrap(np.arctan2(np.einsum("mri,mi->mr", p, e2), np.einsum("mri,mi->mr", p, e1)), axis=1)
+    phi = np.unwrap(np.arctan2((p @ e2[:, :, None])[..., 0], (p @ e1[:, :, None])[..., 0]), axis=-1)
     return np.asarray(-np.degrees(phi[:, -1] - phi[:, 0]), dtype=float)
-
-
-def _normals(c: FloatArray, axis: int) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """The rotation axis as the normal of the plane through the calibrated rows (``c`` (m, rows, 3): m
-    traces at once, (m, 3)), and the singular values and directions of the centred rows, (m, 3) and
-    (m, 3, 3), for its covariance."""
-    centred = c - c.mean(axis=1, keepdims=True)
-    _, sing, vt = np.linalg.svd(centred, full_matrices=False)
-    n = vt[:, 2] * np.where(vt[:, 2, axis] >= 0, 1.0, -1.0)[:, None]
-    return n, sing, vt
 
 
 def _normal(c: FloatArray, axis: int) -> tuple[FloatArray, FloatArray]:
     """The rotation axis as the normal of the plane through the calibrated rows, and its direction's
     covariance (3x3): the rows' scatter off the plane over their spread along each in-plane direction (a
-    half turn spreads less across its chord than along it, so the axis is less sure in that direction)."""
-    n, sing, vt = _normals(c[None], axis)
-    dof = max(len(c) - 3, 1)
-    out_sd = float(sing[0, 2] / np.sqrt(dof))  # per-row scatter off the plane
-    cov = sum((out_sd / s) ** 2 * np.outer(v, v) if s > 0 else np.full((3, 3), np.inf)
-              for s, v in zip(sing[0, :2], vt[0, :2], strict=True))
-    return n[0], np.asarray(cov, dtype=float)
+    half turn spreads less across its chord than along it, so the axis is less sure in that direction).
+    A stack: rows ``c`` (B, N, 3) give axes (B, 3) and covariances (B, 3, 3)."""
+    centred = c - c.mean(axis=1, keepdims=True)
+    _, sing, vt = np.linalg.svd(centred, full_matrices=False)
+    n = vt[:, 2] * np.where(vt[:, 2, axis] >= 0, 1.0, -1.0)[:, None]
+    dof = max(c.shape[1] - 3, 1)
+    out_sd = sing[:, 2] / np.sqrt(dof)  # per-row scatter off the plane
+    cov = np.zeros((len(c), 3, 3))
+    for k in range(2):
+        s, v = sing[:, k], vt[:, k]
+        spread = np.divide(out_sd, s, out=np.zeros_like(s), where=s > 0) ** 2
+        cov = cov + np.where((s > 0)[:, None, None], spread[:, None, None] * v[:, :, None] * v[:, None, :], np.inf)
+    return n, cov
 
 
 def _along(ends: FloatArray, axis: int) -> FloatArray:
-    """The axis of a rotation the field does not turn (it lies along it): the mean direction of its ends,
-    ``ends`` (m, 2, 3) for m at once, (m, 3)."""
-    d = ends / np.linalg.norm(ends, axis=2, keepdims=True)
+    """The axis of a rotation the field does not turn (it lies along it): the mean direction of its ends.
+    A stack: ends (B, 2, 3) give axes (B, 3)."""
+    d = ends / np.linalg.norm(ends, axis=-1, keepdims=True)
     n = d.mean(axis=1)
-    n = n / np.linalg.norm(n, axis=1, keepdims=True)
+    n = n / np.linalg.norm(n, axis=-1, keepdims=True)
     return np.asarray(n * np.where(n[:, axis] >= 0, 1.0, -1.0)[:, None], dtype=float)
 
 
 def _jacobian(f: Callable[[FloatArray], FloatArray], x: FloatArray, step: FloatArray) -> FloatArray:
-    """Central differences of ``f`` at ``x`` (outputs, inputs); ``f`` takes every perturbed ``x`` at once
-    (rows) and gives their outputs (rows)."""
-    e = np.diag(step)
-    out = f(np.vstack([x + e, x - e]))
-    k = len(x)
-    return np.asarray(((out[:k] - out[k:]) / (2 * step)[:, None]).T, dtype=float)
+    """Central differences of ``f`` at ``x`` (outputs, inputs); ``f`` maps a stack of inputs (M, inputs) to
+    its outputs (M, outputs), so every perturbed input is evaluated in one call."""
+    E = np.diag(step)
+    F = f(np.concatenate([x + E, x - E]))
+    return np.asarray(((F[:len(x)] - F[len(x):]) / (2 * step)[:, None]).T, dtype=float)
 
 
-def _calibrated(rows: FloatArray, cal: FieldCalibration, thetas: FloatArray) -> FloatArray:
-    """``rows`` (r, 3) calibrated by each of ``thetas`` (m, n_theta): (m, r, 3)."""
-    K = gains_of(thetas, cal.model)
-    return np.asarray(np.einsum("ri,mji->mrj", rows, K) - thetas[:, None, -3:], dtype=float)
+def _calibrated(raw: FloatArray, theta: FloatArray, model: GainModel) -> FloatArray:
+    """Raw rows (N, 3) calibrated by each of a stack of parameters (M, p): (M, N, 3)."""
+    return np.asarray(raw @ np.swapaxes(gains_of(theta, model), 1, 2) - theta[:, None, -3:], dtype=float)
 
 
 def _still_noise(rows: FloatArray) -> FloatArray:
@@ -170,7 +161,7 @@ def measure_turn(rows: FloatArray, axis: int, sensor: str, cal: FieldCalibration
     if share < MIN_SHARE[sensor]:
         return (f"the {sensor} field is {share:.2f} perpendicular to the rotation axis (needs {MIN_SHARE[sensor]}): "
                 "the rotation hardly turns it")
-    n_trace, n_cov = _normal(c, axis)
+    n_trace, n_cov = (v[0] for v in _normal(c[None], axis))
     ref_ends = None if reference is None else reference.ends @ reference.cal.K.T - reference.cal.b
     n = n_trace if ref_ends is None else _along(ref_ends[None], axis)[0]
     angle = float(_turned_deg(c[None], n[None])[0])
@@ -187,12 +178,10 @@ def measure_turn(rows: FloatArray, axis: int, sensor: str, cal: FieldCalibration
 
     def angle_of_ends(v: FloatArray) -> FloatArray:
         r = np.repeat(rows[None], len(v), axis=0)
-        r[:, [0, -1]] = v[:, :6].reshape(-1, 2, 3)
+        r[:, 0], r[:, -1] = v[:, 0:3], v[:, 3:6]
         ct = r @ cal.K.T - cal.b
-        if reference is None:
-            nt = np.broadcast_to(n, (len(v), 3))
-        else:
-            nt = _along(v[:, 6:].reshape(-1, 2, 3) @ reference.cal.K.T - reference.cal.b, axis)
+        nt = np.broadcast_to(n, (len(v), 3)) if reference is None else \
+            _along(v[:, 6:].reshape(-1, 2, 3) @ reference.cal.K.T - reference.cal.b, axis)
         return _turned_deg(ct, nt)[:, None]
 
     if np.all(np.isfinite(x_sem)) and np.all(x_sem > 0):
@@ -206,19 +195,18 @@ def measure_turn(rows: FloatArray, axis: int, sensor: str, cal: FieldCalibration
     parts: list[tuple[FieldCalibration, Callable[[FloatArray], FloatArray]]] = []
 
     def own(t: FloatArray) -> FloatArray:
-        ct = _calibrated(rows, cal, t)
-        nt_trace = _normals(ct, axis)[0]
-        turned = _turned_deg(ct, nt_trace if reference is None else np.broadcast_to(n, (len(t), 3)))
-        return np.asarray(np.column_stack([turned, nt_trace]), dtype=float)
+        ct = _calibrated(rows, t, cal.model)
+        nt_trace = _normal(ct, axis)[0]
+        return np.column_stack([_turned_deg(ct, nt_trace if reference is None else np.broadcast_to(n, (len(t), 3))),
+                                nt_trace])
 
     parts.append((cal, own))
     if reference is not None:
         ref = reference
 
         def of_reference(t: FloatArray) -> FloatArray:
-            nt = _along(_calibrated(ref.ends, ref.cal, t), axis)
-            return np.asarray(np.column_stack([_turned_deg(np.broadcast_to(c, (len(t), *c.shape)), nt), nt]),
-                              dtype=float)
+            nt = _along(_calibrated(ref.ends, t, ref.cal.model), axis)
+            return np.column_stack([_turned_deg(np.broadcast_to(c, (len(t), *c.shape)), nt), nt])
 
         parts.append((ref.cal, of_reference))
     for which, f in parts:
