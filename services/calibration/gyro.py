@@ -152,10 +152,13 @@ class _Axis:
     noise: FloatArray  # white-noise sd per raw sample and axis
 
 
+_SENSOR_AXES = np.eye(3)
+
+
 def _axis_vector(a: _Axis) -> FloatArray:
     if a.rotation.axis_vector is not None:
         return np.asarray(a.rotation.axis_vector, dtype=float)
-    e: FloatArray = np.eye(3)[a.axis]
+    e: FloatArray = _SENSOR_AXES[a.axis].copy()
     return e
 
 
@@ -274,7 +277,7 @@ class GyroFitter:
         self, job: GyroJob, mine: list[_Axis], gains: dict[tuple[int, int], float], K: FloatArray | None,
         status: str, iterations: int,
     ) -> SensorCalibration:
-        stationary = np.vstack([np.vstack([a.raw[0], a.raw[-1]]) for a in mine])
+        stationary = np.array([row for a in mine for row in (a.raw[0], a.raw[-1])])
         bias_raw = stationary.mean(axis=0)
         model = GainModel.DIAGONAL if K is None else GainModel.FULL
         gain: list[float | None] | list[list[float]]
@@ -326,14 +329,21 @@ def _inputs(a: _Axis) -> RotationInputs:
         r_source=rot.angle_source, n=_axis_vector(a), n_cov=_axis_cov(a),
         duration_s=(len(a.raw) - 2) * rot.period_s, rows=len(a.raw) - 2, period_s=rot.period_s,
         still_s=tuple(n * rot.period_s for n in (rot.still_counts or (0, 0))),  # type: ignore[arg-type]
-        quantised=np.asarray(a.noise < 0.5) & _integer_counts(a.raw))
+        quantised=_quantised(a))
 
 
 def _axis_cov(a: _Axis) -> FloatArray:
     if a.rotation.axis_cov is not None:
         return np.asarray(a.rotation.axis_cov, dtype=float)
     n = _axis_vector(a)
-    return np.asarray(a.rotation.axis_sd_rad**2 * (np.eye(3) - np.outer(n, n)), dtype=float)
+    return np.asarray(a.rotation.axis_sd_rad**2 * (_SENSOR_AXES - np.outer(n, n)), dtype=float)
+
+
+def _quantised(a: _Axis) -> np.ndarray:
+    """Per gyro axis, whether the ADC step stays in the rotation's samples: the noise is under half a count
+    and the samples are whole counts (the latter only looked at where some axis is that quiet)."""
+    quiet = np.asarray(a.noise < 0.5)
+    return quiet & _integer_counts(a.raw) if quiet.any() else quiet
 
 
 def _integer_counts(raw: FloatArray) -> bool:
