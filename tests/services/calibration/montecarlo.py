@@ -53,9 +53,16 @@ class Case:
     name: str
     sensor: SensorKind
     model: GainModel
-    #: Fits in the test suite's run. The accelerometer and magnetometer need more: their sd is estimated
-    #: from n - p = 39 (36) residual degrees of freedom, so +-1.96 sd covers 94.2 % (Student's t), close
-    #: to the 93 % bound, and coverage is shared by a fit's parameters (one residual variance).
+    #: Fits in the test suite's run: enough that the right sd passes both checks with a wide margin
+    #: whatever the seed, while one 2x off (even 1.25x) fails them by far. The sample sd of n fits is good
+    #: to 1 / sqrt(2 n), 1.1 % at 4000 and 1.6 % at 2000, against the sd ratio's 10 %; the coverage pooled
+    #: over a kind is good to at most sqrt(0.05 * 0.95 / n), 0.34 % at 4000 (a fit's parameters share one
+    #: residual variance), against a window 1.3 points below the ~94.8 % the accelerometer's and
+    #: magnetometer's t-widened sd covers (2 points about the gyro's 95 %). Over 13 seeds (20100920 and
+    #: 1-12) the ratios stayed within 0.98-1.07 and the coverages within 0.943-0.953 at 4000 fits, and the
+    #: gyro's within 0.95-1.07 and 0.943-0.955 at 2000; an sd 2x too large reads a ratio of 2 and covers
+    #: 99.99 %, one 2x too small 0.5 and 68 % (the budget's noise term scaled by 2, 0.5, 1.25 or 0.8 fails
+    #: every case). The gyro keeps 2000: at 1000 its lowest coverage came within 0.9 points of the bound.
     fits: int
     #: Relative standard deviation of the logged sampling period (gyro), also given to the fit.
     period_rel_sd: float = 0.0
@@ -68,10 +75,10 @@ class Case:
 
 
 CASES = (
-    Case("accel diagonal", SensorKind.ACCEL, GainModel.DIAGONAL, 8000),
-    Case("accel full", SensorKind.ACCEL, GainModel.FULL, 8000),
-    Case("mag diagonal", SensorKind.MAG, GainModel.DIAGONAL, 8000),
-    Case("mag full", SensorKind.MAG, GainModel.FULL, 8000),
+    Case("accel diagonal", SensorKind.ACCEL, GainModel.DIAGONAL, 4000),
+    Case("accel full", SensorKind.ACCEL, GainModel.FULL, 4000),
+    Case("mag diagonal", SensorKind.MAG, GainModel.DIAGONAL, 4000),
+    Case("mag full", SensorKind.MAG, GainModel.FULL, 4000),
     Case("gyro diagonal", SensorKind.GYRO, GainModel.DIAGONAL, 2000),
     Case("gyro diagonal, period +-60 ppm", SensorKind.GYRO, GainModel.DIAGONAL, 2000, period_rel_sd=6e-5),
     Case("gyro full", SensorKind.GYRO, GainModel.FULL, 2000),
