@@ -23,7 +23,7 @@ from tests.services.calibration.montecarlo import CASES, SEED, UNASSERTED, Fitte
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--fits", type=int, default=None,
-                        help="fits per case (default: the test suite's, 4000 accel/mag and 2000 gyro)")
+                        help="fits per case (default: the test suite's, 4096 accel/mag and 2000 gyro)")
     parser.add_argument("--seed", type=int, default=SEED, help=f"random seed (default: the test suite's, {SEED})")
     args = parser.parse_args()
     if args.fits is not None and args.fits < 3:

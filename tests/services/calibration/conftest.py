@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from shared.sensor_model import FloatArray
+from services.calibration.field import pose_bucket
+from shared.sensor_model import FloatArray, GainModel
 
 
 def grid_directions() -> FloatArray:
@@ -27,6 +28,13 @@ def static_raw(rng: np.random.Generator, K: FloatArray, b: FloatArray, m: float,
         d /= np.linalg.norm(d, axis=1, keepdims=True)
     u = np.linalg.solve(K, (m * d + b).T).T
     return np.asarray(u + rng.normal(scale=noise_counts, size=u.shape), dtype=float)
+
+
+def field_solver_group(model: GainModel, poses: int) -> pytest.MarkDecorator:
+    """The xdist group of the tests that fit hundreds of units on the session's field solver of this shape (the
+    Monte-Carlo cases, the routine comparisons, the budget terms' spreads): its batch of 128 units takes
+    seconds to build, so they run on one worker and it is built there once."""
+    return pytest.mark.xdist_group(f"field-solver-{model.value}-{pose_bucket(poses)}")
 
 
 @pytest.fixture

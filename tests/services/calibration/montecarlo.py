@@ -10,10 +10,11 @@ the fit's own code (no eq. 8 interpolation, no integral, no closed-form guess).
   poses), each pose the mean of 1 s of white-noise samples at 256 Hz (drawn from that mean's exact
   distribution, normal with sd / 16, rather than as 256 samples to average).
 - Gyroscope: one 180 deg rotation about each sensor axis, 2 s long, with 2 s still windows before and
-  after at 256 Hz; the first and last rows are the windows' means, the noise of every still sample is
-  measured as the solver's assembler does, and the bias drifts linearly across the rotation from the
-  first window's level to the second's (eq. 8's model). Optionally the sampling period is known only to
-  a relative standard deviation: each unit's logged period is off by a draw of it.
+  after at 256 Hz; the first and last rows are the windows' means, the noise is the still samples' spread
+  as the solver's assembler measures it (both drawn from their exact distributions, ``still_windows``),
+  and the bias drifts linearly across the rotation from the first window's level to the second's (eq. 8's
+  model). Optionally the sampling period is known only to a relative standard deviation: each unit's
+  logged period is off by a draw of it.
 
 Used by ``test_montecarlo.py`` (the assertions) and ``bench/montecarlo.py`` (the table).
 """
@@ -55,14 +56,15 @@ class Case:
     model: GainModel
     #: Fits in the test suite's run: enough that the right sd passes both checks with a wide margin
     #: whatever the seed, while one 2x off (even 1.25x) fails them by far. The sample sd of n fits is good
-    #: to 1 / sqrt(2 n), 1.1 % at 4000 and 1.6 % at 2000, against the sd ratio's 10 %; the coverage pooled
-    #: over a kind is good to at most sqrt(0.05 * 0.95 / n), 0.34 % at 4000 (a fit's parameters share one
+    #: to 1 / sqrt(2 n), 1.1 % at 4096 and 1.6 % at 2000, against the sd ratio's 10 %; the coverage pooled
+    #: over a kind is good to at most sqrt(0.05 * 0.95 / n), 0.34 % at 4096 (a fit's parameters share one
     #: residual variance), against a window 1.3 points below the ~94.8 % the accelerometer's and
     #: magnetometer's t-widened sd covers (2 points about the gyro's 95 %). Over 13 seeds (20100920 and
-    #: 1-12) the ratios stayed within 0.98-1.07 and the coverages within 0.943-0.953 at 4000 fits, and the
-    #: gyro's within 0.95-1.07 and 0.943-0.955 at 2000; an sd 2x too large reads a ratio of 2 and covers
-    #: 99.99 %, one 2x too small 0.5 and 68 % (the budget's noise term scaled by 2, 0.5, 1.25 or 0.8 fails
-    #: every case). The gyro keeps 2000: at 1000 its lowest coverage came within 0.9 points of the bound.
+    #: 1-12) their ratios stayed within 0.98-1.07 and their coverages within 0.943-0.953, and the gyro's
+    #: within 0.96-1.06 and 0.943-0.958 at 2000; an sd 2x too large reads a ratio of 2 and covers 99.99 %,
+    #: one 2x too small 0.5 and 68 % (the budget's noise term scaled by 2, 0.5, 1.25 or 0.8 fails every
+    #: case). 4096 is 32 whole batches of the solver's 128 units (no smaller batch to build a solver for);
+    #: the gyro keeps 2000: at 1000 its lowest coverage over those seeds came within a point of the bound.
     fits: int
     #: Relative standard deviation of the logged sampling period (gyro), also given to the fit.
     period_rel_sd: float = 0.0
@@ -75,10 +77,10 @@ class Case:
 
 
 CASES = (
-    Case("accel diagonal", SensorKind.ACCEL, GainModel.DIAGONAL, 4000),
-    Case("accel full", SensorKind.ACCEL, GainModel.FULL, 4000),
-    Case("mag diagonal", SensorKind.MAG, GainModel.DIAGONAL, 4000),
-    Case("mag full", SensorKind.MAG, GainModel.FULL, 4000),
+    Case("accel diagonal", SensorKind.ACCEL, GainModel.DIAGONAL, 4096),
+    Case("accel full", SensorKind.ACCEL, GainModel.FULL, 4096),
+    Case("mag diagonal", SensorKind.MAG, GainModel.DIAGONAL, 4096),
+    Case("mag full", SensorKind.MAG, GainModel.FULL, 4096),
     Case("gyro diagonal", SensorKind.GYRO, GainModel.DIAGONAL, 2000),
     Case("gyro diagonal, period +-60 ppm", SensorKind.GYRO, GainModel.DIAGONAL, 2000, period_rel_sd=6e-5),
     Case("gyro full", SensorKind.GYRO, GainModel.FULL, 2000),
@@ -187,12 +189,9 @@ def gyro_datasets(rng: np.random.Generator, case: Case, n_fits: int) -> list[dic
         body_rate = np.zeros((m, 3))
         body_rate[:, axis] = rate_dps
         u = np.linalg.solve(K, body_rate.T).T + ramp  # eq. 1 inverted, c = body rate
-        before = bias0 + rng.normal(scale=GYRO_NOISE_COUNTS, size=(n_fits, STILL_SAMPLES, 3))
+        mean_b, mean_a, noise_sd = still_windows(rng, bias0, bias0 + drift, GYRO_NOISE_COUNTS, STILL_SAMPLES,
+                                                 n_fits)
         moving = u + rng.normal(scale=GYRO_NOISE_COUNTS, size=(n_fits, m, 3))
-        after = bias0 + drift + rng.normal(scale=GYRO_NOISE_COUNTS, size=(n_fits, STILL_SAMPLES, 3))
-        mean_b, mean_a = before.mean(axis=1), after.mean(axis=1)
-        still = np.concatenate([before - mean_b[:, None], after - mean_a[:, None]], axis=1)
-        noise_sd = still.std(axis=1, ddof=1)  # as the solver's assembler measures it
         raw = np.concatenate([mean_b[:, None], moving, mean_a[:, None]], axis=1)
         for j in range(n_fits):
             units[j][axis] = GyroRotation(
@@ -201,6 +200,19 @@ def gyro_datasets(rng: np.random.Generator, case: Case, n_fits: int) -> list[dic
                 still_counts=(STILL_SAMPLES, STILL_SAMPLES) if case.still_counts_known else None,
             )
     return units
+
+
+def still_windows(rng: np.random.Generator, before: FloatArray, after: FloatArray, sd: float, samples: int,
+                  n_fits: int) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """What a gyro dataset keeps of its two still windows of ``samples`` white-noise samples of ``sd`` about the
+    raw levels ``before`` and ``after``: their means (n_fits, 3) each and the noise as the solver's assembler
+    measures it (n_fits, 3), the sd (ddof 1) of both windows' samples about their own means. Drawn from their
+    exact distributions rather than as the samples: each mean normal with sd / sqrt(samples), independent of
+    the spread, whose sum of squares is sd^2 times a chi-square with 2 samples - 2 degrees of freedom."""
+    mean_b = before + rng.normal(scale=sd / np.sqrt(samples), size=(n_fits, 3))
+    mean_a = after + rng.normal(scale=sd / np.sqrt(samples), size=(n_fits, 3))
+    noise_sd = sd * np.sqrt(rng.chisquare(2 * samples - 2, size=(n_fits, 3)) / (2 * samples - 1))
+    return mean_b, mean_a, noise_sd
 
 
 _UPPER = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))

@@ -13,14 +13,14 @@ from typing import Any
 import numpy as np
 import pytest
 
-from services.calibration.field import FieldFitter, FieldJob
+from services.calibration.field import FieldJob
 from services.calibration.gyro import GyroFitter, GyroJob, GyroRotation
 from services.calibration.gyro_budget import bias_curvature
 from services.calibration.turn import FieldCalibration, measure_turn
 from shared.records import SensorCalibration
 from shared.sensor_model import FloatArray, GainModel, SensorKind
 from tests.conftest import SharedFits
-from tests.services.calibration.conftest import grid_directions
+from tests.services.calibration.conftest import field_solver_group, grid_directions
 from tests.services.calibration.test_gyro import T, rotation
 
 K_ACCEL = np.array([[6.0e-4, 1.2e-6, -0.8e-6], [1.2e-6, 6.1e-4, 0.5e-6], [-0.8e-6, 0.5e-6, 5.9e-4]])
@@ -42,18 +42,24 @@ def _means(rng: np.random.Generator | None, n: int = SAMPLES) -> FloatArray:
     return np.asarray(u, dtype=float)
 
 
-def _accel(raw: FloatArray, **fields: Any) -> SensorCalibration:
+#: The tests that fit hundreds of full-model units on the session's solvers share a worker with the
+#: Monte-Carlo cases that use that solver (its batch of 128 units takes seconds to build).
+FULL_SOLVER = field_solver_group(GainModel.FULL, len(grid_directions()))
+
+
+def _accel(fits: SharedFits, raw: FloatArray, **fields: Any) -> SensorCalibration:
     job = FieldJob(SensorKind.ACCEL, raw, field=fields.pop("field", 9.81), model=GainModel.FULL,
                    pose_sd=np.full(raw.shape, NOISE_COUNTS), pose_n=np.full(len(raw), SAMPLES), **fields)
-    (cal,) = FieldFitter().fit([job])
+    with fits.lock:
+        (cal,) = fits.field.fit([job])
     assert isinstance(cal, SensorCalibration), cal
     return cal
 
 
-def test_the_field_term_is_the_gain_change_of_m_moved_by_its_uncertainty() -> None:
+def test_the_field_term_is_the_gain_change_of_m_moved_by_its_uncertainty(shared_fits: SharedFits) -> None:
     raw = _means(None)
-    base = _accel(raw, field_sd=0.003)
-    moved = _accel(raw, field=9.81 + 0.003)
+    base = _accel(shared_fits, raw, field_sd=0.003)
+    moved = _accel(shared_fits, raw, field=9.81 + 0.003)
     dK = np.abs(np.array(moved.gain) - np.array(base.gain))
     db = np.abs(np.array(moved.bias) - np.array(base.bias))
     gain, bias = _term(base, "field")
@@ -61,6 +67,7 @@ def test_the_field_term_is_the_gain_change_of_m_moved_by_its_uncertainty() -> No
     np.testing.assert_allclose(bias, db, rtol=1e-3, atol=1e-9)
 
 
+@FULL_SOLVER
 def test_the_noise_term_is_the_spread_of_the_fits_of_noisy_means(shared_fits: SharedFits) -> None:
     rng = np.random.default_rng(11)
     jobs = [FieldJob(SensorKind.ACCEL, raw, field=9.81, model=GainModel.FULL, pose_sd=np.full(raw.shape, NOISE_COUNTS),
@@ -76,20 +83,22 @@ def test_the_noise_term_is_the_spread_of_the_fits_of_noisy_means(shared_fits: Sh
     np.testing.assert_allclose(bias.std(axis=0, ddof=1), stated_bias, rtol=0.10)
 
 
-def test_misfit_shows_only_where_the_residuals_exceed_the_noise() -> None:
+def test_misfit_shows_only_where_the_residuals_exceed_the_noise(shared_fits: SharedFits) -> None:
     rng = np.random.default_rng(12)
     raw = _means(rng)
-    assert not np.any(_term(_accel(raw), "misfit")[0])
+    assert not np.any(_term(_accel(shared_fits, raw), "misfit")[0])
     disturbed = raw.copy()
     disturbed[::3] *= 1.002  # a field 0.2 % stronger at a third of the poses: the model cannot follow it
-    gain, _ = _term(_accel(disturbed), "misfit")
-    assert np.all(np.diag(gain) > np.diag(_term(_accel(disturbed), "noise")[0]))
+    gain, _ = _term(_accel(shared_fits, disturbed), "misfit")
+    assert np.all(np.diag(gain) > np.diag(_term(_accel(shared_fits, disturbed), "noise")[0]))
 
 
+@FULL_SOLVER
 def test_the_quantisation_term_covers_the_rounding_a_quiet_sensor_keeps(shared_fits: SharedFits) -> None:
     # noise far under a count: the means are whole counts and their rounding is not averaged away
     rng = np.random.default_rng(13)
-    shifts = rng.uniform(-0.5, 0.5, size=(300, 3))  # a random sub-count offset per unit: part of its true bias
+    # a random sub-count offset per unit, part of its true bias; three whole batches of the solver's 128
+    shifts = rng.uniform(-0.5, 0.5, size=(384, 3))
     jobs = [FieldJob(SensorKind.ACCEL, np.round(_means(None) + shift), field=9.81, model=GainModel.FULL,
                      pose_sd=np.full((45, 3), 0.1), pose_n=np.full(45, SAMPLES)) for shift in shifts]
     errors, stated = [], []
@@ -205,6 +214,7 @@ def test_the_measured_turn_states_the_noise_of_its_still_means() -> None:
     assert np.std(angles, ddof=1) == pytest.approx(np.mean(stated), rel=0.10)
 
 
+@FULL_SOLVER
 def test_the_measured_turn_states_the_uncertainty_its_calibration_leaves(shared_fits: SharedFits) -> None:
     # the accelerometer fitted from noisy poses again and again: the turn each fit sees spreads as stated
     rng = np.random.default_rng(19)

@@ -8,7 +8,8 @@ The data are made here from the routine's poses with this file's own rotation ma
 prediction's kinematics: static means of ``N_i`` samples of white noise of the simulated units'
 ``SensorNoise`` (``N_i`` from each pose's dwell, unequal on purpose in the mixed routine and the fast
 one so the unweighted fit's sandwich covariance matters), and gyro rotations of the plan's rotation
-samples with still windows of the step's ``still_s``, a linear bias drift across them.
+samples with still windows of the step's ``still_s`` (their means and spread drawn from their exact
+distributions, ``montecarlo.still_windows``), a linear bias drift across them.
 
 With ``n`` fits an empirical sd has a relative sampling sd of about ``1 / sqrt(2 n)``: 1500 fits give
 1.8 %, so the 10 % tolerance is 5.5 of those and the ~20 ratios of a routine do not fail by chance
@@ -29,10 +30,12 @@ from services.calibration.design import Nominal
 from services.calibration.field import FieldFitter, FieldJob
 from services.calibration.gyro import GyroFitter, GyroJob, GyroRotation
 from shared.records import SensorCalibration
-from shared.sensor_model import FloatArray, SensorKind
+from shared.sensor_model import FloatArray, GainModel, SensorKind
 from stations.gimbal import GimbalConfig
 from stations.routine import GridStep, PosesStep, RotationStep, Routine, SensorNoise, load_routine, plan_routine
 from tests.conftest import SharedFits
+from tests.services.calibration.conftest import field_solver_group
+from tests.services.calibration.montecarlo import still_windows
 
 FITS = 1500
 SEED = 20260613
@@ -160,12 +163,9 @@ def _gyro_spread(fitter: GyroFitter, rng: np.random.Generator, r: Routine) -> tu
         rate = np.zeros((n, 3))
         rate[:, axis] = profile * 180.0 / (T * profile.sum())
         moving = np.linalg.solve(K, rate.T).T + bias0 + np.outer(t / (n + 1), drift)
-        before = bias0 + rng.normal(scale=noise, size=(FITS, still, 3))
+        mean_b, mean_a, sd = still_windows(rng, bias0, bias0 + drift, noise, still, FITS)
         during = moving + rng.normal(scale=noise, size=(FITS, n, 3))
-        after = bias0 + drift + rng.normal(scale=noise, size=(FITS, still, 3))
-        sd = np.concatenate([before - before.mean(axis=1, keepdims=True),
-                             after - after.mean(axis=1, keepdims=True)], axis=1).std(axis=1, ddof=1)
-        raw = np.concatenate([before.mean(axis=1)[:, None], during, after.mean(axis=1)[:, None]], axis=1)
+        raw = np.concatenate([mean_b[:, None], during, mean_a[:, None]], axis=1)
         for j in range(FITS):
             units[j][axis] = GyroRotation(raw[j], 180.0, T, sd[j], still_counts=(still, still))
     est_k, est_b = [], []
@@ -187,7 +187,12 @@ class Comparison:
     empirical: dict[str, FloatArray]
 
 
-@pytest.fixture(scope="module", params=list(ROUTINES))
+def _param(name: str) -> object:
+    """A routine; those with as many static poses (to the solver's bucket) fit on one solver (one worker)."""
+    return pytest.param(name, id=name, marks=field_solver_group(GainModel.DIAGONAL, len(_static(ROUTINES[name]())[0])))
+
+
+@pytest.fixture(scope="module", params=[_param(name) for name in ROUTINES])
 def comparison(request: pytest.FixtureRequest, shared_fits: SharedFits) -> Comparison:
     """The routine's comparison, fitted on the session's solvers (one fit at a time, as they ask)."""
     name: str = request.param

@@ -11,8 +11,19 @@ from __future__ import annotations
 
 import pytest
 
+from shared.sensor_model import SensorKind
 from tests.conftest import SharedFits
-from tests.services.calibration.montecarlo import CASES, SEED, Case, Fitters, KindFigures, figures, run_case
+from tests.services.calibration.conftest import field_solver_group
+from tests.services.calibration.montecarlo import (
+    CASES,
+    SEED,
+    Case,
+    Fitters,
+    KindFigures,
+    figures,
+    grid_poses_deg,
+    run_case,
+)
 
 
 @pytest.fixture(scope="module")
@@ -20,7 +31,14 @@ def fitters(shared_fits: SharedFits) -> Fitters:
     return Fitters(shared_fits.field, shared_fits.gyro)
 
 
-@pytest.fixture(scope="module", params=CASES, ids=[c.slug for c in CASES])
+def _param(case: Case) -> object:
+    """A case; the accelerometer's and magnetometer's of one gain model fit on one solver (one worker)."""
+    if case.sensor is SensorKind.GYRO:
+        return pytest.param(case, id=case.slug)
+    return pytest.param(case, id=case.slug, marks=field_solver_group(case.model, len(grid_poses_deg())))
+
+
+@pytest.fixture(scope="module", params=[_param(c) for c in CASES])
 def case_figures(request: pytest.FixtureRequest, fitters: Fitters) -> tuple[Case, list[KindFigures]]:
     case: Case = request.param
     return case, figures(run_case(case, case.fits, SEED, fitters))
