@@ -11,6 +11,11 @@ import functools
 from collections.abc import Iterator
 from pathlib import Path
 
+import pytest
+
+#: One xdist worker parses every module (the trees are cached for the module's tests), not each worker.
+pytestmark = pytest.mark.xdist_group("layers")
+
 ROOT = Path(__file__).parents[1]
 PACKAGES = ("shared", "stations", "services", "linecal", "bench")
 #: What each top-level package may import of the others (itself always).
