@@ -158,7 +158,8 @@ _SENSOR_AXES = np.eye(3)
 def _axis_vector(a: _Axis) -> FloatArray:
     if a.rotation.axis_vector is not None:
         return np.asarray(a.rotation.axis_vector, dtype=float)
-    return np.asarray(_SENSOR_AXES[a.axis], dtype=float).copy()
+    e: FloatArray = _SENSOR_AXES[a.axis].copy()
+    return e
 
 
 class GyroFitter:
