@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+from contextlib import suppress
 from pathlib import Path
 
 #: The mode of a written file before the umask: readable by the line's other users, as ``open`` makes it.
@@ -22,14 +23,46 @@ def _umask() -> int:
     return 0o022
 
 
-def write_bytes_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` whole or not at all; the file is ``FILE_MODE`` less the umask (mkstemp's
+#: Every temporary file of an atomic write ends so, beside its final name: what a killed writer left is found by it.
+TEMP_SUFFIX = ".tmp"
+#: The probe file ``probe_writable`` writes and removes; one left by a killed process is found by this prefix.
+PROBE_PREFIX = ".write-probe-"
+
+
+def fsync_dir(path: Path) -> None:
+    """Make a file made, renamed or removed in ``path`` survive a power cut."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def probe_writable(folder: Path) -> None:
+    """Make ``folder`` and write, fsync and remove a probe file in it: a service must not start on a folder
+    it cannot write (read-only mount, wrong owner), where every write would fail later. ``OSError`` if not."""
+    probe = folder / f"{PROBE_PREFIX}{os.getpid()}"
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with open(probe, "wb") as f:
+            f.write(b"linecal")
+            f.flush()
+            os.fsync(f.fileno())
+        probe.unlink()
+    except OSError:
+        with suppress(OSError):
+            probe.unlink()
+        raise
+
+
+def write_bytes_atomic(path: Path, data: bytes, mode: int = FILE_MODE) -> None:
+    """Write ``data`` to ``path`` whole or not at all; the file is ``mode`` less the umask (mkstemp's
     temporary file would be 0600, unreadable by the line's other users)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=TEMP_SUFFIX, dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
-            os.fchmod(f.fileno(), FILE_MODE & ~_umask())
+            os.fchmod(f.fileno(), mode & ~_umask())
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
@@ -37,11 +70,7 @@ def write_bytes_atomic(path: Path, data: bytes) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
-    dir_fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)  # the rename itself survives a power cut
-    finally:
-        os.close(dir_fd)
+    fsync_dir(path.parent)  # the rename itself survives a power cut
 
 
 def write_text_atomic(path: Path, text: str) -> None:

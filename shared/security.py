@@ -43,6 +43,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+from shared.atomic import FILE_MODE, write_bytes_atomic
 from shared.errors import ConfigError
 from shared.wire.keys import LineKeys, check_chunk
 
@@ -279,12 +280,7 @@ def _b64(path: Path) -> str:
 
 def _write(path: Path, text: str, secret: bool) -> None:
     """Write a file whole; a secret one is created 0600 (never readable by others, not even for a moment)."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.unlink(missing_ok=True)
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600 if secret else 0o644)
-    with os.fdopen(fd, "w", encoding="utf-8") as f:
-        f.write(text)
-    os.replace(tmp, path)
+    write_bytes_atomic(path, text.encode("utf-8"), mode=0o600 if secret else FILE_MODE)
 
 
 @dataclass(frozen=True)

@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import logging
 import os
-import tempfile
 from contextlib import suppress
 from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO
 
+from shared.atomic import PROBE_PREFIX, TEMP_SUFFIX, fsync_dir, probe_writable, write_bytes_atomic
 from shared.errors import ConfigError, DataError
 from shared.serials import check_run_id
 from stations.retention_format import Header, RecordKind, decode_file, encode_header, encode_record
@@ -22,15 +22,8 @@ from stations.retention_format import Header, RecordKind, decode_file, encode_he
 log = logging.getLogger("linecal.station")
 
 RUN_SUFFIX = ".run"
-_TEMP_SUFFIX = ".tmp"
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)  # a file made, renamed or removed in it survives a power cut
-    finally:
-        os.close(fd)
+#: A run's file holds the station's samples: for the station's user alone.
+_RUN_FILE_MODE = 0o600
 
 
 class RunFile:
@@ -44,17 +37,7 @@ class RunFile:
     def create(cls, folder: Path, station: str, run_id: str, order: int) -> RunFile:
         """A new run's file with its header, made whole under a temporary name and renamed into place."""
         path = folder / f"{check_run_id(run_id)}{RUN_SUFFIX}"
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=_TEMP_SUFFIX, dir=folder)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                f.write(encode_header(station, run_id, order))
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        _fsync_dir(folder)
+        write_bytes_atomic(path, encode_header(station, run_id, order), mode=_RUN_FILE_MODE)
         return cls(path)
 
     def append(self, kind: RecordKind, payload: bytes) -> None:
@@ -75,7 +58,7 @@ class RunFile:
         """The run is not kept any more: its file goes."""
         self.close()
         self.path.unlink(missing_ok=True)
-        _fsync_dir(self.path.parent)
+        fsync_dir(self.path.parent)
 
 
 @dataclass
@@ -91,17 +74,9 @@ def station_folder(retention_dir: Path, station: str) -> Path:
     """Where a station keeps its runs: a folder of its own, so that stations sharing a state directory (a
     test bench, a PC with two gimbals) never read each other's runs. Made here, and checked writable."""
     folder = retention_dir / station
-    probe = folder / f".write-probe-{os.getpid()}"
     try:
-        folder.mkdir(parents=True, exist_ok=True)
-        with open(probe, "wb") as f:
-            f.write(b"linecal")
-            f.flush()
-            os.fsync(f.fileno())
-        probe.unlink()
+        probe_writable(folder)
     except OSError as exc:
-        with suppress(OSError):
-            probe.unlink()
         raise ConfigError(f"the station's retention folder {folder} is not writable: {exc.strerror}; make it "
                           "writable by the station's user, or give another [retention] dir (or --state-dir)") from exc
     return folder
@@ -120,7 +95,7 @@ def _cut(path: Path, end: int) -> None:
 def load_folder(folder: Path, station: str) -> list[LoadedRun]:
     """Every run file of the station's folder, oldest first, torn tails cut off (each cut logged). A file of
     another format, version, station or run is refused (``DataError``), never cut."""
-    for tmp in sorted(folder.glob(f".*{_TEMP_SUFFIX}")) + sorted(folder.glob(".write-probe-*")):
+    for tmp in sorted(folder.glob(f".*{TEMP_SUFFIX}")) + sorted(folder.glob(f"{PROBE_PREFIX}*")):
         log.warning("removing %s: left by the station stopped while it made it (it holds no message)", tmp)
         tmp.unlink(missing_ok=True)
     runs: list[LoadedRun] = []

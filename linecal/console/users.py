@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import re
 import stat
 import threading
@@ -27,6 +26,7 @@ from argon2 import PasswordHasher
 from argon2.exceptions import InvalidHashError, VerificationError, VerifyMismatchError
 from pydantic import ValidationError
 
+from shared.atomic import write_bytes_atomic
 from shared.errors import ConfigError
 from shared.fileconfig import describe_validation_error
 from shared.frozen import Frozen
@@ -130,17 +130,10 @@ def read_accounts(path: Path) -> dict[str, Account]:
 def write_accounts(path: Path, accounts: dict[str, Account]) -> None:
     """Write the file whole, 0600 from its first byte, replacing the old one atomically."""
     doc = AccountsDoc(accounts=sorted(accounts.values(), key=lambda a: a.name))
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(json.dumps(doc.model_dump(mode="json"), indent=2) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o600)  # O_CREAT's mode does not change an old temporary's
-        os.replace(tmp, path)
+        write_bytes_atomic(path, (json.dumps(doc.model_dump(mode="json"), indent=2) + "\n").encode("utf-8"),
+                           mode=0o600)
     except OSError as exc:
-        tmp.unlink(missing_ok=True)
         raise ConfigError(f"cannot write the console's accounts file {path}: {exc.strerror}; run the command as the "
                           "console's user (e.g. sudo -u linecal linecal console user ...)") from exc
 

@@ -17,7 +17,6 @@ import shutil
 import sqlite3
 import tempfile
 import threading
-from contextlib import suppress
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -29,8 +28,8 @@ from services.results.unit_folder import (
     RECORD_FILE,
     UNIT_DIR_MODE,
     UnitFolder,
-    fsync_dir,
 )
+from shared.atomic import PROBE_PREFIX, fsync_dir, probe_writable
 from shared.errors import DataError, LinecalError
 from shared.records import CalibrationRecord, load_record
 from shared.serials import check_run_id, check_serial
@@ -167,16 +166,9 @@ class ResultStore:
     def check_writable(self) -> None:
         """Write, fsync and remove a probe file in the results directory: a service must not start on a
         directory it cannot write (read-only mount, wrong owner), where every record would wait forever."""
-        probe = self.out / f".write-probe-{os.getpid()}"
         try:
-            with open(probe, "wb") as f:
-                f.write(b"linecal")
-                f.flush()
-                os.fsync(f.fileno())
-            probe.unlink()
+            probe_writable(self.out)
         except OSError as exc:
-            with suppress(OSError):
-                probe.unlink()
             raise DataError(f"the results directory {self.out} is not writable: {exc.strerror}; make it writable "
                             "by the service's user, or give another `out` (deploy/results.toml)") from exc
 
@@ -186,7 +178,7 @@ class ResultStore:
         this (the service at start): it would remove another writer's work in progress."""
         found = [p for p in self.out.glob("*/.*") if p.is_dir()]
         found += [p for p in self.out.glob("*/*/.*.tmp") if p.is_file()]
-        found += [p for p in self.out.glob(".write-probe-*") if p.is_file()]
+        found += [p for p in self.out.glob(f"{PROBE_PREFIX}*") if p.is_file()]
         for p in found:
             if p.is_dir():
                 shutil.rmtree(p, ignore_errors=True)

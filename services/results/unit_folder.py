@@ -11,7 +11,7 @@ from pathlib import Path
 
 from services.results.page import PAGE_FILE, PLOTS, unit_page
 from services.results.plots import png_plots
-from shared.atomic import write_bytes_atomic
+from shared.atomic import fsync_dir, write_bytes_atomic
 from shared.errors import DataError
 from shared.records import CalibrationRecord, load_record
 from shared.serials import check_run_id, check_serial
@@ -25,14 +25,6 @@ UNIT_DIR_MODE = 0o755
 PLOT_FILE_MODE = 0o644
 #: The names of a unit's files that are shown and served: plain names, never a path or a hidden file.
 FILE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,127}")
-
-
-def fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 class UnitFolder:

@@ -1,7 +1,9 @@
-"""A fitted unit's calibration record, the line of the run report that tells its station about it, and the
-parameters the station writes into the unit for its verification."""
+"""A fitted unit's calibration record, the line of the run report that tells its station about it, the
+parameters the station writes into the unit for its verification, and the request that files the record."""
 
 from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
 
 from services.solver.assembler import RunReady
 from services.solver.fitting import UnitFit
@@ -10,8 +12,9 @@ from shared.errors import DataError
 from shared.product import Product
 from shared.records import CalibrationRecord, FitFailure, SensorCalibration, Verdict
 from shared.site import SiteValues
+from shared.unit_dataset import UnitDataset
 from shared.version import __version__
-from shared.wire.results import SensorParameters, UnitParameters, UnitReport
+from shared.wire.results import SensorParameters, StoreRequest, UnitParameters, UnitReport
 
 
 def parameters_to_write(record: CalibrationRecord) -> UnitParameters | None:
@@ -71,3 +74,10 @@ def unit_report(record: CalibrationRecord, fit: UnitFit) -> UnitReport:
                  if isinstance(r, FitFailure)],
         failed_checks=record.failed_checks(),
     )
+
+
+def store_requests(records: Sequence[CalibrationRecord], datasets: Iterable[UnitDataset]) -> list[StoreRequest]:
+    """Each record with its unit's dataset files, as the results service files them (making the files is the
+    slow part of a hand-over: call this once the run's station has heard its fit)."""
+    by_serial = {d.unit_serial: d for d in datasets}
+    return [StoreRequest(record=rec, files=by_serial[rec.unit_serial].files()) for rec in records]

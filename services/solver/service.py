@@ -42,7 +42,7 @@ from services.solver.intake import StationIntake
 from services.solver.ledger import RunKey, RunLedger
 from services.solver.ownership import LiveSolvers
 from services.solver.presence import StationPresence
-from services.solver.records import make_record, unit_report
+from services.solver.records import make_record, store_requests, unit_report
 from services.solver.run_datasets import static_pose_count
 from services.solver.verification_hold import VerificationHold
 from shared.bus import router_events
@@ -258,12 +258,12 @@ class SolverService:
                                            status="failed", reasons=[f"the solver could not make its record "
                                                                      f"({type(exc).__name__}: {exc}); see its log"])
         self.counters.count("runs_fitted")
+        records, datasets = [record for record, _ in made], [fit.dataset for _, fit in made]
         if run.started.routine.get("verify") is not None:
-            attach = self.hold.hold(run, product, units, [record for record, _ in made])
-            return lambda: attach([StoreRequest(record=record, files=fit.dataset.files()) for record, fit in made])
+            attach = self.hold.hold(run, product, units, records)
+            return lambda: attach(store_requests(records, datasets))
         self._announce(RunReport(station=key[0], run_id=key[1], status="fitted", units=list(units.values())))
-        return lambda: self._file(key, run, units, [StoreRequest(record=record, files=fit.dataset.files())
-                                                    for record, fit in made], False)
+        return lambda: self._file(key, run, units, store_requests(records, datasets), False)
 
     def _file(self, key: RunKey, run: RunReady, units: dict[str, UnitReport], requests: list[StoreRequest],
               fitted: bool) -> None:

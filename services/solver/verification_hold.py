@@ -27,7 +27,7 @@ from services.solver.config import SolverConfig
 from services.solver.counters import Counters
 from services.solver.ledger import Held, RunKey, RunLedger, VerifyTurn
 from services.solver.presence import StationPresence
-from services.solver.records import parameters_to_write, station_seconds
+from services.solver.records import parameters_to_write, station_seconds, store_requests
 from shared.limits import Limits, Window
 from shared.product import Product
 from shared.records import CalibrationRecord, Verdict
@@ -192,7 +192,7 @@ class VerificationHold:
         requests: list[StoreRequest] = []
         verify_doc = held.run.started.routine.get("verify")
         expected = len(verify_doc.get("poses_deg", [])) if isinstance(verify_doc, dict) else 0
-        for req in held.requests or _requests(held):
+        for req in held.requests or store_requests(held.records, held.run.datasets):
             rec = req.record
             slot = self._verified_slot(key[0], rec, held, event, slots, output, expected, why)
             if slot is None:  # it fails already: nothing was to be written
@@ -262,8 +262,3 @@ class VerificationHold:
         self._closing.set()
         self._timer.join(timeout=5)
 
-
-def _requests(held: Held) -> list[StoreRequest]:
-    """The held records with their datasets' files (a run released before its files were attached)."""
-    datasets = {d.unit_serial: d for d in held.run.datasets}
-    return [StoreRequest(record=rec, files=datasets[rec.unit_serial].files()) for rec in held.records]

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from shared.atomic import write_bytes_atomic, write_text_atomic
+from shared.atomic import probe_writable, write_bytes_atomic, write_text_atomic
 
 
 @pytest.fixture
@@ -35,3 +35,25 @@ def test_a_stricter_umask_is_respected(tmp_path: Path) -> None:
     finally:
         os.umask(old)
     assert (tmp_path / "private.json").stat().st_mode & 0o777 == 0o600
+
+
+@pytest.mark.usefixtures("umask")
+def test_a_secret_is_written_for_its_owner_alone_replacing_a_readable_one(tmp_path: Path) -> None:
+    path = tmp_path / "line.key"
+    write_bytes_atomic(path, b"old")
+    write_bytes_atomic(path, b"secret", mode=0o600)
+    assert path.stat().st_mode & 0o777 == 0o600
+    assert path.read_bytes() == b"secret"
+
+
+def test_the_write_probe_makes_the_folder_and_leaves_nothing(tmp_path: Path) -> None:
+    folder = tmp_path / "a" / "b"
+    probe_writable(folder)
+    assert folder.is_dir()
+    assert list(folder.iterdir()) == []
+
+
+def test_the_write_probe_fails_where_no_folder_can_be(tmp_path: Path) -> None:
+    (tmp_path / "file").write_bytes(b"")  # a file where the folder's parent should be (root passes any mode)
+    with pytest.raises(OSError):
+        probe_writable(tmp_path / "file" / "folder")
