@@ -29,9 +29,10 @@ demo: $(VENV)/.installed
 test: $(VENV)/.installed
 	$(BIN)/python -m pytest -q $(XDIST) -m "not browser and not faults and not honesty"
 
-# The unit tier alone: no bus, no other process (under a minute).
+# The unit tier alone: no bus, no other process, and not its statistics (the Monte-Carlo checks and the
+# routine designs, which make test runs): under a minute.
 test-quick: $(VENV)/.installed
-	$(BIN)/python -m pytest -q $(XDIST) -m "unit and not honesty"
+	$(BIN)/python -m pytest -q $(XDIST) -m "unit and not statistics and not honesty"
 
 # The console in a real browser: Playwright drives Debian's chromium (/usr/bin/chromium, apt-get install chromium).
 test-browser: $(VENV)/.installed

@@ -37,6 +37,9 @@ from tests.conftest import SharedFits
 from tests.services.calibration.conftest import field_solver_group
 from tests.services.calibration.montecarlo import still_windows
 
+#: Hundreds of fits per shipped routine: in `make test`, not in the quick tier.
+pytestmark = pytest.mark.statistics
+
 FITS = 1500
 SEED = 20260613
 NOISE = SensorNoise()

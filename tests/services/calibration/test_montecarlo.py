@@ -25,6 +25,9 @@ from tests.services.calibration.montecarlo import (
     run_case,
 )
 
+#: Thousands of fits: in `make test`, not in the quick tier.
+pytestmark = pytest.mark.statistics
+
 
 @pytest.fixture(scope="module")
 def fitters(shared_fits: SharedFits) -> Fitters:
