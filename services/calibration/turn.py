@@ -82,22 +82,41 @@ def _turned_deg(c: FloatArray, n: FloatArray) -> FloatArray:
     return np.asarray(-np.degrees(phi[:, -1] - phi[:, 0]), dtype=float)
 
 
-def _normal(c: FloatArray, axis: int) -> tuple[FloatArray, FloatArray]:
-    """The rotation axis as the normal of the plane through the calibrated rows, and its direction's
-    covariance (3x3): the rows' scatter off the plane over their spread along each in-plane direction (a
-    half turn spreads less across its chord than along it, so the axis is less sure in that direction).
-    A stack: rows ``c`` (B, N, 3) give axes (B, 3) and covariances (B, 3, 3)."""
+def _scatter(c: FloatArray) -> FloatArray:
+    """The rows' scatter matrix about their mean: (B, N, 3) give (B, 3, 3). Calibrating the rows by ``K``
+    turns it into ``K S K^T`` (the bias cancels), so a perturbed calibration's plane needs no rows."""
     centred = c - c.mean(axis=1, keepdims=True)
-    _, sing, vt = np.linalg.svd(centred, full_matrices=False)
+    return np.asarray(np.swapaxes(centred, 1, 2) @ centred, dtype=float)
+
+
+def _normal(S: FloatArray, rows: int, axis: int) -> tuple[FloatArray, FloatArray]:
+    """The rotation axis as the normal of the plane through the calibrated rows (of scatter ``S``), and its
+    direction's covariance (3x3): the rows' scatter off the plane over their spread along each in-plane
+    direction (a half turn spreads less across its chord than along it, so the axis is less sure in that
+    direction). A stack: scatters (B, 3, 3) of ``rows`` rows give axes (B, 3) and covariances (B, 3, 3)."""
+    eig, vec = np.linalg.eigh(S)  # ascending: the plane's normal first
+    sing = np.sqrt(np.clip(eig[:, ::-1], 0.0, None))  # the centred rows' singular values, largest first
+    vt = np.swapaxes(vec[:, :, ::-1], 1, 2)
     n = vt[:, 2] * np.where(vt[:, 2, axis] >= 0, 1.0, -1.0)[:, None]
-    dof = max(c.shape[1] - 3, 1)
+    dof = max(rows - 3, 1)
     out_sd = sing[:, 2] / np.sqrt(dof)  # per-row scatter off the plane
-    cov = np.zeros((len(c), 3, 3))
+    cov = np.zeros((len(S), 3, 3))
     for k in range(2):
         s, v = sing[:, k], vt[:, k]
         spread = np.divide(out_sd, s, out=np.zeros_like(s), where=s > 0) ** 2
         cov = cov + np.where((s > 0)[:, None, None], spread[:, None, None] * v[:, :, None] * v[:, None, :], np.inf)
     return n, cov
+
+
+def _end_turn_deg(ends: FloatArray, n: FloatArray, whole_deg: float) -> FloatArray:
+    """``_turned_deg`` of rows whose ends are ``ends`` (B, 2, 3) and whose rows between count the turns of
+    ``whole_deg``: the ends fix the angle, the rows between only its whole turns, which a small change of
+    the ends or the axis leaves alone. (B,) angles; what the uncertainties' differences need."""
+    p = ends - (ends @ n[:, :, None]) * n[:, None, :]
+    e1 = p[:, 0] / np.linalg.norm(p[:, 0], axis=-1, keepdims=True)
+    e2 = np.cross(n, e1)
+    turned = -np.degrees(np.arctan2(np.sum(p[:, 1] * e2, axis=-1), np.sum(p[:, 1] * e1, axis=-1)))
+    return np.asarray(turned + 360.0 * np.round((whole_deg - turned) / 360.0), dtype=float)
 
 
 def _along(ends: FloatArray, axis: int) -> FloatArray:
@@ -161,7 +180,7 @@ def measure_turn(rows: FloatArray, axis: int, sensor: str, cal: FieldCalibration
     if share < MIN_SHARE[sensor]:
         return (f"the {sensor} field is {share:.2f} perpendicular to the rotation axis (needs {MIN_SHARE[sensor]}): "
                 "the rotation hardly turns it")
-    n_trace, n_cov = (v[0] for v in _normal(c[None], axis))
+    n_trace, n_cov = (v[0] for v in _normal(_scatter(c[None]), len(rows), axis))
     ref_ends = None if reference is None else reference.ends @ reference.cal.K.T - reference.cal.b
     n = n_trace if ref_ends is None else _along(ref_ends[None], axis)[0]
     angle = float(_turned_deg(c[None], n[None])[0])
@@ -177,12 +196,10 @@ def measure_turn(rows: FloatArray, axis: int, sensor: str, cal: FieldCalibration
         x_sem = np.r_[x_sem, np.asarray(reference.sem, dtype=float).ravel()]
 
     def angle_of_ends(v: FloatArray) -> FloatArray:
-        r = np.repeat(rows[None], len(v), axis=0)
-        r[:, 0], r[:, -1] = v[:, 0:3], v[:, 3:6]
-        ct = r @ cal.K.T - cal.b
+        ct = v[:, 0:6].reshape(-1, 2, 3) @ cal.K.T - cal.b
         nt = np.broadcast_to(n, (len(v), 3)) if reference is None else \
             _along(v[:, 6:].reshape(-1, 2, 3) @ reference.cal.K.T - reference.cal.b, axis)
-        return _turned_deg(ct, nt)[:, None]
+        return _end_turn_deg(ct, nt, angle)[:, None]
 
     if np.all(np.isfinite(x_sem)) and np.all(x_sem > 0):
         g = _jacobian(angle_of_ends, x, np.maximum(x_sem, 1e-9))[0]
@@ -194,11 +211,14 @@ def measure_turn(rows: FloatArray, axis: int, sensor: str, cal: FieldCalibration
     cal_var, axis_var = 0.0, np.zeros((3, 3))
     parts: list[tuple[FieldCalibration, Callable[[FloatArray], FloatArray]]] = []
 
+    raw_scatter = _scatter(rows[None])[0]
+    raw_ends = rows[[0, -1]]
+
     def own(t: FloatArray) -> FloatArray:
-        ct = _calibrated(rows, t, cal.model)
-        nt_trace = _normal(ct, axis)[0]
-        return np.column_stack([_turned_deg(ct, nt_trace if reference is None else np.broadcast_to(n, (len(t), 3))),
-                                nt_trace])
+        Kt = gains_of(t, cal.model)
+        nt_trace = _normal(Kt @ raw_scatter @ np.swapaxes(Kt, 1, 2), len(rows), axis)[0]
+        nt = nt_trace if reference is None else np.broadcast_to(n, (len(t), 3))
+        return np.column_stack([_end_turn_deg(_calibrated(raw_ends, t, cal.model), nt, angle), nt_trace])
 
     parts.append((cal, own))
     if reference is not None:
@@ -206,7 +226,7 @@ def measure_turn(rows: FloatArray, axis: int, sensor: str, cal: FieldCalibration
 
         def of_reference(t: FloatArray) -> FloatArray:
             nt = _along(_calibrated(ref.ends, t, ref.cal.model), axis)
-            return np.column_stack([_turned_deg(np.broadcast_to(c, (len(t), *c.shape)), nt), nt])
+            return np.column_stack([_end_turn_deg(np.broadcast_to(ends, (len(t), 2, 3)), nt, angle), nt])
 
         parts.append((ref.cal, of_reference))
     for which, f in parts:
