@@ -1,6 +1,7 @@
 """Batching: the runs ready to fit are gathered on one thread into batches across stations (``batch_units``
 units, or ``batch_window_s`` after the first came) and fitted together; a batch that fails is fitted run by
-run, so that one bad run fails only itself.
+run, so that one bad run fails only itself. Each station hears its fit as soon as its batch is fitted; the
+runs' files (the datasets' CSVs) are made once no other run waits for its fit.
 
 A run's start says how many static poses its datasets will have (``prepare``): the solvers for a shape not
 seen yet are built on the same thread while the run is measured, a minute or more before its data are
@@ -31,8 +32,10 @@ from shared.product import Product
 log = logging.getLogger("linecal.solver")
 
 #: Hands a fitted run's units over: (run, its fits, its product); tells its station at once and returns what
-#: files its records, run once every run of the batch has been told.
+#: files its records, run once no other run waits for its fit.
 HandOver = Callable[[RunReady, list[UnitFit], Product | None], Callable[[], None]]
+#: A run told its fit, and what files its records.
+_Filing = tuple[RunReady, Callable[[], None]]
 #: Fails a run: (station, run id, reason, its unit serials).
 FailRun = Callable[[str, str, str, list[str]], None]
 
@@ -87,10 +90,16 @@ class Batcher:
             self._die(f"the batch thread died: {exc!r}")
 
     def _batch_loop(self) -> None:
+        # runs fitted whose files are still to be made: made while no other run waits for its fit, so that
+        # a station's wait is the fits before its own, not their files too (40 ms a unit)
+        pending: deque[_Filing] = deque()
         while True:
+            if pending and self.ready.empty():
+                self._file(pending.popleft())
+                continue
             first = self.ready.get()
             if first is None:
-                return
+                break
             if isinstance(first, _Warm):
                 self._warm(first)
                 continue
@@ -110,13 +119,24 @@ class Batcher:
                     warms.append(nxt)
                 else:
                     batch.append(nxt)
-            self._fit_batch(batch)
+            pending.extend(self._fit_batch(batch))
             for w in warms:
                 self._warm(w)
             if stop:
-                return
-            if self.ready.empty():  # the line has caught up: the runs' freed blocks go back to the system
+                break
+            if self.ready.empty() and not pending:  # the line has caught up: freed blocks go back to the system
                 give_back_memory()
+        while pending:  # stopping: the runs fitted are filed first
+            self._file(pending.popleft())
+
+    def _file(self, filing: _Filing) -> None:
+        run, file = filing
+        try:
+            file()
+        except Exception:  # that run only: the others are filed
+            log.exception("filing run %s of station %s failed", run.started.run_id, run.started.station)
+            self._fail(run.started.station, run.started.run_id, "internal solver error while filing the "
+                       "run; see the solver log", [d.unit_serial for d in run.datasets])
 
     def _product(self, run: RunReady) -> Product | None:
         """The run's product: the one its station named, else the line's default; None: unrated."""
@@ -128,24 +148,23 @@ class Batcher:
             raise DataError(f"the product sent by station {run.started.station} is invalid: "
                             f"{describe_validation_error(exc)}") from exc
 
-    def _fit_batch(self, batch: list[RunReady]) -> None:
-        """Fit a batch; if that fails, each run alone, so that one bad run fails only itself."""
+    def _fit_batch(self, batch: list[RunReady]) -> list[_Filing]:
+        """Fit a batch and tell each station its fit; if that fails, each run alone, so that one bad run fails
+        only itself. What returns makes the runs' files."""
         try:
-            self._fit(batch)
-            return
+            return self._fit(batch)
         except Exception:
             log.exception("fitting a batch of %d run(s) failed%s", len(batch),
                           "; fitting each run alone" if len(batch) > 1 else "")
         if len(batch) > 1:
             self._counters.count("batches_split")
-            for run in batch:
-                self._fit_batch([run])
-            return
+            return [filing for run in batch for filing in self._fit_batch([run])]
         run = batch[0]
         self._fail(run.started.station, run.started.run_id, "internal solver error while fitting the run; see "
                    "the solver log", [d.unit_serial for d in run.datasets])
+        return []
 
-    def _fit(self, batch: list[RunReady]) -> None:
+    def _fit(self, batch: list[RunReady]) -> list[_Filing]:
         products: list[Product | None] = []
         good: list[RunReady] = []
         for run in batch:
@@ -156,7 +175,7 @@ class Batcher:
                 self._fail(run.started.station, run.started.run_id, str(exc), [d.unit_serial for d in run.datasets])
         batch = good
         if not batch:
-            return
+            return []
         datasets = [d for run in batch for d in run.datasets]
         limits = [p.limits() if p is not None else Limits() for run, p in zip(batch, products, strict=True)
                   for _ in run.datasets]
@@ -167,19 +186,12 @@ class Batcher:
         self._counters.count("units_fitted", len(fits))
         log.info("fitted %d unit(s) from %d run(s) in %.3f s", len(fits), len(batch), time.monotonic() - t0)
         i = 0
-        filings: list[tuple[RunReady, Callable[[], None]]] = []
+        filings: list[_Filing] = []
         for run, product in zip(batch, products, strict=True):
             mine: list[UnitFit] = fits[i:i + len(run.datasets)]
             i += len(run.datasets)
             filings.append((run, self._hand_over(run, mine, product)))
-        # every station of the batch hears its fit before any run's files are made (40 ms a unit)
-        for run, file in filings:
-            try:
-                file()
-            except Exception:  # that run only: the batch's others are filed
-                log.exception("filing run %s of station %s failed", run.started.run_id, run.started.station)
-                self._fail(run.started.station, run.started.run_id, "internal solver error while filing the "
-                           "run; see the solver log", [d.unit_serial for d in run.datasets])
+        return filings
 
     def close(self) -> None:
         self.ready.put(None)

@@ -63,3 +63,48 @@ def test_every_run_of_a_batch_hears_its_fit_before_any_files_are_made(
     assert done.wait(60), order
     batcher.close()
     assert order == ["told r1", "told r2", "filed r1", "filed r2"]
+
+
+def test_a_run_waiting_for_its_fit_goes_before_the_files_of_the_batch_fitted_before_it(
+        fitter_for: Callable[[FitSettings], BatchFitter]) -> None:
+    order: list[str] = []
+    done = threading.Event()
+    first, _ = _dataset(True)
+    second = RunReady(first.started.model_copy(update={"run_id": "r2"}), first.completed, first.datasets, 0.0)
+    batcher: Batcher
+
+    def hand_over(run: RunReady, fits: list[UnitFit], product: Product | None) -> Callable[[], None]:
+        order.append(f"told {run.started.run_id}")
+        if run is first:  # the next run is complete while the first one's files are still to be made
+            batcher.ready.put(second)
+
+        def file() -> None:
+            order.append(f"filed {run.started.run_id}")
+            if len(order) == 4:
+                done.set()
+        return file
+
+    batcher = Batcher(SolverConfig(batch_units=1), fitter_for(FitSettings()), None, Counters(), hand_over,
+                      lambda *_: None, lambda reason: pytest.fail(reason))
+    batcher.ready.put(first)
+    assert done.wait(60), order
+    batcher.close()
+    assert order == ["told r1", "told r2", "filed r1", "filed r2"]
+
+
+def test_a_solver_stopping_files_the_runs_it_fitted(fitter_for: Callable[[FitSettings], BatchFitter]) -> None:
+    order: list[str] = []
+    first, _ = _dataset(True)
+    batcher: Batcher
+
+    def hand_over(run: RunReady, fits: list[UnitFit], product: Product | None) -> Callable[[], None]:
+        order.append("told")
+        batcher.ready.put(None)  # the stop comes before the files are made
+        return lambda: order.append("filed")
+
+    batcher = Batcher(SolverConfig(batch_units=1), fitter_for(FitSettings()), None, Counters(), hand_over,
+                      lambda *_: None, lambda reason: pytest.fail(reason))
+    batcher.ready.put(first)
+    batcher.thread.join(60)
+    assert not batcher.thread.is_alive()
+    assert order == ["told", "filed"]
