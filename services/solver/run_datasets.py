@@ -42,7 +42,8 @@ class _Windows:
         # the rows of every segment, one after another (segments may overlap or leave gaps)
         starts = np.r_[0, np.cumsum(n)[:-1]]
         rows = np.repeat(lo - starts, n) + np.arange(int(n.sum()))
-        x = data[rows].astype(float)
+        picked = data[rows]
+        x = picked.astype(float)
         self.mean = np.add.reduceat(x, starts, axis=0) / n[:, None]
         dev = x - np.repeat(self.mean, n, axis=0)
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -50,7 +51,7 @@ class _Windows:
         self.sd[n < 2] = np.nan
         self.hit = {}
         for kind, r in rails.items():
-            cols = data[rows][:, _COLS[kind]]
+            cols = picked[:, _COLS[kind]]
             at = (cols <= r[0]) | (cols >= r[1]) if r is not None else np.zeros(cols.shape, dtype=bool)
             self.hit[kind] = np.logical_or.reduceat(at, starts, axis=0)
 
