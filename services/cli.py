@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from shared.client import add_client_file_option, with_client_file
 from shared.signals import stop_on_signals
 
 log = logging.getLogger("linecal")
@@ -30,6 +31,7 @@ def register(sub: Any) -> None:
                                    "writes nothing.")
     s.add_argument("--config", type=Path, help="solver configuration (TOML)")
     s.add_argument("--connect", action="append", metavar="ENDPOINT", help="router endpoint")
+    add_client_file_option(s, "client-solver.json5; for --status also client-lookup.json5")
     s.add_argument("--line", help="line name")
     s.add_argument("--status", action="store_true",
                    help="print the counters of the running solver (runs, fits, batch sizes, rejects, latency)")
@@ -48,6 +50,7 @@ def register(sub: Any) -> None:
     acts = res.add_subparsers(dest="action", metavar="ACTION")
     res.add_argument("--config", type=Path, help="results configuration (TOML)")
     res.add_argument("--connect", action="append", metavar="ENDPOINT", help="router endpoint")
+    add_client_file_option(res, "client-results.json5")
     res.add_argument("--line", help="line name")
     res.add_argument("--out", type=Path, help="results directory")
     res.add_argument("--state-dir", type=Path, metavar="DIR",
@@ -62,7 +65,9 @@ def register(sub: Any) -> None:
     sh.add_argument("serial")
     sh.add_argument("--out", type=Path, help="read the results directory")
     sh.add_argument("--connect", action="append", metavar="ENDPOINT", help="ask the results service over the bus")
-    sh.add_argument("--line", help="the line to ask (default: every line on the bus)")
+    add_client_file_option(sh, "client-lookup.json5, with --line")
+    sh.add_argument("--line", help="the line to ask (default: every line on the bus; a secure line's router answers "
+                                   "only queries that name its line)")
     sh.add_argument("--json", action="store_true", help="the record as JSON")
     sh.add_argument("--at", metavar="DATE", type=_parse_at,
                     help="the calibration in force at DATE (ISO 8601, UTC unless an offset is given; a date alone "
@@ -135,8 +140,9 @@ def one_line(text: str) -> str:
 
 def _bus_override(cfg: Any, args: argparse.Namespace) -> Any:
     update: dict[str, Any] = {}
-    if getattr(args, "connect", None):
-        update["bus"] = cfg.bus.model_copy(update={"connect": args.connect})
+    bus = with_client_file(cfg.bus, args.connect, args.zenoh_config, keeps_connect=args.config is not None)
+    if bus is not cfg.bus:
+        update["bus"] = bus
     if getattr(args, "line", None):
         update["line"] = args.line
     if getattr(args, "out", None):
@@ -248,6 +254,7 @@ def _results_show(args: argparse.Namespace) -> int:
     from services.results.lookup import find_record
     from services.results.record_text import record_lines
     from services.results.remote import fetch_latest
+    from shared.bus import BusConfig
     from shared.errors import ConfigError, DataError
     from shared.records import CalibrationRecord
     from shared.serials import check_serial
@@ -255,16 +262,18 @@ def _results_show(args: argparse.Namespace) -> int:
     check_serial(args.serial, "serial")
     record: CalibrationRecord | None
     path = ""
-    if args.connect:
+    if args.connect or args.zenoh_config is not None:
         if args.at is not None:
-            raise ConfigError("--at looks in the results directory: give --out DIR instead of --connect (the "
-                              "results service answers the latest calibration only)")
-        record, path = fetch_latest(args.serial, args.connect, args.line)
+            raise ConfigError("--at looks in the results directory: give --out DIR instead of --connect or "
+                              "--zenoh-config (the results service answers the latest calibration only)")
+        bus = with_client_file(BusConfig(), args.connect, args.zenoh_config, keeps_connect=False)
+        record, path = fetch_latest(args.serial, bus, args.line)
     elif args.out:
         found_path = find_record(args.out, args.serial, args.at)
         record, path = found_path[0], str(found_path[1])
     else:
-        raise ConfigError("say where to look: --out DIR (the results directory) or --connect ENDPOINT")
+        raise ConfigError("say where to look: --out DIR (the results directory), --connect ENDPOINT or "
+                          "--zenoh-config FILE (on a secure line client-lookup.json5, with --line)")
     if record is None:
         raise DataError(f"no calibration of unit {args.serial!r} is stored in {args.out}")
     if args.at is not None:

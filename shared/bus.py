@@ -21,7 +21,8 @@ class BusConfig(Frozen):
     connect: list[str] = []
     listen: list[str] = []
     multicast_scouting: bool = False
-    #: Client/peer: keep retrying the connect endpoints so a process may start before the router.
+    #: Client/peer: keep retrying the connect endpoints so a process may start before the router. False (a
+    #: command-line client): one attempt, whatever the configuration file says.
     connect_retry: bool = True
     #: A Zenoh configuration file (json5) read first; the fields above are applied on top of it.
     config_file: Path | None = None
@@ -42,6 +43,11 @@ class BusConfig(Frozen):
                 # wait for the router instead of failing at start-up; reconnect when it comes back
                 conf.insert_json5("connect/timeout_ms", json.dumps(-1))
                 conf.insert_json5("connect/exit_on_failure", json.dumps(False))
+        if not self.connect_retry and self.mode == "client":
+            # tried once, also when the endpoints are a file's that says to wait for the router (a secure
+            # line's client files do, for the services)
+            conf.insert_json5("connect/timeout_ms", json.dumps(0))
+            conf.insert_json5("connect/exit_on_failure", json.dumps(True))
         if self.listen:
             conf.insert_json5("listen/endpoints", json.dumps(self.listen))
         return conf

@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from shared.client import CLIENT_FILE_OPTION, add_client_file_option
 from shared.errors import ConfigError
 from shared.signals import stop_on_signals
 
@@ -37,6 +38,7 @@ def register(sub: Any) -> None:
     st.add_argument("--config", type=Path, required=True, help="station file (TOML)")
     st.add_argument("--connect", action="append", metavar="ENDPOINT",
                     help="router endpoint, e.g. tcp/10.0.0.1:7447 (overrides the file)")
+    add_client_file_option(st, "client-<station>.json5")
     st.add_argument("--runs", type=int, default=1, help="batches of units to run (0: until stopped)")
     st.add_argument("--report-timeout-s", type=float, default=120.0,
                     help="how long to wait for the solver's final report on each completed run (every unit "
@@ -61,8 +63,7 @@ def register(sub: Any) -> None:
                         epilog=f"exit codes: 0 accepted, {EXIT_REFUSED} refused by the station (the reason on "
                                f"stderr) or bad options, {EXIT_NO_ANSWER} no station answered")
     cm.add_argument("--connect", action="append", metavar="ENDPOINT", help="router endpoint, e.g. tcp/10.0.0.1:7447")
-    cm.add_argument("--zenoh-config", type=Path, metavar="FILE",
-                    help="Zenoh client configuration (json5), e.g. a secure line's console file")
+    add_client_file_option(cm, "client-operator.json5")
     cm.add_argument("--line", required=True, help="line name")
     cm.add_argument("--station", required=True, help="station id")
     cm.add_argument("--timeout-s", type=float, default=5.0, help="how long to wait for the answer (default 5)")
@@ -105,6 +106,7 @@ def register(sub: Any) -> None:
 
 def _run_station(args: argparse.Namespace) -> int:
     from shared.batch import parse_serial_args
+    from shared.client import with_client_file
     from stations.config import load_station, with_state_dir
     from stations.operation import Batches, operate
 
@@ -127,8 +129,8 @@ def _run_station(args: argparse.Namespace) -> int:
         raise ConfigError(f"--runs {args.runs}: give 0 (until stopped) or a number of batches")
     if args.state_dir is not None:
         config = with_state_dir(config, args.state_dir)
-    if args.connect:
-        config = config.model_copy(update={"bus": config.bus.model_copy(update={"connect": args.connect})})
+    config = config.model_copy(update={"bus": with_client_file(config.bus, args.connect, args.zenoh_config,
+                                                               keeps_connect=True)})
     done = operate(config, Batches(serials, args.serials_file, args.commands), args.runs, args.report_timeout_s)
     if done.lost_reason is not None and done.stopped_by is None:
         log.error("exiting with code %d so that the station is started afresh: %s", EXIT_DEVICES_LOST,
@@ -156,7 +158,7 @@ def _login_name() -> str | None:
 def _run_command(args: argparse.Namespace) -> int:
     from shared.batch import parse_start_items
     from shared.bus import BusConfig
-    from shared.client import open_client
+    from shared.client import open_client, with_client_file
     from shared.wire.commands import (
         USER_NAME_PATTERN,
         USER_NAME_RULE,
@@ -181,19 +183,22 @@ def _run_command(args: argparse.Namespace) -> int:
     else:
         command = JogCommand(pan_deg=args.pan, roll_deg=args.roll, tilt_deg=args.tilt, user=user)
     if not args.connect and args.zenoh_config is None:
-        raise ConfigError("say where the bus is: --connect ENDPOINT (e.g. tcp/10.0.0.1:7447) or --zenoh-config FILE")
+        raise ConfigError("say where the bus is: --connect ENDPOINT (e.g. tcp/10.0.0.1:7447) or "
+                          f"{CLIENT_FILE_OPTION} FILE (on a secure line the operator's client-operator.json5)")
     if args.timeout_s <= 0:
         raise ConfigError(f"--timeout-s {args.timeout_s:g}: give a positive number of seconds")
+    bus = with_client_file(BusConfig(connect_retry=False), args.connect, args.zenoh_config, keeps_connect=False)
     try:
-        session = open_client(BusConfig(connect=args.connect or [], connect_retry=False,
-                                        config_file=args.zenoh_config))
+        session = open_client(bus)
     except NoAnswerError as exc:
         print(f"linecal command: {exc}", file=sys.stderr)
         return EXIT_NO_ANSWER
     try:
         reply = send_command(session, args.line, args.station, command, args.timeout_s)
     except NoAnswerError as exc:
-        print(f"linecal command: {exc}", file=sys.stderr)
+        hint = (f" On a secure line only the operator's identity ({CLIENT_FILE_OPTION} client-operator.json5) and "
+                "the console service may command a station." if args.zenoh_config is not None else "")
+        print(f"linecal command: {exc}{hint}", file=sys.stderr)
         return EXIT_NO_ANSWER
     finally:
         session.close()

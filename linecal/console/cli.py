@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from linecal.console import user_cli
+from shared.client import add_client_file_option, with_client_file
 
 if TYPE_CHECKING:
     from linecal.console.config import ConsoleConfig
@@ -28,9 +29,8 @@ def register(sub: Any) -> None:
     c.add_argument("--no-auth", action="store_true",
                    help="serve without logins (every action recorded as user `local`): allowed only on a loopback "
                         "host (with --host 127.0.0.1 for the shipped file), refused otherwise")
-    c.add_argument("--zenoh-config", type=Path, metavar="FILE",
-                   help="Zenoh client configuration (json5) instead of the file's bus.config_file, which is read "
-                        "relative to the console file's own folder (a copied file needs its json5 beside it)")
+    add_client_file_option(c, "client-console.json5, the console service's alone; the file's bus.config_file "
+                              "is read relative to the console file's own folder")
     acts = c.add_subparsers(dest="console_action", metavar="ACTION")
     user_cli.register(acts)
     c.set_defaults(handler=_run_console)
@@ -48,8 +48,9 @@ def console_config(args: argparse.Namespace) -> tuple[ConsoleConfig, Accounts | 
                           "is the shipped one)")
     cfg = load_console(args.config)
     update: dict[str, Any] = {}
-    if args.connect:
-        update["bus"] = cfg.bus.model_copy(update={"connect": args.connect})
+    bus = with_client_file(cfg.bus, args.connect, args.zenoh_config, keeps_connect=True)
+    if bus is not cfg.bus:
+        update["bus"] = bus
     if args.results_dir:
         update["results_dir"] = args.results_dir.resolve()
     if args.port is not None:
@@ -58,8 +59,6 @@ def console_config(args: argparse.Namespace) -> tuple[ConsoleConfig, Accounts | 
         update["host"] = args.host
     if args.line is not None:
         update["line"] = args.line
-    if args.zenoh_config is not None:
-        update["bus"] = update.get("bus", cfg.bus).model_copy(update={"config_file": args.zenoh_config.resolve()})
     host = update.get("host", cfg.host)
     if args.no_auth and not is_loopback(host):
         raise ConfigError(f"--no-auth is refused on {host}: only a console bound to loopback may serve without "

@@ -5,17 +5,17 @@ from __future__ import annotations
 from pydantic import ValidationError
 
 from shared.bus import BusConfig
-from shared.client import open_client
+from shared.client import bus_where, open_client
 from shared.errors import DataError
 from shared.records import CalibrationRecord, load_record
 from shared.wire.commands import NoAnswerError
 from shared.wire.keys import ROOT, LineKeys
 
 
-def fetch_latest(serial: str, connect: list[str], line: str | None) -> tuple[CalibrationRecord, str]:
-    """The unit's latest record from the results service(s) on the bus, and where it is stored."""
+def fetch_latest(serial: str, bus: BusConfig, line: str | None) -> tuple[CalibrationRecord, str]:
+    """The unit's latest record from the results service(s) on the bus of ``bus``, and where it is stored."""
     key = LineKeys(line).results_latest(serial) if line else f"{ROOT}/*/results/latest/{serial}"
-    session = open_client(BusConfig(connect=connect))
+    session = open_client(bus)
     found: list[tuple[CalibrationRecord, str, str]] = []
     errors: list[str] = []
     try:
@@ -38,5 +38,6 @@ def fetch_latest(serial: str, connect: list[str], line: str | None) -> tuple[Cal
     where = f"line {line!r}" if line else "any line"
     if errors:
         raise DataError("; ".join(sorted(set(errors))))
-    raise NoAnswerError(f"no results service of {where} answered on {', '.join(connect)}; is it running"
-                        + ("" if line else "?") + (", and is the line name right (--line)?" if line else ""))
+    raise NoAnswerError(f"no results service of {where} answered on {bus_where(bus)}; is it running"
+                        + (", and is the line name right (--line)?" if line else
+                           "? A secure line's router answers only queries that name its line: give --line LINE"))

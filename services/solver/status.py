@@ -6,7 +6,7 @@ import json
 from typing import Any
 
 from shared.bus import BusConfig
-from shared.client import open_client
+from shared.client import bus_where, open_client
 from shared.wire.commands import NoAnswerError
 from shared.wire.keys import LineKeys
 
@@ -20,5 +20,7 @@ def solver_status(bus: BusConfig, line: str) -> list[dict[str, Any]]:
     finally:
         session.close()
     if not answers:
-        raise NoAnswerError(f"no solver of line {line!r} answered on {bus.connect}; is it running?")
+        raise NoAnswerError(f"no solver of line {line!r} answered on {bus_where(bus)}; is it running, and is the "
+                            "line name right? On a secure line ask with the solver's own file or the look-up "
+                            "identity's (--zenoh-config client-lookup.json5)")
     return [json.loads(a) for a in answers]
