@@ -1,10 +1,11 @@
 """The line's credentials and the router's access rules: only the line may speak on the line.
 
 ``make_line_security`` writes, for one line: a certificate authority, the router's TLS certificate, a
-user/password and a client certificate for every identity (each station, the solver, the results service, a
-console), the router's json5 (TLS listen endpoint, mutual TLS, the usrpwd dictionary, an ``access_control``
-block that denies everything not granted below) and one client json5 per identity with its credentials and the
-CA inline (so an identity's whole secret is one file). Files holding secrets are written 0600.
+user/password and a client certificate for every identity (each station, the solver, the results service, the
+console service, and the command-line tools' ``operator`` and ``lookup``), the router's json5 (TLS listen
+endpoint, mutual TLS, the usrpwd dictionary, an ``access_control`` block that denies everything not granted
+below) and one client json5 per identity with its credentials and the CA inline (so an identity's whole secret
+is one file). Files holding secrets are written 0600.
 
 What each identity may do (``B`` = ``linecal/v1/<line>``):
 
@@ -16,7 +17,20 @@ What each identity may do (``B`` = ``linecal/v1/<line>``):
   ``B/solver/status`` queryable and publish ``B/solver/reports``; the only identity that may query
   ``B/results/store``; query the stations' retained runs and see the other solvers' tokens.
 * results: the only identity that may declare the ``B/results/*`` queryables and the results alive token.
-* console: subscribe to station states and solver reports; query ``B/results/latest/*`` and the solver status.
+* console (the console service alone): subscribe to station states and solver reports; query
+  ``B/results/latest/*`` and the solver status; send the stations their commands.
+* operator (``linecal command``): send the stations their commands (start, abort, home, jog) and what lookup
+  may do.
+* lookup (``linecal results show``, ``linecal solver --status``): query ``B/results/latest/*`` and
+  ``B/solver/status``; it commands nothing and puts nothing.
+
+The solver may also query its own status (``linecal solver --status`` with the solver's file).
+
+A subject names both the password's user and the certificate's common name, which Zenoh ANDs (a subject is
+the combinations of its listed attributes): a session whose password is one identity's and whose certificate
+is another's matches no subject and gets the default, deny, on every key. Zenoh opens such a session (it
+checks the password against the dictionary and the certificate against the CA, never one against the other),
+so it is useless rather than refused.
 
 The console's web server gets a certificate of its own from the same CA (``console-https.pem`` and its key,
 server authentication, named for the hosts operators type in their browsers): browsers that trust the line's
@@ -46,7 +60,7 @@ from typing import Any, Literal
 from shared.errors import ConfigError
 from shared.wire.keys import LineKeys, check_chunk
 
-Role = Literal["station", "solver", "results", "console"]
+Role = Literal["station", "solver", "results", "console", "operator", "lookup"]
 ROUTER_FILE = "router.json5"
 DICTIONARY_FILE = "users.txt"
 CA_CERT_FILE = "ca.pem"
@@ -86,12 +100,39 @@ def line_identities(stations: Sequence[str]) -> list[Identity]:
         check_chunk(sid, "station id")
         if sid in seen:
             raise ConfigError(f"station {sid!r} is given twice; give each station once")
-        if sid in ("solver", "results", "console"):
+        if sid in ("solver", "results", "console", *CLI_IDENTITIES):
             raise ConfigError(f"station id {sid!r} is the name of a service identity; rename the station")
         seen.add(sid)
         out.append(Identity(sid, "station", sid))
     out += [Identity("solver", "solver"), Identity("results", "results"), Identity("console", "console")]
+    out += cli_identities()
     return out
+
+
+#: The command-line tools' identities (not a service's): ``operator`` for ``linecal command``, ``lookup`` for
+#: the look-ups (``linecal results show``, ``linecal solver --status``).
+CLI_IDENTITIES: tuple[Literal["operator", "lookup"], ...] = ("operator", "lookup")
+
+
+def cli_identities() -> list[Identity]:
+    """The identities of the command-line tools, one each: ``operator`` commands stations, ``lookup`` only asks."""
+    return [Identity(name, name) for name in CLI_IDENTITIES]
+
+
+def cli_rules(keys: LineKeys, who: Identity) -> list[dict[str, Any]]:
+    """The rules of a command-line tool's identity: look-ups (the latest calibrations, the solvers' status) and,
+    for ``operator`` only, the stations' commands. Neither may put, declare a queryable, a subscriber or a
+    liveliness token anywhere: what they ask is answered, nothing else of the line reaches them."""
+    n = who.name
+    asked = [keys.results_latest_all, keys.solver_status]
+    if who.role == "operator":
+        asked.append(keys.all_stations("command"))
+    elif who.role != "lookup":
+        raise ConfigError(f"bus identity {n} has the {who.role} role, not a command-line tool's")
+    return [
+        _rule(f"{n}-ask", ["query"], _INGRESS, asked),
+        _rule(f"{n}-answers", ["reply"], _EGRESS, asked),
+    ]
 
 
 def _rule(rule_id: str, messages: Iterable[str], flows: list[str], key_exprs: Iterable[str]) -> dict[str, Any]:
@@ -103,6 +144,8 @@ def identity_rules(keys: LineKeys, who: Identity) -> list[dict[str, Any]]:
     """The ``access_control`` rules granted to one identity (everything else is denied)."""
     b = keys.base
     n = who.name
+    if who.role in CLI_IDENTITIES:
+        return cli_rules(keys, who)
     see_tokens = ["declare_liveliness_subscriber", "liveliness_query"]
     tokens_in = ["liveliness_token", "reply"]  # a liveliness query is answered with replies
     if who.role == "station":
@@ -142,6 +185,9 @@ def identity_rules(keys: LineKeys, who: Identity) -> list[dict[str, Any]]:
             _rule(f"{n}-report-listeners", ["declare_subscriber"], _EGRESS, [f"{b}/solver/reports"]),
             _rule(f"{n}-status-queryable", ["declare_queryable", "reply"], _INGRESS, [keys.solver_status]),
             _rule(f"{n}-status-queries", ["query"], _EGRESS, [keys.solver_status]),
+            # `linecal solver --status` on the solver's own file asks the running solvers
+            _rule(f"{n}-ask-status", ["query"], _INGRESS, [keys.solver_status]),
+            _rule(f"{n}-status-answers", ["reply"], _EGRESS, [keys.solver_status]),
             _rule(f"{n}-store", ["query"], _INGRESS, [keys.results_store]),
             _rule(f"{n}-store-replies", ["reply"], _EGRESS, [keys.results_store]),
             _rule(f"{n}-see-results", see_tokens, _INGRESS, [keys.results_alive]),

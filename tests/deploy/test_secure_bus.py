@@ -171,8 +171,9 @@ def test_files_holding_secrets_are_private(made: LineSecurity) -> None:
         assert stat.S_IMODE(path.stat().st_mode) == 0o600, path
     assert stat.S_IMODE(made.ca_file.stat().st_mode) == 0o644
     users = dict(line.split(":", 1) for line in made.dictionary_file.read_text().splitlines())
-    assert users == made.passwords and set(users) == {"st1", "st2", "solver", "results", "console"}
-    assert len(set(users.values())) == 5 and all(len(p) >= 40 for p in users.values())
+    assert users == made.passwords
+    assert set(users) == {"st1", "st2", "solver", "results", "console", "operator", "lookup"}
+    assert len(set(users.values())) == 7 and all(len(p) >= 40 for p in users.values())
 
 
 def test_station_rules_name_only_its_own_keys() -> None:
@@ -192,8 +193,23 @@ def test_station_rules_name_only_its_own_keys() -> None:
     assert serve == ["results-queryables"]
 
 
+def test_the_command_line_identities_only_ask() -> None:
+    acl = access_control(LINE, line_identities(["st1"]))
+    rules = {r["id"]: r for r in acl["rules"]}
+    for who in ("lookup", "operator"):
+        policy = next(p for p in acl["policies"] if p["subjects"] == [f"subject-{who}"])
+        mine = [rules[rid] for rid in policy["rules"]]
+        assert [(r["messages"], r["flows"]) for r in mine] == [(["query"], ["ingress"]), (["reply"], ["egress"])]
+        asked = set(mine[0]["key_exprs"])
+        assert {KEYS.results_latest_all, KEYS.solver_status} <= asked
+        assert (KEYS.all_stations("command") in asked) == (who == "operator")
+        # a rule applies only to a session whose password and certificate are both the identity's
+        assert next(s for s in acl["subjects"] if s["id"] == f"subject-{who}") == {
+            "id": f"subject-{who}", "usernames": [who], "cert_common_names": [who]}
+
+
 def test_station_names_are_checked() -> None:
-    for bad in (["st1", "st1"], [], ["a/b"], ["solver"]):
+    for bad in (["st1", "st1"], [], ["a/b"], ["solver"], ["lookup"], ["operator"]):
         with pytest.raises(ConfigError):
             line_identities(bad)
 
