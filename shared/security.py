@@ -101,7 +101,8 @@ def line_identities(stations: Sequence[str]) -> list[Identity]:
         if sid in seen:
             raise ConfigError(f"station {sid!r} is given twice; give each station once")
         if sid in ("solver", "results", "console", *CLI_IDENTITIES):
-            raise ConfigError(f"station id {sid!r} is the name of a service identity; rename the station")
+            raise ConfigError(f"station id {sid!r} is the name of a service or command-line identity; rename "
+                              "the station")
         seen.add(sid)
         out.append(Identity(sid, "station", sid))
     out += [Identity("solver", "solver"), Identity("results", "results"), Identity("console", "console")]
