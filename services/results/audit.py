@@ -4,8 +4,9 @@ One SQLite file beside the results index (``<results dir>/audit.sqlite`` by defa
 added: every login (accepted or not), logout, station command (start, abort, home, jog), export and change of
 the console's accounts. Each row is chained to the one before it: its ``hash`` is the SHA-256 of the previous
 row's hash (64 zeros for the first) followed by the row's canonical JSON (every field but ``hash``, keys
-sorted, no spaces), so a row changed, removed or put in between breaks the chain from there on, and
-``verify`` names the first row that does not follow. Triggers refuse UPDATE and DELETE, so the programs that
+sorted, no spaces: ``shared.chain``, whose helpers the results index chains its rows with too), so a row
+changed, removed or put in between breaks the chain from there on, and ``verify`` names the first row that
+does not follow. Triggers refuse UPDATE and DELETE, so the programs that
 write it can only append. The chain shows edits made without the key to every later row's hash, not a writer
 who rewrites the whole file from the changed row on, nor a tail cut off: keep the head (``linecal audit
 verify`` prints its hash and row number) somewhere else to see that too.
@@ -16,8 +17,6 @@ and writes the next in one immediate transaction.
 
 from __future__ import annotations
 
-import hashlib
-import json
 import os
 import sqlite3
 import threading
@@ -26,11 +25,13 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from shared.chain import GENESIS, ChainCheck, Link, canonical_json, chain_hash, walk
 from shared.errors import DataError
 
+__all__ = ["ACTIONS", "AUDIT_FILE", "GENESIS", "AuditEntry", "AuditTrail", "ChainCheck", "canonical_json",
+           "chain_hash"]
+
 AUDIT_FILE = "audit.sqlite"
-#: The ``prev`` of the first row.
-GENESIS = "0" * 64
 #: What a row may record; ``linecal audit --action`` takes these.
 ACTIONS = ("login", "logout", "start", "abort", "home", "jog", "export", "user.add", "user.passwd",
            "user.remove")
@@ -75,30 +76,6 @@ class AuditEntry:
         out = asdict(self)
         del out["hash"]
         return out
-
-
-def canonical_json(body: dict[str, Any]) -> str:
-    return json.dumps(body, sort_keys=True, separators=(",", ":"), ensure_ascii=False)
-
-
-def chain_hash(prev: str, body: dict[str, Any]) -> str:
-    """SHA-256 (hex) of the previous row's hash followed by this row's canonical JSON."""
-    return hashlib.sha256((prev + canonical_json(body)).encode("utf-8")).hexdigest()
-
-
-@dataclass(frozen=True)
-class ChainCheck:
-    rows: int
-    #: The first row that does not follow from the one before it (None: the whole chain holds).
-    broken_at: int | None
-    reason: str
-    #: The last row's number and hash (keep them elsewhere to see a tail cut off later).
-    head_seq: int
-    head_hash: str
-
-    @property
-    def ok(self) -> bool:
-        return self.broken_at is None
 
 
 def utc_text(when: datetime) -> str:
@@ -209,26 +186,12 @@ class AuditTrail:
     def verify(self) -> ChainCheck:
         """Walk the whole chain: numbers without gaps from 1, each row's ``prev`` the hash of the one before it,
         each ``hash`` its own."""
-        prev, seq, count = GENESIS, 0, 0
         with self._lock:
             try:
                 cursor = self._db.execute(f"SELECT {_COLUMNS} FROM audit ORDER BY seq")
-                for row in cursor:
-                    entry = AuditEntry(*row)
-                    count += 1
-                    problem = ""
-                    if entry.seq != seq + 1:
-                        problem = f"row {seq + 1} is missing (the next row is {entry.seq})"
-                    elif entry.prev != prev:
-                        problem = f"row {entry.seq} does not follow row {seq}: its prev is not that row's hash"
-                    elif chain_hash(entry.prev, entry.body()) != entry.hash:
-                        problem = f"row {entry.seq} was changed after it was written: its hash does not match"
-                    if problem:
-                        return ChainCheck(count, entry.seq, problem, seq, prev)
-                    prev, seq = entry.hash, entry.seq
+                return walk(Link(e.seq, e.prev, e.hash, e.body()) for e in (AuditEntry(*row) for row in cursor))
             except sqlite3.Error as exc:
                 raise DataError(f"cannot read the audit trail {self.path}: {exc}") from exc
-        return ChainCheck(count, None, "", seq, prev)
 
     def close(self) -> None:
         with self._lock:
