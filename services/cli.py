@@ -96,9 +96,28 @@ def register(sub: Any) -> None:
                          "SERIAL-RUN.html in the current directory); the plots are embedded, so the page stands "
                          "alone")
     rp.set_defaults(handler=_results_page)
-    ve = acts.add_parser("verify", help="check every stored file against the sha256 kept when it was filed")
-    ve.add_argument("--out", type=Path, required=True, help="the results directory (the service's `out`)")
+    ve = acts.add_parser("verify", help="check every record's signature, every stored file against the sha256 "
+                                        "kept when it was filed, and the index's hash chain",
+                         description="Exit 0 when every record is signed by the line's key and every file and index "
+                                     "row is as filed; exit 1 naming each record that is not (its unit, run and "
+                                     "what is wrong).")
+    ve.add_argument("--config", type=Path, help="the results service's file (results.toml): its `out` and "
+                                                "`record_public_key_file`")
+    ve.add_argument("--out", type=Path, help="the results directory (default: the file's `out`)")
+    ve.add_argument("--public-key", type=Path, metavar="FILE",
+                    help="the line's public record key, record-signing.pub from `linecal deploy certs` (default: "
+                         "the file's `record_public_key_file`)")
+    ve.add_argument("--allow-unsigned", action="store_true",
+                    help="pass records that carry no signature (their solver had no signing key, or they were filed "
+                         "before records were signed); they are still counted")
+    ve.add_argument("--head", type=_parse_head, metavar="SEQ:HASH",
+                    help="also check that index row SEQ still has HASH (a head an earlier verify printed, kept "
+                         "elsewhere): rows cut off the end or rewritten since are found too")
     ve.set_defaults(handler=_results_verify)
+    mi = acts.add_parser("migrate", help="chain the rows of an index written before they were chained (the results "
+                                         "service does it when it starts)")
+    mi.add_argument("--out", type=Path, required=True, help="the results directory (the service's `out`)")
+    mi.set_defaults(handler=_results_migrate)
 
 
 def _run_router(args: argparse.Namespace) -> int:
@@ -177,7 +196,8 @@ def _run_solver(args: argparse.Namespace) -> int:
     from services.solver.status import solver_status
     from shared.fileconfig import load_toml
 
-    cfg = SolverConfig() if args.config is None else load_toml(args.config, SolverConfig, ("spool", "product_file"))
+    cfg = SolverConfig() if args.config is None else load_toml(args.config, SolverConfig,
+                                                                 ("spool", "product_file", "signing_key_file"))
     cfg = _bus_override(cfg, args)
     if args.state_dir is not None:
         cfg = cfg.model_copy(update={"spool": args.state_dir / "solver-spool"})
@@ -195,10 +215,10 @@ def _run_results(args: argparse.Namespace) -> int:
 
     if args.config is None and args.out is None and args.state_dir is None:
         sys.stderr.write(args.usage)
-        print("linecal results: give an ACTION (list, show, history, export, report, verify), or --config FILE "
-              "(or --out DIR) to run the results service", file=sys.stderr)
+        print("linecal results: give an ACTION (list, show, history, export, report, verify, migrate), or --config "
+              "FILE (or --out DIR) to run the results service", file=sys.stderr)
         return 2
-    cfg = load_toml(args.config, ResultsConfig, ("out",)) if args.config else ResultsConfig()
+    cfg = load_toml(args.config, ResultsConfig, ("out", "record_public_key_file")) if args.config else ResultsConfig()
     if args.state_dir is not None:
         cfg = cfg.model_copy(update={"out": args.state_dir / "results"})
     cfg = _bus_override(cfg, args)
@@ -228,19 +248,60 @@ def _results_list(args: argparse.Namespace) -> int:
     return 0
 
 
+def _parse_head(text: str) -> tuple[int, str]:
+    seq, _, digest = text.partition(":")
+    if not (seq.isdigit() and len(digest) == 64 and all(c in "0123456789abcdef" for c in digest)):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a head; expected SEQ:HASH as `linecal results verify` "
+                                         "prints it, e.g. 41:3f5a...(64 hex digits)")
+    return int(seq), digest
+
+
 def _results_verify(args: argparse.Namespace) -> int:
-    """One line per file that differs from what was filed; exit 1 if any, else a summary and exit 0."""
+    """One line per problem, naming its unit and run; exit 1 if any, else a summary and exit 0."""
+    from services.results.integrity import check
+    from services.results.service import ResultsConfig
+    from services.results.store import ResultStore
+    from shared.errors import ConfigError
+    from shared.fileconfig import load_toml
+    from shared.signing import key_id, load_public_key
+
+    cfg = load_toml(args.config, ResultsConfig, ("out", "record_public_key_file")) if args.config else None
+    out = args.out or (cfg.out if cfg is not None else None)
+    if out is None:
+        raise ConfigError("say which results directory to verify: --out DIR, or --config results.toml")
+    key_file = args.public_key or (cfg.record_public_key_file if cfg is not None else None)
+    if key_file is None and not args.allow_unsigned:
+        raise ConfigError("give the line's public record key to check the signatures: --public-key FILE (the "
+                          "record-signing.pub `linecal deploy certs` wrote), or `record_public_key_file` in "
+                          "results.toml with --config; --allow-unsigned checks a line without keys")
+    key = load_public_key(key_file) if key_file is not None else None
+    with ResultStore(out, create=False) as store:
+        rows, kept = store.snapshot()
+    verdict = check(store.out, rows, kept, key, args.head)
+    bad = verdict.bad(args.allow_unsigned)
+    for f in bad:
+        print(f.line())
+    if bad:
+        units = {(f.serial, f.run_id) for f in bad if f.serial}
+        print(f"{len(units)} record(s) of {verdict.records} in {store.out} are not as filed and signed "
+              f"({len(bad)} problem(s)); see `linecal results verify` in deploy/README.md for what to do",
+              file=sys.stderr)
+        return 1
+    signed = f"{verdict.signed} signed by key {key_id(key)}" if key is not None else "none signed"
+    unsigned = f", {verdict.unsigned} unsigned (allowed)" if verdict.unsigned else ""
+    print(f"all {verdict.records} record(s) in {store.out} are as filed ({signed}{unsigned}); the index chain "
+          f"holds, head {verdict.head_seq}:{verdict.head_hash} (keep it elsewhere and give it to a later `verify "
+          "--head` to see rows cut off)")
+    return 0
+
+
+def _results_migrate(args: argparse.Namespace) -> int:
+    from services.results.index import INDEX_VERSION
     from services.results.store import ResultStore
 
-    with ResultStore(args.out, create=False) as store:
-        audit = store.verify()
-    for p in audit.problems:
-        what = "no digests kept (filed before they were)" if p.kind == "unrecorded" else "since filing"
-        print(f"{p.kind}: {p.path} ({what})")
-    if audit.problems:
-        print(f"{len(audit.problems)} file(s) differ from what was filed in {store.out}", file=sys.stderr)
-        return 1
-    print(f"all {audit.files} file(s) of {audit.units} calibration(s) in {store.out} are as filed")
+    with ResultStore(args.out, create=False, migrate=True) as store:
+        rows = len(store.list())
+    print(f"the index of {store.out} is format {INDEX_VERSION} (rows chained): {rows} row(s)")
     return 0
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 import math
 from enum import StrEnum
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import SerializerFunctionWrapHandler, field_validator, model_serializer
 
@@ -178,9 +178,24 @@ FORMAT = "linecal.calibration"
 #: 2 added the product, the unit-level independent checks and the UNRATED verdict; 3 the verification
 #: phase (``verification``); 4 the uncertainty budget (``quality.uncertainty_budget``), with ``gain_std`` and
 #: ``bias_std`` the combined uncertainty of every term; 5 the run's length on the station's clock (``cycle_s``)
-#: and the verification's wait for the fit (``verification.fit_wait_s``). Versions 1 to 4 still load.
-FORMAT_VERSION = 5
-KNOWN_VERSIONS = (1, 2, 3, 4, 5)
+#: and the verification's wait for the fit (``verification.fit_wait_s``); 6 the solver's signature
+#: (``signature``: Ed25519 over the record's canonical bytes, ``shared.signing``; ``null`` when the solver had
+#: no key). Versions 1 to 5 still load (as unsigned records).
+FORMAT_VERSION = 6
+KNOWN_VERSIONS = (1, 2, 3, 4, 5, 6)
+#: The first format whose records say whether they are signed (``"signature": null`` when not).
+SIGNED_FORMAT = 6
+
+
+class RecordSignature(Frozen):
+    """The solver's signature of a record (``shared.signing``): Ed25519 over the record's canonical bytes (its
+    JSON without ``signature``, keys sorted, no spaces), by the key ``key_id`` names."""
+
+    algorithm: Literal["ed25519"] = "ed25519"
+    #: ``sha256:`` and the SHA-256 (hex) of the raw 32-byte public key: which of the line's keys signed it.
+    key_id: str
+    #: The 64-byte signature, base64.
+    value: str
 
 SensorResult = SensorCalibration | FitFailure
 
@@ -222,6 +237,9 @@ class CalibrationRecord(Frozen):
     #: so it holds the wait for the fit; a simulated station's virtual clock stands still while it waits
     #: (``verification.fit_wait_s`` says how long it did, in real seconds).
     cycle_s: float | None = None
+    #: The solver's signature (format 6); ``None``: unsigned, the solver had no signing key (written as
+    #: ``"signature": null``, so an unsigned record says so).
+    signature: RecordSignature | None = None
 
     @model_serializer(mode="wrap")
     def _without_unset_site(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
@@ -230,6 +248,8 @@ class CalibrationRecord(Frozen):
         for key in ("site", "verification"):
             if doc.get(key) is None:
                 doc.pop(key, None)
+        if doc.get("signature") is None and self.format_version < SIGNED_FORMAT:
+            doc.pop("signature", None)  # an older record is written again as it was filed
         return doc
 
     @staticmethod

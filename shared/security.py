@@ -299,6 +299,9 @@ class LineSecurity:
     passwords: dict[str, str]
     console_cert: Path
     console_key: Path
+    #: The record signing key (the solver's ``signing_key_file``) and its public key (``linecal results verify``).
+    record_key: Path
+    record_public_key: Path
 
 
 def make_line_security(line: str, stations: Sequence[str], out: Path, *, router_host: str = "linecal-server",
@@ -354,29 +357,90 @@ def make_line_security(line: str, stations: Sequence[str], out: Path, *, router_
             "access_control": access_control(line, identities),
         }
         router_file = out / ROUTER_FILE
-        _write(router_file, _json5(f"Zenoh router of line {line!r}: TLS with client certificates, a "
-                                   f"password per identity, default-deny access control. Keep it 0600; "
-                                   f"it reads {install / DICTIONARY_FILE}.", router), secret=True)
-        clients: dict[str, Path] = {}
-        for who in identities:
-            conf = {
-                "mode": "client",
-                "connect": {"endpoints": [f"tls/{router_host}:{port}"], "timeout_ms": -1,
-                            "exit_on_failure": False},
-                "scouting": {"multicast": {"enabled": False}},
-                "transport": {
-                    "link": {"tls": {"root_ca_certificate_base64": ca_b64,
-                                     "connect_private_key_base64": _b64(work / f"{who.name}.key"),
-                                     "connect_certificate_base64": _b64(work / f"{who.name}.pem"),
-                                     "enable_mtls": True}},
-                    "auth": {"usrpwd": {"user": who.name, "password": passwords[who.name]}},
-                },
-            }
-            clients[who.name] = out / who.client_file
-            _write(clients[who.name], _json5(f"Zenoh client of {who.role} {who.name!r} on line {line!r} "
-                                             "([bus] config_file). Secret: keep it 0600.", conf), secret=True)
+        write_router(router_file, line, install, router)
+        clients = {who.name: write_client(out, who, line, router_host, port, ca_b64, work, passwords[who.name])
+                   for who in identities}
+        record_key, record_public = write_record_key(out)
+        write_manifest(out, LineSet(line, router_host, port, str(install), list(stations), []))
     return LineSecurity(out, router_file, dictionary, out / CA_CERT_FILE, clients, passwords,
-                        out / CONSOLE_CERT_FILE, out / CONSOLE_KEY_FILE)
+                        out / CONSOLE_CERT_FILE, out / CONSOLE_KEY_FILE, record_key, record_public)
+
+
+def write_router(path: Path, line: str, install: Path, router: dict[str, Any]) -> None:
+    _write(path, _json5(f"Zenoh router of line {line!r}: TLS with client certificates, a password per identity, "
+                        f"default-deny access control. Keep it 0600; it reads {install / DICTIONARY_FILE}.", router),
+           secret=True)
+
+
+def write_client(out: Path, who: Identity, line: str, router_host: str, port: int, ca_b64: str, work: Path,
+                 password: str) -> Path:
+    """One identity's client file, from its key and certificate in ``work``: its whole secret in one file."""
+    conf = {
+        "mode": "client",
+        "connect": {"endpoints": [f"tls/{router_host}:{port}"], "timeout_ms": -1, "exit_on_failure": False},
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {
+            "link": {"tls": {"root_ca_certificate_base64": ca_b64,
+                             "connect_private_key_base64": _b64(work / f"{who.name}.key"),
+                             "connect_certificate_base64": _b64(work / f"{who.name}.pem"),
+                             "enable_mtls": True}},
+            "auth": {"usrpwd": {"user": who.name, "password": password}},
+        },
+    }
+    path = out / who.client_file
+    _write(path, _json5(f"Zenoh client of {who.role} {who.name!r} on line {line!r} ([bus] config_file). Secret: "
+                        "keep it 0600.", conf), secret=True)
+    return path
+
+
+def write_record_key(out: Path) -> tuple[Path, Path]:
+    """The line's record signing key pair (``shared.signing``): the private key 0600 for the solver, the
+    public key for ``linecal results verify``. Refuses to replace a key: records signed with it would no longer
+    verify against the line's key."""
+    from shared.signing import PRIVATE_KEY_FILE, PUBLIC_KEY_FILE, new_key_pair
+
+    if not out.is_dir():
+        raise ConfigError(f"{out} is not a directory; give the directory `linecal deploy certs --out` wrote")
+    private_file, public_file = out / PRIVATE_KEY_FILE, out / PUBLIC_KEY_FILE
+    if private_file.exists() or public_file.exists():
+        raise ConfigError(f"{out} already holds a record signing key ({PRIVATE_KEY_FILE}); the records filed "
+                          "with it verify only against it: keep it")
+    private, public = new_key_pair()
+    _write(private_file, private.decode("ascii"), secret=True)
+    _write(public_file, public.decode("ascii"), secret=False)
+    return private_file, public_file
+
+
+#: The set's own record of itself (``line.json``): its line, router host and port, where users.txt is
+#: installed, the line's stations and the ones revoked; ``--add-station`` and ``--revoke`` read and update it.
+MANIFEST_FILE = "line.json"
+MANIFEST_FORMAT = "linecal.line-security"
+MANIFEST_VERSION = 1
+
+
+@dataclass(frozen=True)
+class Revoked:
+    name: str
+    #: The revoked client certificate's serial number (hex), listed in the CRL; "" when it was not found.
+    serial: str
+    at: str
+
+
+@dataclass(frozen=True)
+class LineSet:
+    line: str
+    router_host: str
+    port: int
+    install_dir: str
+    stations: list[str]
+    revoked: list[Revoked]
+
+
+def write_manifest(out: Path, made: LineSet) -> None:
+    doc = {"format": MANIFEST_FORMAT, "format_version": MANIFEST_VERSION, "line": made.line,
+           "router_host": made.router_host, "port": made.port, "install_dir": made.install_dir,
+           "stations": made.stations, "revoked": [vars(r) for r in made.revoked]}
+    _write(out / MANIFEST_FILE, json.dumps(doc, indent=2) + "\n", secret=False)
 
 
 def _json5(comment: str, doc: dict[str, Any]) -> str:

@@ -69,6 +69,9 @@ class ResultsConfig(Frozen):
     #: A store request's largest payload; a larger one is refused in the callback, before it is queued (a
     #: real unit's record and datasets take well under 1 MiB; queue_size such requests are held in memory).
     max_request_bytes: int = Field(default=16 * 1024 * 1024, ge=1)
+    #: The line's public record key (``record-signing.pub`` from ``linecal deploy certs``): what ``linecal
+    #: results verify --config`` checks every record's signature against (``--public-key`` overrides it).
+    record_public_key_file: Path | None = None
 
 
 @dataclass

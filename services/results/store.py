@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import builtins
 import errno
-import hashlib
 import os
 import shutil
 import sqlite3
@@ -21,8 +20,18 @@ from contextlib import suppress
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Literal
 
+from services.results.index import (
+    FILES_TABLE,
+    INDEX_VERSION,
+    ChainedRow,
+    append_row,
+    chained_rows,
+    insert_digests,
+    kept_digests,
+    open_index,
+)
+from services.results.integrity import FileAudit, FileProblem, audit_files, recorded, sha256_hex
 from services.results.unit_folder import (
     PLOT_FILE_MODE,
     PLOTS_PENDING,
@@ -35,8 +44,8 @@ from shared.errors import DataError, LinecalError
 from shared.records import CalibrationRecord, load_record
 from shared.serials import check_run_id, check_serial
 
-__all__ = ["INDEX_FILE", "PLOTS_PENDING", "PLOT_FILE_MODE", "RECORD_FILE", "UNIT_DIR_MODE", "ResultStore",
-           "draw_plots"]
+__all__ = ["INDEX_FILE", "PLOTS_PENDING", "PLOT_FILE_MODE", "RECORD_FILE", "UNIT_DIR_MODE", "FileAudit",
+           "FileProblem", "ResultStore", "draw_plots", "sha256_hex"]
 
 INDEX_FILE = "index.sqlite"
 #: Serials one ``passed`` look-up takes (SQLite's bound parameters are limited; a batch has at most 64 slots).
@@ -77,31 +86,6 @@ def write_error(what: str, exc: OSError | sqlite3.Error) -> StoreWriteError:
 
 
 @dataclass(frozen=True)
-class FileProblem:
-    """A unit's file that differs from what was filed: ``changed`` (other bytes), ``removed`` (filed, now
-    missing), ``added`` (present, never filed), ``unrecorded`` (a unit filed before digests were kept)."""
-
-    kind: Literal["changed", "removed", "added", "unrecorded"]
-    path: str  # relative to the results directory
-
-
-@dataclass(frozen=True)
-class FileAudit:
-    problems: list[FileProblem]
-    units: int  # unit directories in the index
-    files: int  # files whose digest matched
-
-
-def sha256_hex(data: bytes) -> str:
-    return hashlib.sha256(data).hexdigest()
-
-
-def _recorded(name: str) -> bool:
-    """Files of a unit directory that are part of its record (hidden marks and temporaries are not)."""
-    return not name.startswith(".")
-
-
-@dataclass(frozen=True)
 class IndexRow:
     unit_serial: str
     run_id: str
@@ -133,9 +117,11 @@ def record_time(text: str, where: str = "record") -> datetime:
 
 class ResultStore:
     """``create=False`` opens an existing results directory only (look-ups: a mistyped path is an error, not
-    a new empty directory); ``create=True`` (filing) also refuses a directory it cannot write."""
+    a new empty directory); ``create=True`` (filing) also refuses a directory it cannot write. ``migrate``
+    (default: ``create``, the service's one writer) chains an index of the format before chained rows
+    (``services.results.index``)."""
 
-    def __init__(self, out: Path, create: bool = True) -> None:
+    def __init__(self, out: Path, create: bool = True, migrate: bool | None = None) -> None:
         self.out = out.resolve()
         if not create and not (self.out / INDEX_FILE).is_file():
             what = "does not exist" if not self.out.exists() else f"holds no {INDEX_FILE}"
@@ -152,14 +138,11 @@ class ResultStore:
         self._write_lock = threading.Lock()  # one unit directory written at a time
         self.closed = False
         try:
-            self._db = sqlite3.connect(self.out / INDEX_FILE, check_same_thread=False)
-            self._db.execute("""CREATE TABLE IF NOT EXISTS calibrations (
-                unit_serial TEXT NOT NULL, run_id TEXT NOT NULL, station TEXT NOT NULL, line TEXT NOT NULL,
-                verdict TEXT NOT NULL, ended_at TEXT NOT NULL, path TEXT NOT NULL, stored_at TEXT NOT NULL,
-                PRIMARY KEY (unit_serial, run_id))""")
-            # the sha256 of every filed file, written in the same transaction as the unit's index row
-            self._db.execute(_FILES_TABLE)
-            self._db.commit()
+            # autocommit: every write is one explicit transaction (services.results.index)
+            self._db = sqlite3.connect(self.out / INDEX_FILE, check_same_thread=False, timeout=30.0,
+                                       isolation_level=None)
+            self.index_version = open_index(self._db, str(self.out / INDEX_FILE),
+                                            migrate=create if migrate is None else migrate)
         except sqlite3.Error as exc:
             raise DataError(f"cannot open the index {self.out / INDEX_FILE}: {exc}; the results directory must be "
                             "writable by the service's user and the index a linecal index") from exc
@@ -213,7 +196,7 @@ class ResultStore:
                 # an index lost with a crash is rebuilt from the files; digests already kept stay as filed
                 try:
                     on_disk = {p.name: sha256_hex(p.read_bytes()) for p in final.iterdir()
-                               if p.is_file() and _recorded(p.name)}
+                               if p.is_file() and recorded(p.name)}
                 except OSError as exc:
                     raise write_error(f"reading the stored unit {record.unit_serial} run {record.run_id}",
                                       exc) from exc
@@ -245,7 +228,7 @@ class ResultStore:
             except OSError as exc:
                 raise write_error(f"writing unit {record.unit_serial} run {record.run_id}", exc) from exc
             # a failure from here on leaves the directory in place and unindexed: the retry indexes it
-            self._index(record, final, {n: sha256_hex(d) for n, d in contents.items() if _recorded(n)})
+            self._index(record, final, {n: sha256_hex(d) for n, d in contents.items() if recorded(n)})
         return True, final
 
     def pending_plots(self) -> list[Path]:
@@ -256,57 +239,38 @@ class ResultStore:
         with self._lock:
             if self.closed:
                 raise StoreClosedError("the results store is closing; send the record again")
-            try:
-                with self._db:  # one transaction: the row and its digests, or neither
-                    self._db.execute(
-                        "INSERT OR REPLACE INTO calibrations VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-                        (record.unit_serial, record.run_id, record.station, record.line, record.verdict.value,
-                         record.ended_at, str(path.relative_to(self.out)), datetime.now(UTC).isoformat()),
-                    )
-                    _insert_digests(self._db, record.unit_serial, record.run_id, digests)
+            try:  # one transaction: the row and its digests, or neither
+                append_row(self._db, record.unit_serial, record.run_id, record.station, record.line,
+                           record.verdict.value, record.ended_at, str(path.relative_to(self.out)),
+                           datetime.now(UTC).isoformat(), digests)
             except sqlite3.Error as exc:
                 raise write_error(f"indexing unit {record.unit_serial} run {record.run_id}", exc) from exc
 
-    def verify(self) -> FileAudit:
-        """Compare every indexed unit's files with the digests kept when they were filed; also report unit
-        directories the index does not know (their files are ``added``)."""
+    def snapshot(self) -> tuple[builtins.list[ChainedRow], dict[tuple[str, str], dict[str, str]]]:
+        """The chained rows and every kept digest, read together (``verify``); refused on an index of the format
+        before chained rows, naming how to migrate it."""
         with self._lock:
             if self.closed:
                 raise StoreClosedError("the results store is closed")
-            rows = self._db.execute("SELECT unit_serial, run_id, path FROM calibrations "
-                                    "ORDER BY unit_serial, run_id").fetchall()
-            kept: dict[tuple[str, str], dict[str, str]] = {}
-            for serial, run_id, name, digest in self._db.execute(
-                    "SELECT unit_serial, run_id, name, sha256 FROM files"):
-                kept.setdefault((serial, run_id), {})[name] = digest
-        problems: list[FileProblem] = []
-        matched = 0
-        indexed: set[str] = set()
-        for serial, run_id, rel in rows:
-            indexed.add(rel)
-            unit = self.out / rel
-            filed = kept.get((serial, run_id))
-            present = {p.name: p for p in unit.iterdir() if p.is_file() and _recorded(p.name)} \
-                if unit.is_dir() else {}
-            if filed is None:
-                problems.append(FileProblem("unrecorded", rel))
-                continue
-            for name in sorted(filed.keys() | present.keys()):
-                where = f"{rel}/{name}"
-                if name not in present:
-                    problems.append(FileProblem("removed", where))
-                elif name not in filed:
-                    problems.append(FileProblem("added", where))
-                elif sha256_hex(present[name].read_bytes()) != filed[name]:
-                    problems.append(FileProblem("changed", where))
-                else:
-                    matched += 1
-        for unit in sorted(p for p in self.out.glob("*/*") if p.is_dir() and _recorded(p.name)):
-            rel = str(unit.relative_to(self.out))
-            if rel not in indexed:
-                problems += [FileProblem("added", f"{rel}/{p.name}") for p in sorted(unit.iterdir())
-                             if p.is_file() and _recorded(p.name)]
-        return FileAudit(problems, len(rows), matched)
+            if self.index_version < INDEX_VERSION:
+                raise DataError(f"the index {self.out / INDEX_FILE} is format {self.index_version}, from before its "
+                                "rows were chained: start the results service on it once, or run `linecal results "
+                                f"migrate --out {self.out}`, which chains its rows, then verify again")
+            try:
+                self._db.execute("BEGIN")  # one read transaction: rows and digests of the same moment
+                try:
+                    return chained_rows(self._db), kept_digests(self._db)
+                finally:
+                    self._db.execute("COMMIT")
+            except sqlite3.Error as exc:
+                raise DataError(f"cannot read the index {self.out / INDEX_FILE}: {exc}") from exc
+
+    def verify(self) -> FileAudit:
+        """Compare every indexed unit's files with the digests kept when they were filed; also report unit
+        directories the index does not know (their files are ``added``). ``services.results.integrity`` checks
+        the chain and the signatures besides."""
+        rows, kept = self.snapshot()
+        return audit_files(self.out, rows, kept)
 
     def list(self, serial: str | None = None) -> list[IndexRow]:
         q = "SELECT unit_serial, run_id, station, line, verdict, ended_at, path FROM calibrations"
@@ -411,17 +375,6 @@ class ResultStore:
         self.close()
 
 
-_FILES_TABLE = """CREATE TABLE IF NOT EXISTS files (
-    unit_serial TEXT NOT NULL, run_id TEXT NOT NULL, name TEXT NOT NULL, sha256 TEXT NOT NULL,
-    PRIMARY KEY (unit_serial, run_id, name))"""
-
-
-def _insert_digests(db: sqlite3.Connection, serial: str, run_id: str, digests: dict[str, str]) -> None:
-    # OR IGNORE: a digest, once kept, is what was filed; storing the run again must not bless edited files
-    db.executemany("INSERT OR IGNORE INTO files VALUES (?, ?, ?, ?)",
-                   [(serial, run_id, name, digest) for name, digest in sorted(digests.items())])
-
-
 def draw_plots(unit_dir: Path, accel_field: float, mag_field: float) -> int:
     """Draw a stored unit's plots from its own files, write each atomically, then remove the pending mark.
     Runs in a plot worker process; returns the number of plots."""
@@ -434,8 +387,8 @@ def draw_plots(unit_dir: Path, accel_field: float, mag_field: float) -> int:
         db = sqlite3.connect(index, timeout=30.0)
         try:
             with db:
-                db.execute(_FILES_TABLE)
-                _insert_digests(db, record.unit_serial, record.run_id,
+                db.execute(FILES_TABLE)
+                insert_digests(db, record.unit_serial, record.run_id,
                                 {name: sha256_hex(data) for name, data in pngs.items()})
         finally:
             db.close()

@@ -50,3 +50,7 @@ class SolverConfig(Frozen):
     #: A run with a verification phase: how long (real time after its ``fitted`` report) the station may
     #: take to send its ``RunVerified``; then its units are filed with a failed ``verification`` check.
     verify_timeout_s: float = Field(default=600.0, gt=0)
+    #: The line's record signing key (``record-signing.key`` from ``linecal deploy certs``, mode 0600): every
+    #: record is signed with it (``shared.signing``). Without it records are filed unsigned, saying so
+    #: (``"signature": null``), and ``linecal results verify`` fails them unless given ``--allow-unsigned``.
+    signing_key_file: Path | None = None

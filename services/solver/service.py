@@ -49,6 +49,7 @@ from shared.bus import router_events
 from shared.logtext import LOGGED_REASON, printable
 from shared.product import Product, load_product
 from shared.records import CalibrationRecord, Verdict
+from shared.signing import load_signer
 from shared.wire.keys import LineKeys, solver_of
 from shared.wire.messages import ENCODING_JSON
 from shared.wire.results import RunReport, StoreAck, StoreRequest, UnitReport
@@ -72,6 +73,13 @@ class SolverService:
         # a fitter given is one whose solvers are built already (tests share one across the session)
         self.fitter = fitter if fitter is not None else BatchFitter(config.fit)
         default_product = load_product(config.product_file) if config.product_file else None
+        # read once, before anything is fitted: a key that cannot be used stops the solver at start, not at filing
+        self.signer = load_signer(config.signing_key_file) if config.signing_key_file is not None else None
+        if self.signer is None:
+            log.warning("solver %s has no signing_key_file: its records are filed unsigned (\"signature\": null) "
+                        "and `linecal results verify` fails them unless given --allow-unsigned", config.worker)
+        else:
+            log.info("records are signed with key %s", self.signer.key_id)
         t0 = time.monotonic()
         self.fitter.warm(config.warm_poses, config.batch_units)
         log.info("solvers built in %.1f s", time.monotonic() - t0)
@@ -267,6 +275,8 @@ class SolverService:
 
     def _file(self, key: RunKey, run: RunReady, units: dict[str, UnitReport], requests: list[StoreRequest],
               fitted: bool) -> None:
+        if self.signer is not None:  # the one way out to the results service: every record is signed here, last
+            requests = [r.model_copy(update={"record": self.signer.sign(r.record)}) for r in requests]
         self.ledger.file(key, units, {r.record.unit_serial for r in requests})
         if fitted:
             self._announce(RunReport(station=key[0], run_id=key[1], status="fitted", units=list(units.values())))

@@ -166,10 +166,12 @@ def test_only_the_results_service_answers_for_the_results(open_as: object) -> No
 
 
 def test_files_holding_secrets_are_private(made: LineSecurity) -> None:
-    secret = [made.router_file, made.dictionary_file, made.out / "ca.key", *made.client_files.values()]
+    secret = [made.router_file, made.dictionary_file, made.out / "ca.key", *made.client_files.values(),
+              made.record_key]
     for path in secret:
         assert stat.S_IMODE(path.stat().st_mode) == 0o600, path
-    assert stat.S_IMODE(made.ca_file.stat().st_mode) == 0o644
+    for path in (made.ca_file, made.record_public_key, made.out / "line.json"):
+        assert stat.S_IMODE(path.stat().st_mode) == 0o644, path
     users = dict(line.split(":", 1) for line in made.dictionary_file.read_text().splitlines())
     assert users == made.passwords and set(users) == {"st1", "st2", "solver", "results", "console"}
     assert len(set(users.values())) == 5 and all(len(p) >= 40 for p in users.values())

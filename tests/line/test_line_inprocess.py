@@ -34,7 +34,7 @@ def test_several_stations_through_one_router(make_line: Callable[..., Any]) -> N
     planned = plan_routine(cfg.routine(), cfg.gimbal, servo_timing(cfg)).cycle_s
     for rec in recs:
         assert_matches_truth(line, rec)
-        assert rec.routine_hash.startswith("sha256:") and rec.format_version == 5
+        assert rec.routine_hash.startswith("sha256:") and rec.format_version == 6
         # the run's length on the station's virtual clock (the same however busy the machine), as planned
         assert rec.cycle_s == pytest.approx(planned, abs=0.5)
         assert rec.verification is not None and rec.verification.fit_wait_s is not None

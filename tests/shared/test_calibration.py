@@ -51,10 +51,10 @@ def test_an_axis_not_fitted_and_a_wrong_shape_are_refused() -> None:
 def test_records_of_other_formats_and_versions_are_refused() -> None:
     doc = json.loads(store_request("U1").record.model_dump_json())
     assert parse_calibration(json.dumps(doc)).unit_serial == "U1"
-    for version in (1, 2, 3, 4, 5):
+    for version in (1, 2, 3, 4, 5, 6):
         assert parse_calibration(json.dumps({**doc, "format_version": version})).format_version == version
-    with pytest.raises(DataError, match="format version 6 is not known"):
-        parse_calibration(json.dumps({**doc, "format_version": 6}), "x.json")
+    with pytest.raises(DataError, match="format version 7 is not known"):
+        parse_calibration(json.dumps({**doc, "format_version": 7}), "x.json")
     with pytest.raises(DataError, match="not a linecal calibration record"):
         parse_calibration(json.dumps({**doc, "format": "imucal"}))
     with pytest.raises(DataError, match=r"x.json: not a valid calibration record \(accel"):

@@ -48,12 +48,19 @@ def test_round_trip_and_unknown_uncertainty_is_null() -> None:
 
 def test_loader_refuses_other_formats_and_versions() -> None:
     doc = json.loads(_record().model_dump_json())
-    with pytest.raises(DataError, match="version 6 is not known"):
-        load_record(json.dumps({**doc, "format_version": 6}))
+    with pytest.raises(DataError, match="version 7 is not known"):
+        load_record(json.dumps({**doc, "format_version": 7}))
     with pytest.raises(DataError, match="not a linecal calibration record"):
         load_record(json.dumps({**doc, "format": "imucal"}))
     with pytest.raises(DataError, match="not JSON"):
         load_record("{")
+
+
+def test_an_unsigned_record_says_so_and_an_older_one_is_written_as_it_was() -> None:
+    doc = json.loads(_record().model_dump_json())
+    assert doc["format_version"] == 6 and doc["signature"] is None  # unsigned, and saying so
+    older = {k: v for k, v in doc.items() if k != "signature"} | {"format_version": 5}
+    assert "signature" not in json.loads(load_record(json.dumps(older)).model_dump_json())
 
 
 def test_overall_verdict() -> None:

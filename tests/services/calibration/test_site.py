@@ -68,7 +68,7 @@ def test_a_record_names_the_site_and_its_gravity_and_without_one_is_unchanged() 
     with_site = _record(Site(latitude_deg=60.0, longitude_deg=10.0, altitude_m=200.0, date=dt.date(2026, 6, 1)))
     doc = json.loads(with_site.model_dump_json())
     assert doc["site"]["gravity_mps2"] == pytest.approx(9.8191 - 200 * 3.086e-6, abs=1e-4)
-    assert doc["site"]["date"] == "2026-06-01" and doc["format_version"] == 5
+    assert doc["site"]["date"] == "2026-06-01" and doc["format_version"] == 6
     assert load_record(with_site.model_dump_json()) == with_site
     plain = _record(None)
     assert "site" not in json.loads(plain.model_dump_json())

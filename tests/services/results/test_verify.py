@@ -1,5 +1,6 @@
 """Records that can be checked later: the index keeps a sha256 of every filed file; ``results verify``
-names each file changed, removed or added since filing."""
+names each file changed, removed or added since filing, with its unit and run. These records are made by
+hand and unsigned (``--allow-unsigned``); ``test_integrity`` checks signed records of the real line."""
 
 from __future__ import annotations
 
@@ -24,7 +25,7 @@ def _filed(tmp_path: Path) -> Path:
 
 
 def _verify(out: Path, capsys: pytest.CaptureFixture[str]) -> tuple[int, list[str]]:
-    code = main(["results", "verify", "--out", str(out)])
+    code = main(["results", "verify", "--out", str(out), "--allow-unsigned"])
     return code, capsys.readouterr().out.splitlines()
 
 
@@ -41,19 +42,28 @@ def test_digests_are_kept_with_the_index_row(tmp_path: Path) -> None:
 def test_untouched_records_verify(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     code, lines = _verify(_filed(tmp_path), capsys)
     assert code == 0
-    assert lines == [f"all 5 file(s) of 2 calibration(s) in {tmp_path.resolve()} are as filed"]
+    assert len(lines) == 1
+    assert lines[0].startswith(f"all 2 record(s) in {tmp_path.resolve()} are as filed (none signed, 2 unsigned "
+                               "(allowed)); the index chain holds, head 2:")
+
+
+def test_unsigned_records_fail_unless_allowed(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = _filed(tmp_path)
+    assert main(["results", "verify", "--out", str(out)]) == 2  # no key to check signatures with: said so
+    assert "--public-key FILE" in capsys.readouterr().err
 
 
 def test_a_changed_file_is_named(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = _filed(tmp_path)
     (out / "U1/r1/accelMagData.csv").write_bytes(DATA.replace(b"3", b"4"))  # same length, other bytes
-    assert _verify(out, capsys) == (1, ["changed: U1/r1/accelMagData.csv (since filing)"])
+    assert _verify(out, capsys) == (1, ["unit U1 run r1: file: changed: U1/r1/accelMagData.csv (since filing)"])
 
 
 def test_a_removed_file_is_named(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = _filed(tmp_path)
     (out / "U2/r2/calibration.json").unlink()
-    assert _verify(out, capsys) == (1, ["removed: U2/r2/calibration.json (since filing)"])
+    assert _verify(out, capsys) == (1, ["unit U2 run r2: missing: U2/r2/calibration.json is missing (index row 2 "
+                                        "names it)"])
 
 
 def test_added_files_are_named_also_in_units_the_index_does_not_know(
@@ -63,8 +73,9 @@ def test_added_files_are_named_also_in_units_the_index_does_not_know(
     (out / "U9/r9").mkdir(parents=True)
     (out / "U9/r9/calibration.json").write_bytes(b"{}")
     code, lines = _verify(out, capsys)
-    assert (code, lines) == (1, ["added: U1/r1/extra.csv (since filing)",
-                                 "added: U9/r9/calibration.json (since filing)"])
+    assert (code, lines) == (1, ["unit U1 run r1: file: added: U1/r1/extra.csv (since filing)",
+                                 "unit U9 run r9: unindexed: U9/r9 has no index row (the row was deleted, or the "
+                                 "folder was never filed)"])
 
 
 def test_storing_a_run_again_does_not_bless_an_edited_file(tmp_path: Path) -> None:
@@ -74,15 +85,6 @@ def test_storing_a_run_again_does_not_bless_an_edited_file(tmp_path: Path) -> No
     store.store(_record(unit_serial="U2", run_id="r2"), {"accelMagData.csv": b"forged"})
     assert store.verify().problems == [FileProblem("changed", "U2/r2/accelMagData.csv")]
     store.close()
-
-
-def test_a_unit_filed_before_digests_is_reported(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    out = _filed(tmp_path)
-    db = sqlite3.connect(out / INDEX_FILE)
-    with db:
-        db.execute("DELETE FROM files WHERE unit_serial = 'U2'")
-    db.close()
-    assert _verify(out, capsys) == (1, ["unrecorded: U2/r2 (no digests kept (filed before they were))"])
 
 
 def test_plots_drawn_after_filing_are_filed_too(tmp_path: Path) -> None:
