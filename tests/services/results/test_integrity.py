@@ -97,7 +97,8 @@ def _edit_gain(path: Path) -> bytes:
     return data
 
 
-def test_the_lines_records_are_signed_and_verify(filed: Filed, capsys: pytest.CaptureFixture[str]) -> None:
+def test_the_lines_records_are_signed_and_verify(filed: Filed, tmp_path: Path,
+                                                capsys: pytest.CaptureFixture[str]) -> None:
     kid = key_id(load_public_key(filed.public_key))
     for serial in filed.serials:
         record = load_record(_record_path(filed.out, serial).read_text())
@@ -106,6 +107,11 @@ def test_the_lines_records_are_signed_and_verify(filed: Filed, capsys: pytest.Ca
     assert code == 0, lines
     assert lines[0].startswith(f"all 3 record(s) in {filed.out} are as filed (3 signed by key {kid}); the index "
                                "chain holds, head 3:")
+    # the results service's own file names the directory and the key
+    toml = tmp_path / "results.toml"
+    toml.write_text(f'out = "{filed.out}"\nrecord_public_key_file = "{filed.public_key}"\n')
+    assert main(["results", "verify", "--config", str(toml)]) == 0
+    assert capsys.readouterr().out.splitlines() == lines
 
 
 def test_a_number_edited_in_a_record_file_is_caught(filed: Filed, tmp_path: Path,
