@@ -93,12 +93,23 @@ def read_set(out: Path) -> LineSet:
                           "`linecal deploy certs --out` wrote, where the CA's key is kept")
     manifest = out / MANIFEST_FILE
     if manifest.is_file():
-        doc = json.loads(manifest.read_text(encoding="utf-8"))
-        if doc.get("format") != MANIFEST_FORMAT or doc.get("format_version") != MANIFEST_VERSION:
-            raise ConfigError(f"{manifest} is format {doc.get('format')!r} version {doc.get('format_version')!r}; "
-                              f"this linecal reads {MANIFEST_FORMAT!r} version {MANIFEST_VERSION}: upgrade linecal")
-        return LineSet(doc["line"], doc["router_host"], int(doc["port"]), doc["install_dir"], list(doc["stations"]),
-                       [Revoked(**r) for r in doc["revoked"]])
+        try:
+            doc = json.loads(manifest.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ConfigError(f"cannot read {manifest}: {exc}; it is the set's record of its stations, as `linecal "
+                              "deploy certs` wrote it (its revoked stations are only there): restore it from a "
+                              "copy") from exc
+        if not isinstance(doc, dict) or doc.get("format") != MANIFEST_FORMAT \
+                or doc.get("format_version") != MANIFEST_VERSION:
+            found = (doc.get("format"), doc.get("format_version")) if isinstance(doc, dict) else (None, None)
+            raise ConfigError(f"{manifest} is format {found[0]!r} version {found[1]!r}; this linecal reads "
+                              f"{MANIFEST_FORMAT!r} version {MANIFEST_VERSION}: upgrade linecal")
+        try:
+            return LineSet(doc["line"], doc["router_host"], int(doc["port"]), doc["install_dir"],
+                           list(doc["stations"]), [Revoked(**r) for r in doc["revoked"]])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ConfigError(f"{manifest} lacks {exc} or holds it in another shape; restore it from a copy (its "
+                              "revoked stations are only there)") from exc
     router = _read_json5(out / ROUTER_FILE)
     solver = _read_json5(out / "client-solver.json5")
     try:

@@ -18,14 +18,19 @@ What each identity may do (``B`` = ``linecal/v1/<line>``):
 * results: the only identity that may declare the ``B/results/*`` queryables and the results alive token.
 * console: subscribe to station states and solver reports; query ``B/results/latest/*`` and the solver status.
 
+It also writes the line's record signing key pair (``record-signing.key``, 0600, for the solver;
+``record-signing.pub`` for ``linecal results verify``: ``shared.signing``) and ``line.json``, the set's own
+record of its line and stations, which ``shared.line_changes`` reads to add or revoke a station later
+without reissuing anyone else.
+
 The console's web server gets a certificate of its own from the same CA (``console-https.pem`` and its key,
 server authentication, named for the hosts operators type in their browsers): browsers that trust the line's
 ``ca.pem`` open the console over HTTPS without a warning. ``issue_console_certificate`` makes another one
 later from a kept CA (new host names, or one about to expire).
 
-Certificates are made with the ``openssl`` command (present on every Linux line server), so the package needs
-no extra dependency. The rules were checked on eclipse-zenoh 1.10 (Python router session and ``zenohd``
-take the same router file).
+Certificates are made with the ``openssl`` command (present on every Linux line server); the record key and a
+revocation list with the ``cryptography`` package (the server profile's). The rules were checked on
+eclipse-zenoh 1.10 (Python router session and ``zenohd`` take the same router file).
 """
 
 from __future__ import annotations

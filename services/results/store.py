@@ -4,7 +4,9 @@ and plots, and a SQLite index for look-ups.
 A unit's directory is written complete or not at all: every file goes into a hidden temporary directory
 beside it, each is fsynced, then the directory is renamed into place. A run stored twice is recognised
 and not written again. Serials and run ids follow ``shared.serials`` (single plain names), so nothing
-escapes ``out``. Look-ups never wait for a write's fsyncs: the index has its own lock.
+escapes ``out``. Look-ups never wait for a write's fsyncs: the index has its own lock. The index's rows are
+chained by hash and hold the digests of the files filed with them (``services.results.index``); ``verify``
+compares the files with them, ``services.results.integrity`` checks the chain and the signatures too.
 """
 
 from __future__ import annotations

@@ -170,3 +170,19 @@ def test_on_the_changed_line_the_added_station_speaks_and_the_revoked_one_cannot
     finally:
         for s in (solver, st2, st3):
             s.close()
+
+
+def test_a_set_made_before_records_were_signed_gets_its_key_pair(tmp_path: Path,
+                                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "old"
+    made = make_line_security(LINE, ["st1"], out, router_host="localhost")
+    made.record_key.unlink()
+    made.record_public_key.unlink()
+    assert main(["deploy", "record-key", "--out", str(out)]) == 0
+    assert "key id sha256:" in capsys.readouterr().out
+    assert stat.S_IMODE(made.record_key.stat().st_mode) == 0o600
+    assert stat.S_IMODE(made.record_public_key.stat().st_mode) == 0o644
+    kept = made.record_key.read_bytes()
+    assert main(["deploy", "record-key", "--out", str(out)]) == 2  # never replaced: records verify against it
+    assert "already holds a record signing key" in capsys.readouterr().err
+    assert made.record_key.read_bytes() == kept
