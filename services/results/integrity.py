@@ -116,7 +116,7 @@ class Finding:
 
 
 @dataclass(frozen=True)
-class Verdict:
+class VerifyReport:
     findings: list[Finding]
     records: int
     signed: int
@@ -181,7 +181,7 @@ def _record_findings(out: Path, row: ChainedRow, key: Ed25519PublicKey | None) -
 
 
 def check(out: Path, rows: list[ChainedRow], kept: dict[tuple[str, str], dict[str, str]],
-          key: Ed25519PublicKey | None, head: tuple[int, str] | None = None) -> Verdict:
+          key: Ed25519PublicKey | None, head: tuple[int, str] | None = None) -> VerifyReport:
     """Everything ``linecal results verify`` checks (see the module's text), every problem found."""
     findings, head_seq, head_hash = _chain_findings(rows)
     if head is not None:
@@ -208,4 +208,4 @@ def check(out: Path, rows: list[ChainedRow], kept: dict[tuple[str, str], dict[st
         elif name != RECORD_FILE:  # the record file's own problems are named above
             what = "no digests kept (filed before they were)" if p.kind == "unrecorded" else "since filing"
             findings.append(Finding(owner.unit_serial, owner.run_id, "file", f"{p.kind}: {p.path} ({what})"))
-    return Verdict(findings, len(rows), signed, unsigned, head_seq, head_hash)
+    return VerifyReport(findings, len(rows), signed, unsigned, head_seq, head_hash)
