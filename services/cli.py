@@ -198,7 +198,8 @@ def _run_results(args: argparse.Namespace) -> int:
         print("linecal results: give an ACTION (list, show, history, export, report, verify), or --config FILE "
               "(or --out DIR) to run the results service", file=sys.stderr)
         return 2
-    cfg = load_toml(args.config, ResultsConfig, ("out",)) if args.config else ResultsConfig()
+    cfg = load_toml(args.config, ResultsConfig, ("out",), {"mes": ("outbox_dir", "dead_letter_dir")}) \
+        if args.config else ResultsConfig()
     if args.state_dir is not None:
         cfg = cfg.model_copy(update={"out": args.state_dir / "results"})
     cfg = _bus_override(cfg, args)

@@ -34,10 +34,12 @@ from typing import Any
 import zenoh
 from pydantic import Field, ValidationError
 
+from services.results.mes_config import MesConfig
+from services.results.mes_push import MesPusher
 from services.results.plotting import Plotter
 from services.results.store import ResultStore, StoreClosedError, StoreWriteError
 from shared.bus import BusConfig
-from shared.errors import DataError
+from shared.errors import ConfigError, DataError
 from shared.frozen import Frozen
 from shared.serials import check_serial
 from shared.wire.keys import LineKeys
@@ -69,6 +71,8 @@ class ResultsConfig(Frozen):
     #: A store request's largest payload; a larger one is refused in the callback, before it is queued (a
     #: real unit's record and datasets take well under 1 MiB; queue_size such requests are held in memory).
     max_request_bytes: int = Field(default=16 * 1024 * 1024, ge=1)
+    #: Push every filed record to the plant's MES (``services.results.mes_push``); None: no hand-off.
+    mes: MesConfig | None = None
 
 
 @dataclass
@@ -103,6 +107,12 @@ class ResultsService:
                         ", ".join(str(p.relative_to(self.store.out)) for p in swept[:5])
                         + (", ..." if len(swept) > 5 else ""))
         self.counters: Counter[str] = Counter()
+        try:
+            self.mes = MesPusher(config.mes, self.store.out) if config.mes is not None else None
+        except OSError as exc:
+            self.store.close()
+            raise ConfigError(f"the MES outbox or dead-letter folder cannot be made ({exc}); check the owner and "
+                              "mount of the [mes] folders (outbox_dir, dead_letter_dir) of the results file") from exc
         self._capacity = threading.BoundedSemaphore(config.queue_size)  # store requests accepted, not answered
         self._requests: queue.Queue[_Job | None] = queue.Queue()  # bounded by the capacity
         self._lookups: queue.Queue[zenoh.Query | None] = queue.Queue(maxsize=LOOKUP_QUEUE)
@@ -242,6 +252,8 @@ class ResultsService:
         self.counters["stored" if written else "duplicates"] += 1
         if written:
             log.info("stored %s %s (%s) in %s", rec.unit_serial, rec.run_id, rec.verdict.value, path)
+            if self.mes is not None:  # filed first: the MES hears of records on file only
+                self.mes.submit(rec)
             if self.plotter is not None:
                 self.plotter.queue(path)
         return StoreAck(unit_serial=rec.unit_serial, run_id=rec.run_id, status="stored" if written else "duplicate",
@@ -296,6 +308,8 @@ class ResultsService:
             t.join(timeout=60)
         if self.plotter is not None:
             self.plotter.close(self.config.stop_plots_s)
+        if self.mes is not None:
+            self.mes.close()
         self.store.close()
 
 
