@@ -99,11 +99,13 @@ class InProcessLine:
     ``serve``: the stations wait for start commands on the bus instead of ``run_all``; ``endpoint``: the
     router's (default: a free loopback port); ``fitter_for``: makes the solver's fitter for the line's fit
     settings, on solvers built before (default: the solver builds its own); ``solver``: the solver's other
-    settings (its line and fit are the line's)."""
+    settings (its line and fit are the line's); ``results_settings``: the results service's other settings (its
+    line, directory, plots and fields are the line's)."""
 
     def __init__(self, out: Path, line: str = "demo", fit: FitSettings | None = None, plots: bool = True,
                  results: bool = True, solver: SolverConfig | None = None, serve: bool = False,
-                 endpoint: str | None = None, fitter_for: Callable[[FitSettings], BatchFitter] | None = None) -> None:
+                 endpoint: str | None = None, fitter_for: Callable[[FitSettings], BatchFitter] | None = None,
+                 results_settings: ResultsConfig | None = None) -> None:
         self.line = line
         self.serve = serve
         #: Serve mode: each station's command handler (its ``outcomes`` queue holds the finished runs).
@@ -118,6 +120,7 @@ class InProcessLine:
         self.fit = fit or FitSettings()
         self.out = out
         self.plots = plots
+        self.results_settings = results_settings or ResultsConfig()
         self.results: ResultsService | None = None
         if results:
             self.start_results()
@@ -136,9 +139,9 @@ class InProcessLine:
         return s
 
     def start_results(self) -> ResultsService:
-        self.results = ResultsService(self.session(), ResultsConfig(
-            line=self.line, out=self.out, plots=self.plots, accel_field=self.fit.accel_field,
-            mag_field=self.fit.mag_field))
+        self.results = ResultsService(self.session(), self.results_settings.model_copy(update={
+            "line": self.line, "out": self.out, "plots": self.plots, "accel_field": self.fit.accel_field,
+            "mag_field": self.fit.mag_field}))
         return self.results
 
     def add_station(self, name: str, slots: int, time_scale: float, seed: int, faults: Sequence[Fault] = (),

@@ -29,7 +29,7 @@ from shared.errors import DeviceError, LinecalError
 from shared.logtext import LOGGED_REASON, printable
 from shared.product import load_product
 from shared.version import __version__
-from shared.wire.messages import Pose, RunAborted, RunCompleted, RunStarted, SlotInfo
+from shared.wire.messages import Pose, RunAborted, RunCompleted, RunStarted, SlotInfo, StationCounts
 from stations.capture import SegmentCapture
 from stations.clock import Clock
 from stations.config import StationConfig
@@ -81,7 +81,8 @@ class StationAgent:
         self.gimbal = Gimbal(config.gimbal, servos, clock)
         self.devices = DeviceSupervisor(config, servos, imus, link.samples, self.ctx, reopen_imu, reopen_servos,
                                         on_servos=self._servos_reopened)
-        self.state = StateReporter(config, self.routine, self.ctx, link.state, lambda: self.devices.degraded)
+        self.state = StateReporter(config, self.routine, self.ctx, link.state, lambda: self.devices.degraded,
+                                   self._counts)
         self.devices.publish_health = self.state.publish_health
         self.motion = Motion(config, self.routine, self.product, self.gimbal, self.ctx, self.state, self.devices)
         self.capture = SegmentCapture(config, self.ctx, self.motion, self.devices, link)
@@ -95,6 +96,16 @@ class StationAgent:
         #: Held by a run and by a manual move (jog, Go Home): one user of the servos at a time.
         self._motion = threading.Lock()
         self.devices.start()
+
+    def _counts(self) -> StationCounts:
+        """The station's counters as its state carries them."""
+        counts = StationCounts(reopens=self.devices.reopens, reopens_failed=self.devices.reopens_failed)
+        retention = getattr(self.link, "retention", None)  # a recording link (tests, benchmarks) retains nothing
+        if retention is None:
+            return counts
+        return counts.model_copy(update={"retention_runs": len(retention.run_ids()),
+                                         "retention_bytes": retention.size_bytes,
+                                         "retention_dropped": retention.counters["runs_dropped"]})
 
     def _servos_reopened(self, servos: ServoController) -> None:
         self.gimbal.servos = servos

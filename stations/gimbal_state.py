@@ -10,7 +10,7 @@ import time
 from collections.abc import Callable
 
 from shared.errors import LinecalError
-from shared.wire.messages import GimbalState, Pose
+from shared.wire.messages import GimbalState, Pose, StationCounts
 from stations.config import StationConfig
 from stations.routine import Routine
 from stations.run_context import RunContext
@@ -23,8 +23,10 @@ StateSink = Callable[[GimbalState], None]
 
 class StateReporter:
     def __init__(self, config: StationConfig, routine: Routine, ctx: RunContext, sink: StateSink,
-                 degraded: Callable[[], str]) -> None:
-        """``degraded``: why a device is down ("" while every device works)."""
+                 degraded: Callable[[], str], counts: Callable[[], StationCounts] | None = None) -> None:
+        """``degraded``: why a device is down ("" while every device works); ``counts``: the station's
+        counters, sent with every state."""
+        self._counts = counts
         self.config = config
         self.routine = routine
         self._ctx = ctx
@@ -62,4 +64,5 @@ class StateReporter:
             station=self.config.station, run_id=self._ctx.run_id, target=target, reported=reported, moving=moving,
             step=self._ctx.step, steps=len(self.routine.steps), progress=min(done / expected, 1.0),
             phase=phase, t_s=self._ctx.clock.now(), health="degraded" if reason else "ok", degraded_reason=reason,
+            counts=self._counts() if self._counts is not None else None,
         )

@@ -69,6 +69,9 @@ class DeviceSupervisor:
         self.lost_reason = ""
         #: Called (from the supervision thread) when it gives up.
         self.on_lost: Callable[[], None] | None = None
+        #: Devices opened again that worked, and attempts that failed (counted for the plant's monitoring).
+        self.reopens = 0
+        self.reopens_failed = 0
         #: Publishes the station's health (the gimbal state); set by the agent.
         self.publish_health: Callable[[], None] = lambda: None
         self.readers = {
@@ -136,7 +139,9 @@ class DeviceSupervisor:
                 slot = int(name[3:])
                 self.readers[slot].replace(self.reopen_imu(self.slot_config(slot)))
         except (LinecalError, OSError) as exc:
+            self.reopens_failed += 1
             return str(exc)
+        self.reopens += 1
         log.info("%s opened again", name)
         return None
 

@@ -11,6 +11,7 @@ from typing import Any
 
 from pydantic import Field, ValidationError, model_validator
 
+from services.metrics.config import MetricsConfig
 from services.results.audit import AUDIT_FILE
 from shared.bus import BusConfig
 from shared.errors import ConfigError
@@ -76,6 +77,9 @@ class ConsoleConfig(Frozen):
     slots_per_station: int = Field(default=2, ge=1, le=MAX_SLOTS)
     #: Seconds a station command may take to be answered.
     command_timeout_s: float = Field(default=5.0, gt=0)
+    #: The console's Prometheus metrics (the stations' gauges among them) and health endpoints, on a port of
+    #: their own beside the web pages (off unless the file turns them on).
+    metrics: MetricsConfig = MetricsConfig()
 
     @model_validator(mode="before")
     @classmethod

@@ -21,8 +21,11 @@ from pydantic import ValidationError
 from linecal.console.app import create_app
 from linecal.console.config import ConsoleConfig, check_exposure
 from linecal.console.live import LineView
+from linecal.console.metrics import console_registry
 from linecal.console.trail import ConsoleAudit
 from linecal.console.users import Accounts
+from services.metrics.endpoint import MetricsEndpoint
+from services.metrics.health import bus_problems
 from services.results.audit import AuditTrail
 from shared.bus import open_session
 from shared.errors import BusError, ConfigError, DataError
@@ -101,6 +104,27 @@ class Console:
             timeout_graceful_shutdown=SHUTDOWN_GRACE_S, lifespan="off", server_header=False,
             ssl_certfile=cfg.tls_cert_file, ssl_keyfile=cfg.tls_key_file))
         self._thread: threading.Thread | None = None
+        self.metrics = console_registry(self.view)
+        try:
+            self.endpoint = MetricsEndpoint(cfg.metrics, self.metrics, self._not_alive, self._not_ready,
+                                            "console") if cfg.metrics.enabled else None
+        except BaseException:
+            self.view.close()
+            self.session.close()
+            self.trail.close()
+            raise
+
+    def _not_alive(self) -> str:
+        if self._thread is not None and not self._thread.is_alive() and not self.stopping.is_set():
+            return "its web server stopped"
+        return ""
+
+    def _not_ready(self) -> list[str]:
+        """What keeps the console from serving the line now (its ``/readyz``)."""
+        out = [] if self.server.started else ["its web server is not serving yet"]
+        if not self.cfg.results_dir.is_dir():
+            out.append(f"the results directory {self.cfg.results_dir} is not there")
+        return out + bus_problems(self.session)
 
     def send_command(self, station: str, payload: dict[str, Any], timeout_s: float) -> dict[str, Any]:
         return query_command(self.session, self.cfg.line, station, payload, timeout_s)
@@ -141,6 +165,8 @@ class Console:
 
     def close(self) -> None:
         self.stopping.set()
+        if self.endpoint is not None:
+            self.endpoint.close()
         self.server.should_exit = True
         if self._thread is not None:
             self._thread.join(timeout=10)

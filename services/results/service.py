@@ -34,8 +34,12 @@ from typing import Any
 import zenoh
 from pydantic import Field, ValidationError
 
+from services.metrics.config import MetricsConfig
+from services.metrics.endpoint import MetricsEndpoint
+from services.metrics.health import bus_problems
 from services.results.mes_config import MesConfig
 from services.results.mes_push import MesPusher
+from services.results.metrics import ResultsMetrics
 from services.results.plotting import Plotter
 from services.results.store import ResultStore, StoreClosedError, StoreWriteError
 from shared.bus import BusConfig
@@ -71,6 +75,8 @@ class ResultsConfig(Frozen):
     #: A store request's largest payload; a larger one is refused in the callback, before it is queued (a
     #: real unit's record and datasets take well under 1 MiB; queue_size such requests are held in memory).
     max_request_bytes: int = Field(default=16 * 1024 * 1024, ge=1)
+    #: The service's Prometheus metrics and health endpoints (off unless the file turns them on).
+    metrics: MetricsConfig = MetricsConfig()
     #: Push every filed record to the plant's MES (``services.results.mes_push``); None: no hand-off.
     mes: MesConfig | None = None
 
@@ -107,6 +113,8 @@ class ResultsService:
                         ", ".join(str(p.relative_to(self.store.out)) for p in swept[:5])
                         + (", ..." if len(swept) > 5 else ""))
         self.counters: Counter[str] = Counter()
+        self._session = session
+        self.metrics = ResultsMetrics(self)
         try:
             self.mes = MesPusher(config.mes, self.store.out) if config.mes is not None else None
         except OSError as exc:
@@ -129,7 +137,30 @@ class ResultsService:
             session.declare_queryable(self.keys.results_latest_all, self._on_latest),
             session.liveliness().declare_token(self.keys.results_alive),
         ]
+        self.endpoint: MetricsEndpoint | None = None
+        if config.metrics.enabled:
+            try:
+                self.endpoint = MetricsEndpoint(config.metrics, self.metrics.registry, lambda: self.failure,
+                                                self._not_ready, "results service")
+            except BaseException:
+                self.close()  # its port is taken: nothing of it stays on the line
+                raise
         log.info("results service ready: line %s, writing to %s", config.line, self.store.out)
+
+    def _not_ready(self) -> list[str]:
+        """What keeps the service from filing now (its ``/readyz``)."""
+        out = [f"it cannot go on: {self.failure}"] if self.failed.is_set() else []
+        if not os.access(self.store.out, os.W_OK | os.X_OK):
+            out.append(f"its results directory {self.store.out} is not writable")
+        if not all(t.is_alive() for t in self._threads):
+            out.append("a thread of it ended")
+        return out + bus_problems(self._session)
+
+    def requests_waiting(self) -> int:
+        return self._requests.qsize()
+
+    def lookups_waiting(self) -> int:
+        return self._lookups.qsize()
 
     @property
     def plot_pids(self) -> set[int]:
@@ -235,7 +266,8 @@ class ResultsService:
         rec = request.record
         try:
             files = {name: text.encode() for name, text in request.files.items()}
-            written, path = self.store.store(rec, files, plots_pending=self.plotter is not None)
+            with self.metrics.store_seconds.time():
+                written, path = self.store.store(rec, files, plots_pending=self.plotter is not None)
         except DataError as exc:
             self.counters["rejected"] += 1
             log.warning("rejected the record of unit %r run %r: %s", rec.unit_serial, rec.run_id, exc)
@@ -252,6 +284,7 @@ class ResultsService:
         self.counters["stored" if written else "duplicates"] += 1
         if written:
             log.info("stored %s %s (%s) in %s", rec.unit_serial, rec.run_id, rec.verdict.value, path)
+            self.metrics.filed.labels(rec.verdict.value).inc()
             if self.mes is not None:  # filed first: the MES hears of records on file only
                 self.mes.submit(rec)
             if self.plotter is not None:
@@ -299,6 +332,8 @@ class ResultsService:
                 query.drop()
 
     def close(self) -> None:
+        if self.endpoint is not None:
+            self.endpoint.close()
         for e in self._entities:
             with suppress(zenoh.ZError):
                 e.undeclare()

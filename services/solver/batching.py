@@ -46,8 +46,11 @@ class _Warm:
 
 class Batcher:
     def __init__(self, config: SolverConfig, fitter: BatchFitter, default_product: Product | None,
-                 counters: Counters, hand_over: HandOver, fail: FailRun, die: Callable[[str], None]) -> None:
+                 counters: Counters, hand_over: HandOver, fail: FailRun, die: Callable[[str], None],
+                 on_fitted: Callable[[float], None] | None = None) -> None:
+        """``on_fitted``: told how long each batch's fit took (s), for the metrics."""
         self.config = config
+        self._on_fitted = on_fitted
         self.fitter = fitter
         self.default_product = default_product
         self._counters = counters
@@ -165,7 +168,10 @@ class Batcher:
         self.batch_sizes.append(len(datasets))
         self._counters.count("batches")
         self._counters.count("units_fitted", len(fits))
-        log.info("fitted %d unit(s) from %d run(s) in %.3f s", len(fits), len(batch), time.monotonic() - t0)
+        fit_s = time.monotonic() - t0
+        if self._on_fitted is not None:
+            self._on_fitted(fit_s)
+        log.info("fitted %d unit(s) from %d run(s) in %.3f s", len(fits), len(batch), fit_s)
         i = 0
         filings: list[tuple[RunReady, Callable[[], None]]] = []
         for run, product in zip(batch, products, strict=True):

@@ -6,6 +6,7 @@ from pathlib import Path
 
 from pydantic import Field
 
+from services.metrics.config import MetricsConfig
 from services.solver.fitting import FitSettings
 from shared.bus import BusConfig
 from shared.frozen import Frozen
@@ -50,3 +51,5 @@ class SolverConfig(Frozen):
     #: A run with a verification phase: how long (real time after its ``fitted`` report) the station may
     #: take to send its ``RunVerified``; then its units are filed with a failed ``verification`` check.
     verify_timeout_s: float = Field(default=600.0, gt=0)
+    #: The solver's Prometheus metrics and health endpoints (off unless the file turns them on).
+    metrics: MetricsConfig = MetricsConfig()

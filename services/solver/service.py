@@ -31,6 +31,8 @@ from contextlib import suppress
 
 import zenoh
 
+from services.metrics.endpoint import MetricsEndpoint
+from services.metrics.health import bus_problems
 from services.solver.adoption import Adopter
 from services.solver.assembler import Outcome, RunFailed, RunReady
 from services.solver.batching import Batcher
@@ -40,9 +42,10 @@ from services.solver.delivery import Delivery
 from services.solver.fitting import BatchFitter, UnitFit
 from services.solver.intake import StationIntake
 from services.solver.ledger import RunKey, RunLedger
+from services.solver.metrics import SolverMetrics
 from services.solver.ownership import LiveSolvers
 from services.solver.presence import StationPresence
-from services.solver.records import make_record, unit_report
+from services.solver.records import make_record, station_seconds, unit_report
 from services.solver.run_datasets import static_pose_count
 from services.solver.verification_hold import VerificationHold
 from shared.bus import router_events
@@ -78,12 +81,13 @@ class SolverService:
         self.delivery = Delivery(session, config.line, config.spool)
         self.counters = Counters()
         self.ledger = RunLedger()
+        self.metrics = SolverMetrics(self)  # read at each scrape: the endpoint opens once the parts are made
         self._reports = session.declare_publisher(f"{self.keys.base}/solver/reports",
                                                   encoding=zenoh.Encoding(ENCODING_JSON),
                                                   congestion_control=zenoh.CongestionControl.BLOCK)
         self._status = session.declare_queryable(self.keys.solver_status, self._on_status)
         self.batcher = Batcher(config, self.fitter, default_product, self.counters, self._hand_over,
-                               self._failed, self._die)
+                               self._failed, self._die, on_fitted=self.metrics.batch_fit.observe)
         self._ready = self.batcher.ready
         self.presence = StationPresence()
         self.hold = VerificationHold(config, self.ledger, self.counters, self._announce, self._file, self.owns,
@@ -113,6 +117,14 @@ class SolverService:
         self._token = session.liveliness().declare_token(self.keys.solver_alive(config.worker))
         # then the runs the stations kept for a solver (after a restart: the ones this solver did not file)
         self.adopter.start(self.intake)
+        self.endpoint: MetricsEndpoint | None = None
+        if config.metrics.enabled:
+            try:
+                self.endpoint = MetricsEndpoint(config.metrics, self.metrics.registry, lambda: self.fatal_reason,
+                                                self._not_ready, "solver")
+            except BaseException:
+                self.close()  # its port is taken: nothing of it stays on the line
+                raise
         log.info("solver %s ready: line %s", config.worker, config.line)
 
     # -- ownership and failure ------------------------------------------------------------------------
@@ -141,6 +153,10 @@ class SolverService:
             now = self.fatal.is_set()
         if now:
             hook()
+
+    def _not_ready(self) -> list[str]:
+        """What keeps the solver from fitting and filing now (its ``/readyz``)."""
+        return ([f"it cannot go on: {self.fatal_reason}"] if self.fatal_reason else []) + bus_problems(self._session)
 
     def _why_not_alive(self) -> str:
         if self._session.is_closed():
@@ -258,12 +274,22 @@ class SolverService:
                                            status="failed", reasons=[f"the solver could not make its record "
                                                                      f"({type(exc).__name__}: {exc}); see its log"])
         self.counters.count("runs_fitted")
+        self._observe(run, units)
         if run.started.routine.get("verify") is not None:
             attach = self.hold.hold(run, product, units, [record for record, _ in made])
             return lambda: attach([StoreRequest(record=record, files=fit.dataset.files()) for record, fit in made])
         self._announce(RunReport(station=key[0], run_id=key[1], status="fitted", units=list(units.values())))
         return lambda: self._file(key, run, units, [StoreRequest(record=record, files=fit.dataset.files())
                                                     for record, fit in made], False)
+
+    def _observe(self, run: RunReady, units: dict[str, UnitReport]) -> None:
+        """The run's fit latency, its cycle on its station's clock and its units' verdicts, for the metrics."""
+        self.metrics.fit_latency.observe(max(0.0, time.monotonic() - run.ready_at))
+        cycle_s = station_seconds(run.started.t_s, run.completed.t_s)
+        if cycle_s is not None:
+            self.metrics.cycle.observe(cycle_s)
+        for unit in units.values():
+            self.metrics.verdicts.labels(unit.verdict.value).inc()
 
     def _file(self, key: RunKey, run: RunReady, units: dict[str, UnitReport], requests: list[StoreRequest],
               fitted: bool) -> None:
@@ -310,6 +336,8 @@ class SolverService:
 
     def close(self) -> None:
         self._closing.set()
+        if self.endpoint is not None:
+            self.endpoint.close()
         self.adopter.close()
         self.hold.close()
         self.intake.close()

@@ -174,6 +174,20 @@ Event = Annotated[RunStarted | Segment | RunCompleted | RunAborted | RunVerified
 EVENT = TypeAdapter(Event)
 
 
+class StationCounts(Frozen):
+    """What a station has counted since it started, carried in its state for the plant's monitoring (the
+    console exposes them as per-station metrics, so no station PC needs a port of its own)."""
+
+    #: Devices (an IMU port, the Maestro) opened again after they failed, and attempts that did not work.
+    reopens: int = Field(default=0, ge=0)
+    reopens_failed: int = Field(default=0, ge=0)
+    #: The runs held in the station's retention until their final report, their bytes, and the runs its
+    #: bounds dropped before a final report came (their units must be run again if nobody filed them).
+    retention_runs: int = Field(default=0, ge=0)
+    retention_bytes: int = Field(default=0, ge=0)
+    retention_dropped: int = Field(default=0, ge=0)
+
+
 class GimbalState(Frozen):
     station: str
     run_id: str | None
@@ -189,3 +203,5 @@ class GimbalState(Frozen):
     #: reopened; ``degraded_reason`` then says which and why.
     health: Literal["ok", "degraded"] = "ok"
     degraded_reason: str = ""
+    #: The station's counters; ``None`` from a station that does not send them.
+    counts: StationCounts | None = None

@@ -16,7 +16,8 @@ PRODUCTS = Path(__file__).parents[2] / "shared" / "products"
 
 
 def copy_deploy(tmp: Path, port: int) -> Path:
-    """The deploy files in ``tmp``, every 7447 replaced by ``port``, state paths moved into ``tmp``."""
+    """The deploy files in ``tmp``, every 7447 replaced by ``port``, the metrics ports by 0 (any free one), state
+    paths moved into ``tmp``."""
     out = tmp / "deploy"
     shutil.copytree(DEPLOY, out)
     for f in out.glob("*"):
@@ -24,6 +25,8 @@ def copy_deploy(tmp: Path, port: int) -> Path:
             text = f.read_text().replace("7447", str(port)).replace("tcp/linecal-server:", "tcp/127.0.0.1:")
             text = text.replace("/var/lib/linecal/", f"{tmp}/state/")
             text = text.replace('"../shared/products/', f'"{PRODUCTS}/')  # the copy is not beside shared/
+            # the metrics ports: any free one (two solvers of a test, or another test beside it, share none)
+            text = re.sub(r"^port = 947[1-3]$", "port = 0", text, flags=re.MULTILINE)
             f.write_text(text)
     return out
 

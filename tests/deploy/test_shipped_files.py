@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from linecal.console.config import load_console
 from services.results.service import ResultsConfig
 from services.solver.service import SolverConfig
 from shared.fileconfig import load_toml
@@ -36,6 +37,11 @@ def test_service_files() -> None:
     assert load_product(solver.product_file).gyro.gain_window().low is not None
     results = load_toml(DEPLOY / "results.toml", ResultsConfig, ("out",))
     assert results.plots
+    console = load_console(DEPLOY / "console.toml")
+    # each on its own port, on loopback until the plant's Prometheus elsewhere needs it opened
+    metrics = [solver.metrics, results.metrics, console.metrics]
+    assert all(m.enabled and m.host == "127.0.0.1" for m in metrics)
+    assert len({m.port for m in metrics} | {console.port}) == 4
 
 
 @pytest.mark.parametrize("name", ["router.json5", "zenoh-client.json5"])

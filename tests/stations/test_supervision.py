@@ -253,7 +253,9 @@ def test_a_maestro_port_that_fails_mid_run_aborts_it_and_is_reopened_with_backof
         assert outcome.completed, outcome.reason
         while (got := attempts.get(timeout=10)) != "opened":
             assert got.startswith("failed: cannot open the Maestro port")
-        _state(pub.states, lambda s: s.health == "ok" and s.degraded_reason == "")
+        healed = _state(pub.states, lambda s: s.health == "ok" and s.degraded_reason == "")
+        # the reopens, counted in the state for the plant's monitoring (the console's per-station metrics)
+        assert healed.counts is not None and healed.counts.reopens >= 1 and healed.counts.reopens_failed >= 2
         done = [e for e in pub.events if isinstance(e, RunCompleted)]
         assert [e.run_id for e in done] == [outcome.run_id] and min(done[0].blocks.values()) > 0
         assert agent.gimbal.servos is agent.servos and agent.servos is not None

@@ -6,6 +6,8 @@ next one."""
 from __future__ import annotations
 
 import json
+import threading
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -27,15 +29,14 @@ def _records(*serials: str) -> list[CalibrationRecord]:
 
 
 def _poll(check: Callable[[], bool], timeout_s: float = 60.0) -> bool:
-    """Wait for ``check`` on the pusher's own counters (its thread counts them)."""
-    import threading
-
-    done = threading.Event()
-    for _ in range(int(timeout_s / 0.02)):
-        if check():
-            return True
-        done.wait(0.02)
-    return check()
+    """Wait for ``check`` on the pusher's own counters (its thread counts them), polling until the deadline."""
+    deadline = time.monotonic() + timeout_s
+    pace = threading.Event()  # never set: the poll's pace
+    while not check():
+        if time.monotonic() > deadline:
+            return False
+        pace.wait(0.02)
+    return True
 
 
 @pytest.fixture

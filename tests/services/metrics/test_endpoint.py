@@ -1,0 +1,47 @@
+"""A service's metrics endpoint over real HTTP on loopback: the registry's text, liveness and readiness that
+say why not, and a port already taken refused with what to change."""
+
+from __future__ import annotations
+
+import urllib.error
+import urllib.request
+
+import pytest
+from prometheus_client import CollectorRegistry, Counter
+
+from services.metrics.config import MetricsConfig
+from services.metrics.endpoint import MetricsEndpoint
+from shared.errors import ConfigError
+
+
+def _get(url: str) -> tuple[int, str]:
+    try:
+        with urllib.request.urlopen(url, timeout=30) as r:
+            return r.status, r.read().decode()
+    except urllib.error.HTTPError as exc:
+        with exc:
+            return exc.code, exc.read().decode()
+
+
+def test_metrics_health_and_readiness() -> None:
+    registry = CollectorRegistry()
+    Counter("linecal_test_things", "things", registry=registry).inc(3)
+    state = {"dead": "", "missing": ["its bus session reaches no router (is the router running?)"]}
+    ep = MetricsEndpoint(MetricsConfig(enabled=True), registry, lambda: state["dead"], lambda: state["missing"],
+                         "test service")
+    try:
+        assert ep.url.startswith("http://127.0.0.1:") and ep.port > 0  # loopback by default, any free port
+        status, text = _get(ep.url + "metrics")
+        assert status == 200 and "linecal_test_things_total 3.0" in text
+        assert _get(ep.url + "healthz") == (200, "ok\n")
+        status, text = _get(ep.url + "readyz")
+        assert status == 503 and "reaches no router" in text
+        state["missing"] = []
+        assert _get(ep.url + "readyz") == (200, "ready\n")
+        state["dead"] = "its batch thread died"
+        assert _get(ep.url + "healthz") == (503, "not alive: its batch thread died\n")
+        assert _get(ep.url + "other")[0] == 404
+        with pytest.raises(ConfigError, match=r"cannot serve its metrics on 127\.0\.0\.1:\d+: .*choose another `port`"):
+            MetricsEndpoint(MetricsConfig(enabled=True, port=ep.port), registry, lambda: "", list, "second service")
+    finally:
+        ep.close()
