@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import re
+import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -56,6 +58,15 @@ def test_router_services_and_two_stations_as_processes(tmp_path: Path) -> None:
         counters = json.loads("\n".join(status.lines[status.lines.index("{"):]))
         assert counters["runs_fitted"] == 2 and counters["units_fitted"] == 4
         assert counters["deliveries"]["acked"] == 4 and counters["rejected_messages"] == {}
+        # the shipped files' metrics and health endpoints, scraped as the plant's Prometheus does
+        for proc, sample in ((solver, "linecal_solver_fit_latency_seconds_count 2.0"),
+                             (results, 'linecal_results_units_filed_total{verdict="PASS"} 4.0')):
+            url = re.search(r"serves /metrics, /healthz and /readyz on (http://127\.0\.0\.1:\d+/)",
+                            proc.wait_for("serves /metrics")).group(1)  # type: ignore[union-attr]
+            with urllib.request.urlopen(url + "readyz", timeout=30) as r:
+                assert r.status == 200 and r.read() == b"ready\n"
+            with urllib.request.urlopen(url + "metrics", timeout=30) as r:
+                assert sample in r.read().decode().splitlines()
     finally:
         codes = {p.name: p.stop() for p in reversed(procs)}
     assert all(code == 0 for name, code in codes.items() if not name.startswith("sim")), codes
