@@ -282,11 +282,14 @@ class ResultsService:
                 self._fail(str(exc))
             return None
         self.counters["stored" if written else "duplicates"] += 1
+        if self.mes is not None:
+            # filed first: the MES hears of records on file only. A duplicate is the solver sending again a
+            # record whose acknowledgement it did not get (this service may have stopped between filing and
+            # queueing the push): pushed again under the same id, which the MES keeps once
+            self.mes.submit(rec)
         if written:
             log.info("stored %s %s (%s) in %s", rec.unit_serial, rec.run_id, rec.verdict.value, path)
             self.metrics.filed.labels(rec.verdict.value).inc()
-            if self.mes is not None:  # filed first: the MES hears of records on file only
-                self.mes.submit(rec)
             if self.plotter is not None:
                 self.plotter.queue(path)
         return StoreAck(unit_serial=rec.unit_serial, run_id=rec.run_id, status="stored" if written else "duplicate",

@@ -1,7 +1,7 @@
 """The hand-off of filed records to the plant's MES against a real HTTP receiver on loopback: down for a while
 (connections refused, then 503), then back: it gets every record, each accepted once; a record it refuses for
 good goes to the dead-letter folder with the reason; records waiting when the pusher stops are pushed by the
-next one."""
+next one; the results service files while the MES is down, and pushes a record sent again under the same id."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
+import zenoh
 
 from services.results.mes_config import MesConfig
 from services.results.mes_outbox import record_id
@@ -116,3 +117,25 @@ def test_the_mes_table_is_checked(tmp_path: Path) -> None:
     path.write_text('[mes]\nurl = "https://mes.plant.example/api"\nretry_first_s = 10\nretry_max_s = 1\n')
     with pytest.raises(ConfigError, match="retry_max_s"):
         load_toml(path, ResultsConfig)
+
+
+def test_the_results_service_files_while_the_mes_is_down(client: Callable[[], zenoh.Session], tmp_path: Path,
+                                                         receiver: MesReceiver) -> None:
+    from services.results.service import ResultsConfig, ResultsService
+
+    mes = MesConfig(url=receiver.url, timeout_s=5.0, retry_first_s=0.02, retry_max_s=0.2)
+    service = ResultsService(client(), ResultsConfig(line="l", out=tmp_path / "out", plots=False, mes=mes))
+    try:
+        request = store_request("SN-9", run_id="g1-run-9")
+        # filed and acknowledged at once, with nobody listening at the MES's address
+        assert service.handle(request).status == "stored"
+        assert service.mes is not None and _poll(lambda: service.mes.counters["retried"] >= 1)  # type: ignore[union-attr]
+        # the solver sends it again (it had no acknowledgement): stored once, pushed again under the same id
+        assert service.handle(request).status == "duplicate"
+        receiver.start()
+        rid = record_id(request.record)
+        assert receiver.wait(lambda r: r.answers[200] == 2)
+        assert set(receiver.records) == {rid} and receiver.accepted[rid] == 2  # the MES keeps it once
+        assert _poll(lambda: service.mes.waiting() == 0)  # type: ignore[union-attr]
+    finally:
+        service.close()
