@@ -6,6 +6,7 @@ when it can do its work now, e.g. its bus session is open and reaches a router a
 from __future__ import annotations
 
 import logging
+import socket
 import threading
 from collections.abc import Callable
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -46,13 +47,18 @@ class _Handler(BaseHTTPRequestHandler):
             log.exception("%s %s failed", srv.who, path)
             self._send(500, f"{type(exc).__name__}: {exc}\n".encode())
 
+    def do_HEAD(self) -> None:  # probes that only look at the status
+        self._head_only = True
+        self.do_GET()
+
     def _send(self, status: int, body: bytes, content_type: str = "text/plain; charset=utf-8") -> None:
         self.send_response(status)
         self.send_header("Content-Type", content_type)
         self.send_header("Content-Length", str(len(body)))
         self.send_header("Cache-Control", "no-store")
         self.end_headers()
-        self.wfile.write(body)
+        if not getattr(self, "_head_only", False):
+            self.wfile.write(body)
 
     def log_message(self, format: str, *args: Any) -> None:
         log.debug("%s: " + format, self.server.who, *args)  # a scrape every 15 s is not worth a log line
@@ -67,6 +73,8 @@ class _Server(ThreadingHTTPServer):
         self.live = live
         self.ready = ready
         self.who = who
+        if ":" in address[0]:  # an IPv6 address ("::1", "::")
+            self.address_family = socket.AF_INET6
         super().__init__(address, _Handler)
 
 

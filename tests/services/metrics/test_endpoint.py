@@ -41,7 +41,18 @@ def test_metrics_health_and_readiness() -> None:
         state["dead"] = "its batch thread died"
         assert _get(ep.url + "healthz") == (503, "not alive: its batch thread died\n")
         assert _get(ep.url + "other")[0] == 404
+        with urllib.request.urlopen(urllib.request.Request(ep.url + "readyz", method="HEAD"), timeout=30) as r:
+            assert r.status == 200 and r.read() == b""  # a probe that looks at the status only
         with pytest.raises(ConfigError, match=r"cannot serve its metrics on 127\.0\.0\.1:\d+: .*choose another `port`"):
             MetricsEndpoint(MetricsConfig(enabled=True, port=ep.port), registry, lambda: "", list, "second service")
+    finally:
+        ep.close()
+
+
+def test_an_ipv6_loopback_address() -> None:
+    ep = MetricsEndpoint(MetricsConfig(enabled=True, host="::1"), CollectorRegistry(), lambda: "", list, "test")
+    try:
+        assert ep.url.startswith("http://[::1]:")
+        assert _get(ep.url + "healthz") == (200, "ok\n")
     finally:
         ep.close()
