@@ -49,6 +49,9 @@ def register(sub: Any) -> None:
                         "from the operator's console, which is served on loopback; prints its URL, until Ctrl-C")
     d.add_argument("--console-port", type=int, default=0, metavar="PORT",
                    help="the console's port with --console (default: a free one)")
+    d.add_argument("--metrics", action="store_true",
+                   help="with --console: the solver, the results service and the console also serve their "
+                        "Prometheus metrics and health endpoints on loopback (free ports; their URLs are printed)")
     d.set_defaults(handler=_run_demo)
 
 
@@ -211,13 +214,19 @@ def _serve_console(args: argparse.Namespace) -> int:
     from linecal.console.server import Console
     from linecal.console.users import Accounts, Role, new_account
     from linecal.inprocess import InProcessLine
+    from services.metrics.config import MetricsConfig
+    from services.results.service import ResultsConfig
+    from services.solver.config import SolverConfig
     from shared.bus import BusConfig
     from shared.signals import stop_on_signals
     from stations.sim.faults import fault_named
 
     logging.getLogger().setLevel(logging.INFO if args.verbose else logging.WARNING)
     stop = stop_on_signals()
-    line = InProcessLine(args.out.resolve(), plots=not args.no_plots, serve=True)
+    metrics = MetricsConfig(enabled=args.metrics)
+    line = InProcessLine(args.out.resolve(), plots=not args.no_plots, serve=True,
+                         solver=SolverConfig(grace_s=3.0, metrics=metrics),
+                         results_settings=ResultsConfig(metrics=metrics))
     console: Console | None = None
     try:
         names = [f"gimbal-{i + 1:02d}" for i in range(args.stations)]
@@ -227,7 +236,7 @@ def _serve_console(args: argparse.Namespace) -> int:
                                                     PasswordHasher())}, hasher=PasswordHasher())
         console = Console(ConsoleConfig(line=line.line, port=args.console_port, bus=BusConfig(connect=[line.endpoint]),
                                         results_dir=args.out.resolve(), slots_per_station=args.slots,
-                                        stations=names), accounts)
+                                        stations=names, metrics=metrics), accounts)
         url = console.start()
         for i, n in enumerate(names):
             faults = [fault_named(args.fault, FAULTY_SLOT)] if args.fault and n == FAULTY_STATION else []
@@ -240,6 +249,11 @@ def _serve_console(args: argparse.Namespace) -> int:
               flush=True)
         print(f"router: {line.endpoint}  (line {line.line}); from another shell, e.g.:", flush=True)
         print(f"  linecal command --connect {line.endpoint} --line {line.line} --station {names[0]} home", flush=True)
+        served = {"solver": line.solver.endpoint, "results service": line.results.endpoint if line.results else None,
+                  "console": console.endpoint}
+        for who, endpoint in served.items():
+            if endpoint is not None:
+                print(f"metrics of the {who}: {endpoint.url}metrics  (and /healthz, /readyz)", flush=True)
         stop.wait()
     finally:
         if console is not None:
