@@ -1,6 +1,6 @@
 """``linecal demo --console`` as a process: it prints the console's URL, a one-time account, and the router's
-endpoint with a ``linecal command`` line that works, serves the line page's data once logged in, and stops
-cleanly on Ctrl-C."""
+endpoint with a ``linecal command`` line that works, and the services' ready metrics endpoints (``--metrics``);
+serves the line page's data once logged in, and stops cleanly on Ctrl-C."""
 
 from __future__ import annotations
 
@@ -21,8 +21,8 @@ def test_demo_console_serves_until_interrupted(tmp_path: Path) -> None:
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen(
         [sys.executable, "-m", "linecal", "demo", "--console", "--stations", "1", "--slots", "1", "--no-plots",
-         "--out", str(tmp_path / "out")], cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-        text=True)
+         "--metrics", "--out", str(tmp_path / "out")], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT, text=True)
     lines: queue.Queue[str] = queue.Queue()
     assert proc.stdout is not None
     threading.Thread(target=lambda: [lines.put(x) for x in proc.stdout], daemon=True).start()  # type: ignore[union-attr]
@@ -38,6 +38,12 @@ def test_demo_console_serves_until_interrupted(tmp_path: Path) -> None:
         password = account[4]
         router, example = lines.get(timeout=30), lines.get(timeout=30)
         assert router.startswith("router: tcp/127.0.0.1:")
+        # --metrics: each service's endpoint on loopback, ready
+        metrics = [lines.get(timeout=30).split() for _ in range(3)]
+        assert [m[3] for m in metrics] == ["solver:", "results", "console:"], metrics
+        for m in metrics:
+            scrape = next(word for word in m if word.startswith("http://127.0.0.1:"))
+            assert httpx.get(scrape.removesuffix("metrics") + "readyz", timeout=30).text == "ready\n"
         # the example command line works against the demo: the station answers and accepts Go Home
         argv = example.split()
         assert argv[:2] == ["linecal", "command"] and argv[argv.index("--connect") + 1] == router.split()[1]
