@@ -34,10 +34,16 @@ from typing import Any
 import zenoh
 from pydantic import Field, ValidationError
 
+from services.metrics.config import MetricsConfig
+from services.metrics.endpoint import MetricsEndpoint
+from services.metrics.health import bus_problems
+from services.results.mes_config import MesConfig
+from services.results.mes_push import MesPusher
+from services.results.metrics import ResultsMetrics
 from services.results.plotting import Plotter
 from services.results.store import ResultStore, StoreClosedError, StoreWriteError
 from shared.bus import BusConfig
-from shared.errors import DataError
+from shared.errors import ConfigError, DataError
 from shared.frozen import Frozen
 from shared.serials import check_serial
 from shared.wire.keys import LineKeys
@@ -72,6 +78,10 @@ class ResultsConfig(Frozen):
     #: The line's public record key (``record-signing.pub`` from ``linecal deploy certs``): what ``linecal
     #: results verify --config`` checks every record's signature against (``--public-key`` overrides it).
     record_public_key_file: Path | None = None
+    #: The service's Prometheus metrics and health endpoints (off unless the file turns them on).
+    metrics: MetricsConfig = MetricsConfig()
+    #: Push every filed record to the plant's MES (``services.results.mes_push``); None: no hand-off.
+    mes: MesConfig | None = None
 
 
 @dataclass
@@ -106,6 +116,14 @@ class ResultsService:
                         ", ".join(str(p.relative_to(self.store.out)) for p in swept[:5])
                         + (", ..." if len(swept) > 5 else ""))
         self.counters: Counter[str] = Counter()
+        self._session = session
+        self.metrics = ResultsMetrics(self)
+        try:
+            self.mes = MesPusher(config.mes, self.store.out) if config.mes is not None else None
+        except OSError as exc:
+            self.store.close()
+            raise ConfigError(f"the MES outbox or dead-letter folder cannot be made ({exc}); check the owner and "
+                              "mount of the [mes] folders (outbox_dir, dead_letter_dir) of the results file") from exc
         self._capacity = threading.BoundedSemaphore(config.queue_size)  # store requests accepted, not answered
         self._requests: queue.Queue[_Job | None] = queue.Queue()  # bounded by the capacity
         self._lookups: queue.Queue[zenoh.Query | None] = queue.Queue(maxsize=LOOKUP_QUEUE)
@@ -122,7 +140,30 @@ class ResultsService:
             session.declare_queryable(self.keys.results_latest_all, self._on_latest),
             session.liveliness().declare_token(self.keys.results_alive),
         ]
+        self.endpoint: MetricsEndpoint | None = None
+        if config.metrics.enabled:
+            try:
+                self.endpoint = MetricsEndpoint(config.metrics, self.metrics.registry, lambda: self.failure,
+                                                self._not_ready, "results service")
+            except BaseException:
+                self.close()  # its port is taken: nothing of it stays on the line
+                raise
         log.info("results service ready: line %s, writing to %s", config.line, self.store.out)
+
+    def _not_ready(self) -> list[str]:
+        """What keeps the service from filing now (its ``/readyz``)."""
+        out = [f"it cannot go on: {self.failure}"] if self.failed.is_set() else []
+        if not os.access(self.store.out, os.W_OK | os.X_OK):
+            out.append(f"its results directory {self.store.out} is not writable")
+        if not all(t.is_alive() for t in self._threads):
+            out.append("a thread of it ended")
+        return out + bus_problems(self._session)
+
+    def requests_waiting(self) -> int:
+        return self._requests.qsize()
+
+    def lookups_waiting(self) -> int:
+        return self._lookups.qsize()
 
     @property
     def plot_pids(self) -> set[int]:
@@ -228,7 +269,8 @@ class ResultsService:
         rec = request.record
         try:
             files = {name: text.encode() for name, text in request.files.items()}
-            written, path = self.store.store(rec, files, plots_pending=self.plotter is not None)
+            with self.metrics.store_seconds.time():
+                written, path = self.store.store(rec, files, plots_pending=self.plotter is not None)
         except DataError as exc:
             self.counters["rejected"] += 1
             log.warning("rejected the record of unit %r run %r: %s", rec.unit_serial, rec.run_id, exc)
@@ -243,8 +285,14 @@ class ResultsService:
                 self._fail(str(exc))
             return None
         self.counters["stored" if written else "duplicates"] += 1
+        if self.mes is not None:
+            # filed first: the MES hears of records on file only. A duplicate is the solver sending again a
+            # record whose acknowledgement it did not get (this service may have stopped between filing and
+            # queueing the push): pushed again under the same id, which the MES keeps once
+            self.mes.submit(rec)
         if written:
             log.info("stored %s %s (%s) in %s", rec.unit_serial, rec.run_id, rec.verdict.value, path)
+            self.metrics.filed.labels(rec.verdict.value).inc()
             if self.plotter is not None:
                 self.plotter.queue(path)
         return StoreAck(unit_serial=rec.unit_serial, run_id=rec.run_id, status="stored" if written else "duplicate",
@@ -290,6 +338,8 @@ class ResultsService:
                 query.drop()
 
     def close(self) -> None:
+        if self.endpoint is not None:
+            self.endpoint.close()
         for e in self._entities:
             with suppress(zenoh.ZError):
                 e.undeclare()
@@ -299,6 +349,8 @@ class ResultsService:
             t.join(timeout=60)
         if self.plotter is not None:
             self.plotter.close(self.config.stop_plots_s)
+        if self.mes is not None:
+            self.mes.close()
         self.store.close()
 
 

@@ -6,6 +6,7 @@ from pathlib import Path
 
 from pydantic import Field
 
+from services.metrics.config import MetricsConfig
 from services.solver.fitting import FitSettings
 from shared.bus import BusConfig
 from shared.frozen import Frozen
@@ -54,3 +55,5 @@ class SolverConfig(Frozen):
     #: record is signed with it (``shared.signing``). Without it records are filed unsigned, saying so
     #: (``"signature": null``), and ``linecal results verify`` fails them unless given ``--allow-unsigned``.
     signing_key_file: Path | None = None
+    #: The solver's Prometheus metrics and health endpoints (off unless the file turns them on).
+    metrics: MetricsConfig = MetricsConfig()
