@@ -99,6 +99,8 @@ class Batcher:
         while True:
             if pending and self.ready.empty():
                 self._file(pending.popleft())
+                if not pending and self.ready.empty():  # the line has caught up: freed blocks go back
+                    give_back_memory()
                 continue
             first = self.ready.get()
             if first is None:
