@@ -104,12 +104,13 @@ def register(sub: Any) -> None:
 def _run_router(args: argparse.Namespace) -> int:
     import zenoh
 
-    from shared.bus import BusConfig, open_session
+    from shared.bus import BusConfig, no_shared_memory, open_session
     from shared.errors import BusError, ConfigError
 
     if args.config is not None:
         try:
             conf = zenoh.Config.from_file(str(args.config))
+            no_shared_memory(conf)  # as every session linecal opens
             if args.listen:
                 conf.insert_json5("listen/endpoints", json.dumps(args.listen))
             session = zenoh.open(conf)

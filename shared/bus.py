@@ -35,6 +35,7 @@ class BusConfig(Frozen):
         else:
             conf = zenoh.Config()
         conf.insert_json5("mode", json.dumps(self.mode))
+        no_shared_memory(conf)  # whatever the file says
         conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
         if self.connect:
             conf.insert_json5("connect/endpoints", json.dumps(self.connect))
@@ -45,6 +46,14 @@ class BusConfig(Frozen):
         if self.listen:
             conf.insert_json5("listen/endpoints", json.dumps(self.listen))
         return conf
+
+
+def no_shared_memory(conf: zenoh.Config) -> None:
+    """Turn Zenoh's shared-memory transport off in ``conf``. With it on (Zenoh's default) a process maps a
+    16 MiB pool of each process on its machine that sent it a message over 3 KB; a sender killed and started
+    again leaves its pool in /dev/shm and mapped in every receiver, which then map its new one too: 16 MiB
+    more in each process per restart, for good."""
+    conf.insert_json5("transport/shared_memory/enabled", "false")
 
 
 def open_session(config: BusConfig) -> zenoh.Session:

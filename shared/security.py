@@ -350,6 +350,7 @@ def make_line_security(line: str, stations: Sequence[str], out: Path, *, router_
                                  "listen_certificate_base64": _b64(work / "router.pem"),
                                  "enable_mtls": True}},
                 "auth": {"usrpwd": {"dictionary_file": str(install / DICTIONARY_FILE)}},
+                "shared_memory": {"enabled": False},  # for zenohd too (shared.bus.no_shared_memory says why)
             },
             "access_control": access_control(line, identities),
         }
@@ -370,6 +371,7 @@ def make_line_security(line: str, stations: Sequence[str], out: Path, *, router_
                                      "connect_certificate_base64": _b64(work / f"{who.name}.pem"),
                                      "enable_mtls": True}},
                     "auth": {"usrpwd": {"user": who.name, "password": passwords[who.name]}},
+                    "shared_memory": {"enabled": False},
                 },
             }
             clients[who.name] = out / who.client_file
