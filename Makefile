@@ -1,6 +1,7 @@
 # The two commands a new machine needs: `make demo` (the in-process line) and `make test`.
 # Both create the virtual environment in .venv first (Python 3.11+, packages from PyPI). `make test-faults`
-# runs the fault-injection suite on the multi-process line (root for its tmpfs mounts); CI runs it after `make test`.
+# runs the fault-injection suite on the multi-process line (root for its tmpfs mounts); CI runs it after `make test`,
+# then `make test-soak`: 16 stations under random faults from a seeded schedule, at most 10 minutes.
 # The development environment installs from constraints.txt: every package pinned, the linters and the type
 # checker included, so a new release cannot change a verdict on code nobody changed. `make lock` upgrades
 # the pins on purpose (commit constraints.txt on its own); `make test-latest` proves the newest releases
@@ -12,7 +13,7 @@ BIN := $(VENV)/bin
 LATEST ?= .venv-latest
 PIP := pip install --quiet --disable-pip-version-check
 
-.PHONY: demo test test-quick test-browser test-faults test-honesty test-latest lint lock bench clean
+.PHONY: demo test test-quick test-browser test-faults test-soak test-honesty test-latest lint lock bench clean
 
 # The suite on two xdist workers; the tests that drive a line in real time (the process tier) share one worker,
 # one after another (--dist loadgroup), so that they do not stretch each other's segments.
@@ -27,7 +28,7 @@ demo: $(VENV)/.installed
 	$(BIN)/linecal demo
 
 test: $(VENV)/.installed
-	$(BIN)/python -m pytest -q $(XDIST) -m "not browser and not faults and not honesty"
+	$(BIN)/python -m pytest -q $(XDIST) -m "not browser and not faults and not soak and not honesty"
 
 # The unit tier alone: no bus, no other process (under a minute).
 test-quick: $(VENV)/.installed
@@ -41,6 +42,13 @@ test-browser: $(VENV)/.installed
 test-faults: $(VENV)/.installed
 	$(BIN)/python -m pytest -q -m faults tests/faults
 	$(BIN)/python -m tests.faults.table
+
+# The chaos soak: 16 simulated stations under faults at random times from a seeded schedule (LINECAL_SOAK_SEED),
+# bounded at 10 minutes (an interrupt lets the test stop every process it started); its table is printed
+# whether it passed or not.
+test-soak: $(VENV)/.installed
+	timeout --signal=INT --kill-after=60 600 $(BIN)/python -m pytest -q -m soak tests/soak; status=$$?; \
+	  $(BIN)/python -m tests.soak.table; exit $$status
 
 # Honest uncertainty: every record against the simulator's truth on 192 units drawn through the in-process
 # line (about two minutes); the table of the session is printed whether the tests passed or not.
@@ -65,7 +73,7 @@ test-latest:
 	$(MAKE) $(LATEST)/.installed
 	$(call freeze,$(LATEST)) | diff <(grep -v '^#' constraints.txt) - | grep '^[<>]' \
 	  || echo "the newest releases in range are the pinned ones"
-	$(LATEST)/bin/python -m pytest -q $(XDIST) -m "not browser and not faults and not honesty"
+	$(LATEST)/bin/python -m pytest -q $(XDIST) -m "not browser and not faults and not soak and not honesty"
 
 # Pins the newest releases in range into constraints.txt; then `make test test-latest lint`, and commit it alone.
 lock:

@@ -22,7 +22,7 @@ from shared.unit_dataset import UnitDataset
 
 # -- tiers ----------------------------------------------------------------------------------------------------
 #: The tiers, cheapest first; a test is in the highest one it reaches.
-TIERS = ("unit", "bus", "process", "browser", "faults")
+TIERS = ("unit", "bus", "process", "browser", "faults", "soak")
 #: A test that requests one of these fixtures (directly or through another fixture) talks over a real bus
 #: (``demo_unit`` runs a unit through the in-process line).
 BUS_FIXTURES = frozenset({"router", "client", "make_line", "demo_unit"})

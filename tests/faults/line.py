@@ -9,6 +9,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from services.results.store import INDEX_FILE, RECORD_FILE, ResultStore
+from shared.wire.keys import LineKeys
 from tests.conftest import free_port
 from tests.deploy.procs import Proc, copy_deploy, sim_station
 
@@ -16,6 +17,11 @@ from tests.deploy.procs import Proc, copy_deploy, sim_station
 REPORT_TIMEOUT_S = 40.0
 #: Longest wait for one simulated run to end (about 10 s on a quiet machine).
 RUN_TIMEOUT_S = 180.0
+
+#: Sample blocks a second the router lets through from a station whose blocks it drops (a station sends
+#: about 30 per slot).
+PASSED_HZ = 2.0
+KEYS = LineKeys("line-a")
 
 _STARTED = re.compile(r"run (\S+) started: units (.+)$")
 #: A station's log line when its run starts.
@@ -25,6 +31,15 @@ _STATION_REASON = re.compile(r"run (\S+?):? (?:aborted: |was not (?:fitted|filed
                              r"from the solver)(.*)$")
 _SOLVER_REASON = re.compile(r"run (\S+) (?:of station \S+ )?not fitted: (.*)$")
 _STORED = re.compile(r"stored (\S+) (\S+) \(")
+
+
+@dataclass(frozen=True)
+class Started:
+    """A run a station started, by its log: the station, the run's id and its units' serials."""
+
+    station: str
+    run_id: str
+    serials: list[str]
 
 
 @dataclass
@@ -46,6 +61,8 @@ class Outcome:
     others_ok: bool | None = None
     note: str = ""
     problems: list[str] = field(default_factory=list)
+    #: Why each run counted in ``aborted`` was not filed, by run id.
+    reasons: dict[str, str] = field(default_factory=dict)
 
     def to_json(self) -> str:
         return json.dumps(asdict(self))
@@ -53,6 +70,20 @@ class Outcome:
     @property
     def meets_target(self) -> bool:
         return self.lost == 0 and self.duplicated == 0 and self.half_written == 0 and self.others_ok is not False
+
+
+def dropping_router(port: int, stations: tuple[str, ...], passed_hz: float) -> dict[str, object]:
+    """A router's configuration on ``tcp/127.0.0.1:<port>`` that passes at most ``passed_hz`` of each of
+    ``stations``' sample blocks a second to its subscribers (Zenoh's downsampling, egress)."""
+    return {
+        "mode": "router",
+        "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {"shared_memory": {"enabled": False}},
+        "downsampling": [{"id": f"drop-{name}-samples", "messages": ["put"], "flows": ["egress"],
+                          "rules": [{"key_expr": KEYS.station(name, "samples"), "freq": passed_hz}]}
+                         for name in stations],
+    }
 
 
 class Line:
@@ -75,8 +106,15 @@ class Line:
         self.procs.append(proc)
         return proc
 
-    def start_router(self) -> Proc:
-        self.router = self._start(Proc("router", "--config", str(self.deploy / "router.json5"), name="router"))
+    def start_router(self, drop_samples_of: tuple[str, ...] = (), passed_hz: float = PASSED_HZ) -> Proc:
+        """The router from the deploy file, or, with ``drop_samples_of``, one that passes at most ``passed_hz``
+        of those stations' sample blocks a second to the solver (Zenoh's downsampling, egress): blocks
+        dropped on the way."""
+        config = self.deploy / "router.json5"
+        if drop_samples_of:
+            config = self.deploy / "router-drops.json5"
+            config.write_text(json.dumps(dropping_router(self.port, drop_samples_of, passed_hz)))
+        self.router = self._start(Proc("router", "--config", str(config), name="router"))
         self.router.wait_for("router ready")
         return self.router
 
@@ -110,15 +148,22 @@ class Line:
                 procs.append(again)
         return again
 
-    def station(self, name: str, seed: int, runs: int = 1, sim_extra: str = "") -> Proc:
+    def station(self, name: str, seed: int, runs: int = 1, sim_extra: str = "", routine: str | None = None,
+                batch_file: Path | None = None, report_timeout_s: float = REPORT_TIMEOUT_S) -> Proc:
+        """A simulated station (seed ``seed``) running ``runs`` batches (0: until stopped) of ``routine`` (a
+        file of deploy/; the station file's own when None), its batches from ``batch_file`` if given (the
+        operator's file, ``--serials-file``), else the simulator's own units."""
         path = sim_station(self.deploy, name, seed)
         text = re.sub(r"time_scale = [\d.]+", f"time_scale = {self.time_scale}", path.read_text())
         if sim_extra:
             text = text.replace("[simulator]\n", f"[simulator]\n{sim_extra}\n")
+        if routine is not None:
+            text = re.sub(r'routine_file = "[^"]*"', f'routine_file = "{routine}"', text)
         path.write_text(text)
+        batches = ["--serials-file", str(batch_file)] if batch_file is not None else []
         # --state-dir as a station PC has its state directory: its retained runs survive a kill
         proc = self._start(Proc("station", "--config", str(path), "--runs", str(runs), "--report-timeout-s",
-                                str(REPORT_TIMEOUT_S), "--state-dir", str(self.tmp / "state"), name=name))
+                                str(report_timeout_s), "--state-dir", str(self.tmp / "state"), *batches, name=name))
         self.stations.setdefault(name, []).append(proc)
         return proc
 
@@ -142,32 +187,44 @@ class Line:
     def _lines(self, procs: list[Proc]) -> list[str]:
         return [line for p in procs for line in p.lines]
 
+    def started(self) -> list[Started]:
+        """Every run a station started, by the stations' logs (the processes killed included)."""
+        return [Started(name, m.group(1), [s.strip() for s in m.group(2).split(",")])
+                for name, procs in self.stations.items() for line in self._lines(procs)
+                if (m := _STARTED.search(line)) is not None]
+
+    def reasons(self) -> dict[str, str]:
+        """Why a run was not filed, by run id: the station's word (aborted, not fitted or filed, no final
+        report), else the solver's (not fitted)."""
+        solver_lines = self._lines([p for p in self.procs if p.args[:1] == ("solver",)])
+        found = {m.group(1): m.group(2) for line in solver_lines if (m := _SOLVER_REASON.search(line))}
+        for procs in self.stations.values():
+            found.update({m.group(1): m.group(2) for line in self._lines(procs) if (m := _STATION_REASON.search(line))})
+        return found
+
+    def filed(self, run: Started) -> bool:
+        """Every unit of the run has its record."""
+        return all((self.out / s / run.run_id / RECORD_FILE).is_file() for s in run.serials)
+
     def account(self, fault: str, others: list[str], note: str = "") -> Outcome:
         """What became of every run a station started (call once the services are stopped)."""
         result = Outcome(fault, note=note)
-        solver_lines = self._lines([p for p in self.procs if p.args[:1] == ("solver",)])
-        solver_reasons = {m.group(1): m.group(2) for line in solver_lines if (m := _SOLVER_REASON.search(line))}
+        reasons = self.reasons()
         others_filed = True
-        for name, procs in self.stations.items():
-            lines = self._lines(procs)
-            reasons = {m.group(1): m.group(2) for line in lines if (m := _STATION_REASON.search(line))}
-            for line in lines:
-                if (m := _STARTED.search(line)) is None:
-                    continue
-                run_id, serials = m.group(1), [s.strip() for s in m.group(2).split(",")]
-                result.expected += 1
-                if all((self.out / s / run_id / RECORD_FILE).is_file() for s in serials):
-                    result.filed += 1
-                    continue
-                if name in others:
-                    others_filed = False
-                if run_id in reasons or run_id in solver_reasons:
-                    result.aborted += 1
-                    result.problems.append(f"not filed: run {run_id} of {name}: "
-                                           f"{reasons.get(run_id) or solver_reasons.get(run_id)}"[:300])
-                else:
-                    result.lost += 1
-                    result.problems.append(f"lost: run {run_id} of {name} (units {', '.join(serials)})")
+        for run in self.started():
+            result.expected += 1
+            if self.filed(run):
+                result.filed += 1
+                continue
+            if run.station in others:
+                others_filed = False
+            if run.run_id in reasons:
+                result.aborted += 1
+                result.reasons[run.run_id] = reasons[run.run_id]
+                result.problems.append(f"not filed: run {run.run_id} of {run.station}: {reasons[run.run_id]}"[:300])
+            else:
+                result.lost += 1
+                result.problems.append(f"lost: run {run.run_id} of {run.station} (units {', '.join(run.serials)})")
         result.others_ok = others_filed if others else None
         stored = [m.groups() for line in self._lines([p for p in self.procs if p.args[:1] == ("results",)])
                   if (m := _STORED.search(line))]

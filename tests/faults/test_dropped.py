@@ -5,32 +5,16 @@ replies are no puts: the downsampling does not touch them). Never filed from par
 
 from __future__ import annotations
 
-import json
 import re
 from collections.abc import Callable
 
-from shared.wire.keys import LineKeys
-from tests.deploy.procs import Proc
 from tests.faults.line import Line, Outcome
 
 Record = Callable[[Outcome], Outcome]
-KEYS = LineKeys("line-a")
-#: Sample blocks a second let through to the solver (a station sends about 30 per slot).
-PASSED_HZ = 2.0
 
 
 def test_sample_blocks_dropped_on_the_way(line: Line, record: Record) -> None:
-    conf = {
-        "mode": "router",
-        "listen": {"endpoints": [f"tcp/127.0.0.1:{line.port}"]},
-        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-        "downsampling": [{"id": "drop-sim-01-samples", "messages": ["put"], "flows": ["egress"],
-                          "rules": [{"key_expr": KEYS.station("sim-01", "samples"), "freq": PASSED_HZ}]}],
-    }
-    router_file = line.deploy / "router-drops.json5"
-    router_file.write_text(json.dumps(conf))
-    line.router = line._start(Proc("router", "--config", str(router_file), name="router"))
-    line.router.wait_for("router ready")
+    line.start_router(drop_samples_of=("sim-01",))
     line.start_results(wait=False)
     solver = line.start_solver()
     assert line.results is not None
