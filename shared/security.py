@@ -401,6 +401,7 @@ def make_line_security(line: str, stations: Sequence[str], out: Path, *, router_
                                  "listen_certificate_base64": _b64(work / "router.pem"),
                                  "enable_mtls": True}},
                 "auth": {"usrpwd": {"dictionary_file": str(install / DICTIONARY_FILE)}},
+                "shared_memory": {"enabled": False},  # for zenohd too (shared.bus.no_shared_memory says why)
             },
             "access_control": access_control(line, identities),
         }
@@ -433,6 +434,7 @@ def write_client(out: Path, who: Identity, line: str, router_host: str, port: in
                              "connect_certificate_base64": _b64(work / f"{who.name}.pem"),
                              "enable_mtls": True}},
             "auth": {"usrpwd": {"user": who.name, "password": password}},
+            "shared_memory": {"enabled": False},
         },
     }
     path = out / who.client_file
