@@ -12,7 +12,7 @@ import pytest
 from linecal.cli import main
 from shared.calibration import gain_and_bias
 from shared.datasets import ACCEL_MAG_FILE, COLUMNS, GYRO_FILES, read_columns
-from shared.records import FitFailure, LimitCheck, SensorCalibration, Verdict
+from shared.records import FORMAT_VERSION, FitFailure, LimitCheck, SensorCalibration, Verdict
 from shared.sensor_model import GainModel, SensorKind
 from tests.demo_units import ACCEL_FIELD, MAG_FIELD, DemoUnit, demo_unit, full_model_record
 
@@ -92,13 +92,13 @@ def _write(record: object, path: Path) -> Path:
 def test_an_unknown_format_version_is_refused(demo_unit: DemoUnit, tmp_path: Path,
                                               capsys: pytest.CaptureFixture[str]) -> None:
     doc = json.loads(demo_unit.record_path.read_text())
-    doc["format_version"] = 6
+    doc["format_version"] = FORMAT_VERSION + 1  # a format a later linecal writes
     path = tmp_path / "calibration.json"
     path.write_text(json.dumps(doc))
     out = tmp_path / "o.csv"
     assert _apply(path, demo_unit.unit_dir / ACCEL_MAG_FILE, out) == 2
     err = capsys.readouterr().err
-    assert "format version 6" in err and "upgrade linecal" in err and str(path) in err
+    assert f"format version {FORMAT_VERSION + 1}" in err and "upgrade linecal" in err and str(path) in err
     assert not out.exists()
 
 
