@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import builtins
 import errno
+import logging
 import os
 import shutil
 import sqlite3
@@ -44,6 +45,8 @@ from shared.atomic import PROBE_PREFIX, fsync_dir, probe_writable
 from shared.errors import DataError, LinecalError
 from shared.records import CalibrationRecord, load_record
 from shared.serials import check_run_id, check_serial
+
+log = logging.getLogger("linecal.results")
 
 __all__ = ["INDEX_FILE", "PLOTS_PENDING", "PLOT_FILE_MODE", "RECORD_FILE", "UNIT_DIR_MODE", "FileAudit",
            "FileProblem", "ResultStore", "draw_plots", "sha256_hex"]
@@ -150,10 +153,15 @@ class ResultStore:
 
     def check_writable(self) -> None:
         """Write, fsync and remove a probe file in the results directory: a service must not start on a
-        directory it cannot write (read-only mount, wrong owner), where every record would wait forever."""
+        directory it cannot write (read-only mount, wrong owner), where every record would wait forever. A full
+        disk is no reason not to start: its records wait, sent again, until there is space (said in the log)."""
         try:
             probe_writable(self.out)
         except OSError as exc:
+            if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+                log.warning("the results directory %s is full (%s): records are filed once there is space again; "
+                            "free space on the results disk", self.out, exc.strerror)
+                return
             raise DataError(f"the results directory {self.out} is not writable: {exc.strerror}; make it writable "
                             "by the service's user, or give another `out` (deploy/results.toml)") from exc
 

@@ -15,7 +15,14 @@ import pytest
 import zenoh
 
 from services.results.service import ResultsConfig, ResultsService
-from services.results.store import PLOT_FILE_MODE, RECORD_FILE, UNIT_DIR_MODE, ResultStore, draw_plots
+from services.results.store import (
+    PLOT_FILE_MODE,
+    RECORD_FILE,
+    UNIT_DIR_MODE,
+    ResultStore,
+    StoreWriteError,
+    draw_plots,
+)
 from shared.errors import DataError
 from shared.wire.keys import LineKeys
 from shared.wire.results import StoreAck
@@ -204,3 +211,26 @@ def test_a_service_on_a_directory_it_cannot_create_says_so_in_one_line_and_exits
     assert "Traceback" not in done.stdout + done.stderr
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and "cannot create the results directory" in lines[0], lines
+
+
+def test_a_service_started_on_a_full_disk_starts_and_files_once_there_is_space(
+        small_disk: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """A results service killed and started again while its disk is full must not stay down: its records wait
+    (the solver sends them again) until the space is back."""
+    out = small_disk / "out"
+    ResultStore(out).close()
+    filler = fill(small_disk)
+    with caplog.at_level("WARNING", logger="linecal.results"):
+        store = ResultStore(out)
+    try:
+        assert any("is full" in r.getMessage() and "free space" in r.getMessage() for r in caplog.records)
+        req = store_request("U1")
+        files = {k: v.encode() for k, v in req.files.items()}
+        with pytest.raises(StoreWriteError, match="free space on the results disk") as refused:
+            store.store(req.record, files)
+        assert not refused.value.fatal
+        filler.unlink()
+        stored, path = store.store(req.record, files)
+        assert stored and (path / RECORD_FILE).is_file()
+    finally:
+        store.close()
