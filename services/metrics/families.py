@@ -4,32 +4,32 @@ and the names each service declares it exports (the dashboard's test holds the d
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Mapping
-from typing import Literal
+from typing import Literal, TypeVar
 
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 from prometheus_client.metrics_core import Metric
 
 Kind = Literal["counter", "gauge", "histogram"]
+_F = TypeVar("_F", CounterMetricFamily, GaugeMetricFamily)
+
+
+def _family(make: type[_F], name: str, doc: str, values: Mapping[str, float] | float, label: str) -> _F:
+    if not isinstance(values, Mapping):
+        return make(name, doc, value=values)
+    family = make(name, doc, labels=[label])
+    for key, value in sorted(values.items()):
+        family.add_metric([key], value)
+    return family
 
 
 def counter(name: str, doc: str, values: Mapping[str, float] | float, label: str = "") -> CounterMetricFamily:
     """A counter family: one value, or one per value of ``label`` (``name`` without ``_total``)."""
-    if not isinstance(values, Mapping):
-        return CounterMetricFamily(name, doc, value=values)
-    family = CounterMetricFamily(name, doc, labels=[label])
-    for key, value in sorted(values.items()):
-        family.add_metric([key], value)
-    return family
+    return _family(CounterMetricFamily, name, doc, values, label)
 
 
 def gauge(name: str, doc: str, values: Mapping[str, float] | float, label: str = "") -> GaugeMetricFamily:
     """A gauge family: one value, or one per value of ``label``."""
-    if not isinstance(values, Mapping):
-        return GaugeMetricFamily(name, doc, value=values)
-    family = GaugeMetricFamily(name, doc, labels=[label])
-    for key, value in sorted(values.items()):
-        family.add_metric([key], value)
-    return family
+    return _family(GaugeMetricFamily, name, doc, values, label)
 
 
 def sample_names(exported: Mapping[str, Kind]) -> set[str]:

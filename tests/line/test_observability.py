@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import threading
 import time
-import urllib.error
-import urllib.request
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -33,24 +31,16 @@ from tests.conftest import free_port
 from tests.deploy.test_dashboard import _dashboard_names
 from tests.line.conftest import TIME_SCALE
 from tests.line.helpers import acked, records, reports
+from tests.services.metrics.http_get import http_get
 from tests.services.results.mes_receiver import MesReceiver
 
 Samples = dict[tuple[str, tuple[tuple[str, str], ...]], float]
 ON = MetricsConfig(enabled=True)  # loopback, any free port
 
 
-def _get(url: str) -> tuple[int, str]:
-    try:
-        with urllib.request.urlopen(url, timeout=30) as r:
-            return r.status, r.read().decode()
-    except urllib.error.HTTPError as exc:
-        with exc:
-            return exc.code, exc.read().decode()
-
-
 def scrape(endpoint: MetricsEndpoint) -> tuple[set[str], Samples]:
     """The family names and every sample (name and labels -> value) of one real GET of ``/metrics``."""
-    status, text = _get(endpoint.url + "metrics")
+    status, text = http_get(endpoint.url + "metrics")
     assert status == 200, text
     families = list(text_string_to_metric_families(text))
     samples = {(s.name, tuple(sorted(s.labels.items()))): s.value for f in families for s in f.samples}
@@ -87,7 +77,7 @@ def test_the_line_seen_by_prometheus_and_the_mes(make_line: Callable[..., Any], 
         endpoints = {"solver": line.solver.endpoint, "results": line.results.endpoint, "console": console.endpoint}
         for ep in endpoints.values():
             assert ep.host == "127.0.0.1"
-            assert _get(ep.url + "healthz") == (200, "ok\n")
+            assert http_get(ep.url + "healthz") == (200, "ok\n")
         for i in range(2):
             line.add_station(f"g{i}", slots=2, time_scale=TIME_SCALE, seed=40 + i)
         outcomes = line.run_all(close_after=True)
@@ -135,7 +125,7 @@ def test_the_line_seen_by_prometheus_and_the_mes(make_line: Callable[..., Any], 
             scraped |= {name for name, _ in samples}
         assert _dashboard_names() - {"up"} <= scraped | sample_names({**SOLVER, **RESULTS, **CONSOLE})
         for who, ep in endpoints.items():
-            assert _get(ep.url + "readyz") == (200, "ready\n"), who
+            assert http_get(ep.url + "readyz") == (200, "ready\n"), who
 
         # the MES got every filed record once, named by its id
         assert mes.wait(lambda r: len(r.accepted) == 4)

@@ -12,15 +12,7 @@ from prometheus_client import CollectorRegistry, Counter
 from services.metrics.config import MetricsConfig
 from services.metrics.endpoint import MetricsEndpoint
 from shared.errors import ConfigError
-
-
-def _get(url: str) -> tuple[int, str]:
-    try:
-        with urllib.request.urlopen(url, timeout=30) as r:
-            return r.status, r.read().decode()
-    except urllib.error.HTTPError as exc:
-        with exc:
-            return exc.code, exc.read().decode()
+from tests.services.metrics.http_get import http_get
 
 
 def test_metrics_health_and_readiness() -> None:
@@ -31,16 +23,16 @@ def test_metrics_health_and_readiness() -> None:
                          "test service")
     try:
         assert ep.url.startswith("http://127.0.0.1:") and ep.port > 0  # loopback by default, any free port
-        status, text = _get(ep.url + "metrics")
+        status, text = http_get(ep.url + "metrics")
         assert status == 200 and "linecal_test_things_total 3.0" in text
-        assert _get(ep.url + "healthz") == (200, "ok\n")
-        status, text = _get(ep.url + "readyz")
+        assert http_get(ep.url + "healthz") == (200, "ok\n")
+        status, text = http_get(ep.url + "readyz")
         assert status == 503 and "reaches no router" in text
         state["missing"] = []
-        assert _get(ep.url + "readyz") == (200, "ready\n")
+        assert http_get(ep.url + "readyz") == (200, "ready\n")
         state["dead"] = "its batch thread died"
-        assert _get(ep.url + "healthz") == (503, "not alive: its batch thread died\n")
-        assert _get(ep.url + "other")[0] == 404
+        assert http_get(ep.url + "healthz") == (503, "not alive: its batch thread died\n")
+        assert http_get(ep.url + "other")[0] == 404
         with urllib.request.urlopen(urllib.request.Request(ep.url + "readyz", method="HEAD"), timeout=30) as r:
             assert r.status == 200 and r.read() == b""  # a probe that looks at the status only
         with pytest.raises(ConfigError, match=r"cannot serve its metrics on 127\.0\.0\.1:\d+: .*choose another `port`"):
@@ -53,6 +45,6 @@ def test_an_ipv6_loopback_address() -> None:
     ep = MetricsEndpoint(MetricsConfig(enabled=True, host="::1"), CollectorRegistry(), lambda: "", list, "test")
     try:
         assert ep.url.startswith("http://[::1]:")
-        assert _get(ep.url + "healthz") == (200, "ok\n")
+        assert http_get(ep.url + "healthz") == (200, "ok\n")
     finally:
         ep.close()
