@@ -13,7 +13,7 @@ BIN := $(VENV)/bin
 LATEST ?= .venv-latest
 PIP := pip install --quiet --disable-pip-version-check
 
-.PHONY: demo test test-quick test-browser test-faults test-soak test-honesty test-latest lint lock bench clean
+.PHONY: demo test test-quick test-statistics test-browser test-faults test-soak test-honesty test-latest lint lock bench clean
 
 # The suite on two xdist workers; the tests that drive a line in real time (the process tier) share one worker,
 # one after another (--dist loadgroup), so that they do not stretch each other's segments.
@@ -27,13 +27,21 @@ $(VENV)/.installed: pyproject.toml constraints.txt
 demo: $(VENV)/.installed
 	$(BIN)/linecal demo
 
-test: $(VENV)/.installed
-	$(BIN)/python -m pytest -q $(XDIST) -m "not browser and not faults and not soak and not honesty"
+# Every tier but the slow suites below: the browser, the faults, the soak, the honesty suite and the statistics.
+SUITE := not browser and not faults and not soak and not honesty and not statistics
 
-# The unit tier alone: no bus, no other process, and not its statistics (the Monte-Carlo checks and the
-# routine designs, which make test runs): under a minute.
+test: $(VENV)/.installed
+	$(BIN)/python -m pytest -q $(XDIST) -m "$(SUITE)"
+
+# The unit tier alone: no bus, no other process, and not its statistics: under a minute.
 test-quick: $(VENV)/.installed
 	$(BIN)/python -m pytest -q $(XDIST) -m "unit and not statistics and not honesty"
+
+# The statistics: thousands of fits on data of a known answer against their stated uncertainty (the
+# Monte-Carlo checks, each shipped routine's predicted against its fitted spread) and the routines designed from
+# scratch; in the unit tier, but minutes of fitting: CI runs them after make test.
+test-statistics: $(VENV)/.installed
+	$(BIN)/python -m pytest -q $(XDIST) -m "statistics"
 
 # The console in a real browser: Playwright drives Debian's chromium (/usr/bin/chromium, apt-get install chromium).
 test-browser: $(VENV)/.installed
@@ -68,7 +76,8 @@ $(LATEST)/.installed: pyproject.toml
 	$(LATEST)/bin/$(PIP) --upgrade -e '.[dev]'
 	touch $@
 
-# The suite on those newest releases, the ones a user's fresh install gets; it names what differs from the pins.
+# The suite and its statistics on those newest releases, the ones a user's fresh install gets; it names what
+# differs from the pins.
 test-latest:
 	rm -f $(LATEST)/.installed
 	$(MAKE) $(LATEST)/.installed

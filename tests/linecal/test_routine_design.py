@@ -17,7 +17,8 @@ from shared.product import load_product
 from stations.config import load_station
 from stations.routine import PosesStep, RotationStep, Routine, load_routine, plan_routine, pose_rotation_deg
 
-#: Routines designed from scratch (a search over hundreds of poses): in `make test`, not in the quick tier.
+#: Routines designed from scratch (a search over hundreds of poses): in `make test-statistics`, not in `make test`
+#: or the quick tier.
 pytestmark = pytest.mark.statistics
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -37,7 +37,7 @@ from tests.conftest import SharedFits
 from tests.services.calibration.conftest import field_solver_group
 from tests.services.calibration.montecarlo import still_windows
 
-#: Hundreds of fits per shipped routine: in `make test`, not in the quick tier.
+#: Hundreds of fits per shipped routine: in `make test-statistics`, not in `make test` or the quick tier.
 pytestmark = pytest.mark.statistics
 
 FITS = 1500

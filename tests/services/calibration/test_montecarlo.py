@@ -25,7 +25,7 @@ from tests.services.calibration.montecarlo import (
     run_case,
 )
 
-#: Thousands of fits: in `make test`, not in the quick tier.
+#: Thousands of fits: in `make test-statistics`, not in `make test` or the quick tier.
 pytestmark = pytest.mark.statistics
 
 
