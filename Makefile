@@ -59,8 +59,8 @@ test-soak: $(VENV)/.installed
 	timeout --signal=INT --kill-after=60 600 $(BIN)/python -m pytest -q -m soak tests/soak; status=$$?; \
 	  $(BIN)/python -m tests.soak.table; exit $$status
 
-# Honest uncertainty: every record against the simulator's truth on 192 units drawn through the in-process
-# line (about two minutes); the table of the session is printed whether the tests passed or not.
+# Honest uncertainty: every record against the simulator's truth on 352 units drawn through the in-process
+# line (a few minutes); the table of the session is printed whether the tests passed or not.
 test-honesty: $(VENV)/.installed
 	$(BIN)/python -m pytest -q -m honesty tests/honesty; status=$$?; \
 	  $(BIN)/python -m tests.honesty.table --last; exit $$status

@@ -1,4 +1,4 @@
-"""The honesty suite's sample, drawn once per test session: the demo's 16 units and more seeds (160 units), 16
+"""The honesty suite's sample, drawn once per test session: the demo's 16 units and more seeds (320 units), 16
 independent units of an imperfect rig and the demo's 16 on the designed routine (``deploy/routine-30s.toml``),
 each block its own in-process line (``world.py``).
 
@@ -24,7 +24,7 @@ CACHE_KEY = "linecal/honesty/table"
 
 @dataclass(frozen=True, repr=False)
 class World:
-    #: The >= 64 units the per-class criteria are judged on (the demo's 16 among them).
+    #: The 320 units the per-class criteria are judged on (the demo's 16 among them).
     sample: list[UnitSample]
     #: The demo's 8 gimbals x 2 units (seed 1).
     demo: list[UnitSample]

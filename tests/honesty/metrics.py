@@ -378,6 +378,61 @@ def gyro_demo_failures(rows: Sequence[ClassStats]) -> list[str]:
     return out
 
 
+def honest_block_pass_probability(gains: int, share: float = GYRO_DEMO_WITHIN_2U_MIN) -> float:
+    """How often a block of ``gains`` gyro gains with an honest ``u`` (``error / u`` standard normal) has at
+    least ``share`` of them within 2u: the binomial of P(|z| <= 2)."""
+    p = math.erf(2 / math.sqrt(2))
+    need = math.ceil(share * gains - 1e-9)
+    return sum(math.comb(gains, k) * p**k * (1 - p) ** (gains - k) for k in range(need, gains + 1))
+
+
+def binomial_quantile(n: int, p: float, tail: float) -> int:
+    """The largest ``k`` with P(X >= k) >= 1 - ``tail`` for X ~ Binomial(n, p)."""
+    at_least = 0.0
+    for k in range(n, -1, -1):
+        at_least += math.comb(n, k) * p**k * (1 - p) ** (n - k)
+        if at_least >= 1 - tail:
+            return k
+    return 0
+
+
+@dataclass(frozen=True)
+class DemoShapedBlocks:
+    """The demo's criterion (>= 90 % of a block's gyro gains within 2u) over every block of the demo's shape."""
+
+    rows: list[tuple[str, int, int]]  # block, gains within 2u, gains
+    honest_p: float  # how often an honest u meets it per block
+    least: int  # blocks an honest u meets it in, at the 1 % tail
+
+    @property
+    def met(self) -> int:
+        return sum(1 for _, k, n in self.rows if k >= math.ceil(GYRO_DEMO_WITHIN_2U_MIN * n - 1e-9))
+
+
+def demo_shaped_blocks(samples: Sequence[UnitSample], shape: int = 16) -> DemoShapedBlocks:
+    """Per block of ``shape`` units (the demo's 8 gimbals x 2): its gyro gains within 2u."""
+    by_block: dict[str, list[UnitSample]] = {}
+    for s in samples:
+        by_block.setdefault(s.block, []).append(s)
+    rows = []
+    for name, units in sorted(by_block.items()):
+        if len(units) != shape:
+            continue
+        e = entries(units)["gyro gain"]
+        z = np.array(e.error) / np.array(e.u)
+        rows.append((name, int(np.sum(np.abs(z) <= 2)), len(z)))
+    gains = rows[0][2] if rows else 3 * shape
+    p = honest_block_pass_probability(gains)
+    return DemoShapedBlocks(rows, p, binomial_quantile(len(rows), p, 0.01))
+
+
+def demo_shaped_table(blocks: DemoShapedBlocks) -> str:
+    cells = ", ".join(f"{name} {k}/{n}" for name, k, n in blocks.rows)
+    return (f"the demo's criterion (>= {GYRO_DEMO_WITHIN_2U_MIN:.0%} of 48 gyro gains within 2u) per block of its "
+            f"shape: met by {blocks.met} of {len(blocks.rows)} ({cells}); an honest u meets it in "
+            f"{blocks.honest_p:.1%} of blocks, in at least {blocks.least} of {len(blocks.rows)} but 1 % of the time")
+
+
 def gyro_demo_table(rows: Sequence[ClassStats]) -> str:
     header = ["demo gyro gain", "n", "rms error (relative)", "limit", "median u", "within 2u", "sd(e/u)"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
@@ -457,7 +512,8 @@ def report(samples: Sequence[UnitSample], demo: Sequence[UnitSample], designed: 
              class_table(all_stats(samples).values()), "",
              f"worst-direction calibrated vector error over {DIRECTIONS} directions, relative to the field:",
              vector_table(vector_stats(samples, s) for s in ("accel", "mag")), "",
-             f"the demo's {len(demo)} units (8 gimbals x 2, seed 1):", gyro_demo_table(gyro_demo_rows(demo))]
+             f"the demo's {len(demo)} units (8 gimbals x 2, seed 1):", gyro_demo_table(gyro_demo_rows(demo)), "",
+             demo_shaped_table(demo_shaped_blocks(samples))]
     if designed:
         parts += ["", designed_table(designed)]
     return "\n".join(parts)

@@ -114,12 +114,14 @@ def not_kinder(sim: SimConfig) -> None:
         raise ValueError(f"the simulator is kinder than its defaults in {', '.join(kinder)}")
 
 
-#: The main sample, 64 units on 32 gimbals: the demo's 8 gimbals x 2 units (seed 1, ``linecal demo``'s) and
-#: two more seeds of 12 gimbals (two slots each: every gimbal draws its own potentiometers).
+#: The main sample, 320 units on 160 gimbals: the demo's 8 gimbals x 2 units (seed 1, ``linecal demo``'s), six
+#: more seeds of 12 gimbals and ten of the demo's own shape (two slots each: every gimbal draws its own
+#: potentiometers). The demo-shaped blocks show how often an honest ``u`` meets the demo's own criterion.
 DEMO = Block("demo", seed=1)
+DEMO_SHAPED = tuple(Block(f"seed-{seed}", seed=seed) for seed in range(10, 20))
 SAMPLE = (DEMO, Block("seed-2", seed=2, stations=12), Block("seed-3", seed=3, stations=12),
           Block("seed-4", seed=4, stations=12), Block("seed-5", seed=5, stations=12),
-          Block("seed-6", seed=6, stations=12), Block("seed-7", seed=7, stations=12))
+          Block("seed-6", seed=6, stations=12), Block("seed-7", seed=7, stations=12), *DEMO_SHAPED)
 #: Independent units from an imperfect rig: every rotation misses 180 deg by 0.3 deg.
 RIG = Block("rig-0.3", seed=77, rotation_miss_deg=0.3)
 #: The demo's gimbals and units on the routine ``linecal routine design`` made (``linecal demo --routine``).
