@@ -57,17 +57,18 @@ def register(sub: Any) -> None:
                      help="write the results under DIR/results (instead of the file's `out`), e.g. to try "
                           "deploy/results.toml on any machine")
     res.set_defaults(handler=_run_results, action=None, usage=res.format_usage())
-    ls = acts.add_parser("list", help="stored calibrations (from the results directory)")
-    ls.add_argument("--out", type=Path, required=True, help="the results directory (the service's `out`)")
+    ls = acts.add_parser("list", help="stored calibrations (from the results directory, or every line's from the "
+                                      "plant's record database)")
+    _look_up_options(ls)
     ls.add_argument("--serial", help="only this unit")
     ls.set_defaults(handler=_results_list)
     sh = acts.add_parser("show", help="the latest calibration of a unit")
     sh.add_argument("serial")
-    sh.add_argument("--out", type=Path, help="read the results directory")
+    _look_up_options(sh, line=False)
     sh.add_argument("--connect", action="append", metavar="ENDPOINT", help="ask the results service over the bus")
     add_client_file_option(sh, "client-lookup.json5, with --line")
     sh.add_argument("--line", help="the line to ask (default: every line on the bus; a secure line's router answers "
-                                   "only queries that name its line)")
+                                   "only queries that name its line); with a database, only units tested on it")
     sh.add_argument("--json", action="store_true", help="the record as JSON")
     sh.add_argument("--at", metavar="DATE", type=_parse_at,
                     help="the calibration in force at DATE (ISO 8601, UTC unless an offset is given; a date alone "
@@ -75,11 +76,11 @@ def register(sub: Any) -> None:
     sh.set_defaults(handler=_results_show)
     hi = acts.add_parser("history", help="every run of a unit: date, station, verdict and failed checks")
     hi.add_argument("serial")
-    hi.add_argument("--out", type=Path, required=True, help="the results directory (the service's `out`)")
+    _look_up_options(hi)
     hi.set_defaults(handler=_results_history)
     ex = acts.add_parser("export", help="a unit's calibration for firmware: JSON, a C header or CSV")
     ex.add_argument("serial")
-    ex.add_argument("--out", type=Path, required=True, help="the results directory (the service's `out`)")
+    _look_up_options(ex)
     ex.add_argument("--format", choices=("json", "c-header", "csv"), default="json",
                     help="json (compact, 3x3 gains), c-header (a struct per sensor, floats) or csv (a row per "
                          "sensor axis); default json")
@@ -93,7 +94,7 @@ def register(sub: Any) -> None:
     rp = acts.add_parser("report", help="a unit's one-page HTML summary, its report.html (plots, checks, gains and "
                                               "biases)")
     rp.add_argument("serial")
-    rp.add_argument("--out", type=Path, required=True, help="the results directory (the service's `out`)")
+    _look_up_options(rp)
     rp.add_argument("--run", metavar="RUN_ID", help="this run (default: the latest)")
     rp.add_argument("--at", metavar="DATE", type=_parse_at, help="the calibration in force at DATE (as for show)")
     rp.add_argument("--to", type=Path, metavar="PATH",
@@ -109,6 +110,9 @@ def register(sub: Any) -> None:
     ve.add_argument("--config", type=Path, help="the results service's file (results.toml): its `out` and "
                                                 "`record_public_key_file`")
     ve.add_argument("--out", type=Path, help="the results directory (default: the file's `out`)")
+    ve.add_argument("--database", metavar="URL", help="the record database its line files into (default: the file's "
+                                                      "`database`; none: the directory's index.sqlite)")
+    ve.add_argument("--line", help="the line whose rows to check in the database (default: the file's `line`)")
     ve.add_argument("--public-key", type=Path, metavar="FILE",
                     help="the line's public record key, record-signing.pub from `linecal deploy certs` (default: "
                          "the file's `record_public_key_file`)")
@@ -121,8 +125,32 @@ def register(sub: Any) -> None:
     ve.set_defaults(handler=_results_verify)
     mi = acts.add_parser("migrate", help="chain the rows of an index written before they were chained (the results "
                                          "service does it when it starts)")
-    mi.add_argument("--out", type=Path, required=True, help="the results directory (the service's `out`)")
+    mi.add_argument("--out", type=Path, help="the results directory (the service's `out`)")
+    mi.add_argument("--database", metavar="URL", help="the record database: apply the migrations it lacks")
     mi.set_defaults(handler=_results_migrate)
+
+
+def _look_up_options(p: argparse.ArgumentParser, line: bool = True) -> None:
+    """Where a look-up reads: one results directory, the plant database, or what a results service's file names."""
+    p.add_argument("--out", type=Path, help="the results directory (the service's `out`): its index.sqlite")
+    p.add_argument("--database", metavar="URL",
+                   help="the plant's record database (postgresql://USER@HOST:PORT/DBNAME): every line's records")
+    p.add_argument("--config", type=Path, metavar="FILE",
+                   help="a results service's file (results.toml): its `database`, or else its `out`")
+    if line:
+        p.add_argument("--line", help="only units tested on this line")
+
+
+def _where(args: argparse.Namespace) -> Any:
+    """The ``Where`` of a look-up's options."""
+    from services.results.lookup import Where
+    from services.results.service import ResultsConfig
+    from shared.fileconfig import load_toml
+
+    cfg = load_toml(args.config, ResultsConfig, ("out",)) if getattr(args, "config", None) else None
+    database = args.database or (cfg.database if cfg is not None else None)
+    out = args.out or (cfg.out if cfg is not None else None)
+    return Where(out, database, getattr(args, "line", None))
 
 
 def _run_router(args: argparse.Namespace) -> int:
@@ -231,7 +259,7 @@ def _run_results(args: argparse.Namespace) -> int:
         cfg = cfg.model_copy(update={"out": args.state_dir / "results"})
     cfg = _bus_override(cfg, args)
     # before the bus: a directory that cannot be written is one line and exit 2, not a service that never files
-    ResultStore(cfg.out).close()
+    ResultStore(cfg.out, database=cfg.database, line=cfg.line).close()
     return _serve(cfg, ResultsService, "results service")
 
 
@@ -241,18 +269,20 @@ def _table(header: list[str], rows: list[list[str]]) -> list[str]:
 
 
 def _results_list(args: argparse.Namespace) -> int:
-    from services.results.store import ResultStore
     from shared.serials import check_serial
 
     if args.serial is not None:
         check_serial(args.serial, "--serial")
-    with ResultStore(args.out, create=False) as store:
-        rows = store.list(args.serial)
+    where = _where(args)
+    with where.open() as index:
+        rows = index.list(args.serial, where.line)
     if rows:
+        # from the plant database, each unit's folder in full: the lines' results directories differ
+        folder = (lambda r: r.path) if where.database is None else (lambda r: str(Path(r.out) / r.path))
         lines = _table(["unit", "verdict", "station", "line", "ended", "run", "path"],
-                       [[r.unit_serial, r.verdict, r.station, r.line, r.ended_at, r.run_id, r.path] for r in rows])
+                       [[r.unit_serial, r.verdict, r.station, r.line, r.ended_at, r.run_id, folder(r)] for r in rows])
         print("\n".join(lines))
-    print(f"{len(rows)} calibration(s) in {store.out}" + (f" for unit {args.serial}" if args.serial else ""))
+    print(f"{len(rows)} calibration(s) in {where}" + (f" for unit {args.serial}" if args.serial else ""))
     return 0
 
 
@@ -283,7 +313,12 @@ def _results_verify(args: argparse.Namespace) -> int:
                           "record-signing.pub `linecal deploy certs` wrote), or `record_public_key_file` in "
                           "results.toml with --config; --allow-unsigned checks a line without keys")
     key = load_public_key(key_file) if key_file is not None else None
-    with ResultStore(out, create=False) as store:
+    database = args.database or (cfg.database if cfg is not None else None)
+    line = args.line or (cfg.line if cfg is not None else None)
+    if database is not None and line is None:
+        raise ConfigError("say whose rows of the database to verify: --line LINE (the results service's `line`), or "
+                          "--config results.toml")
+    with ResultStore(out, create=False, database=database, line=line) as store:
         rows, kept = store.snapshot()
     verdict = check(store.out, rows, kept, key, args.head)
     bad = verdict.bad(args.allow_unsigned)
@@ -304,12 +339,24 @@ def _results_verify(args: argparse.Namespace) -> int:
 
 
 def _results_migrate(args: argparse.Namespace) -> int:
+    from services.results.database import redacted
     from services.results.index import INDEX_VERSION
-    from services.results.store import ResultStore
+    from services.results.reader import RecordIndex
+    from shared.errors import ConfigError
 
-    with ResultStore(args.out, create=False, migrate=True) as store:
-        rows = len(store.list())
-    print(f"the index of {store.out} is format {INDEX_VERSION} (rows chained): {rows} row(s)")
+    if args.database is not None:
+        from services.results.postgres.schema import SCHEMA_VERSION
+
+        with RecordIndex(None, args.database, migrate=True) as index:
+            rows = len(index.list())
+        print(f"the record database {redacted(args.database)} is at schema version {SCHEMA_VERSION}: {rows} row(s) "
+              "of every line")
+        return 0
+    if args.out is None:
+        raise ConfigError("say what to migrate: --out DIR (a results directory's index.sqlite) or --database URL")
+    with RecordIndex(args.out, writer=False, migrate=True) as index:
+        rows = len(index.list())
+    print(f"the index of {args.out.resolve()} is format {INDEX_VERSION} (rows chained): {rows} row(s)")
     return 0
 
 
@@ -331,12 +378,13 @@ def _results_show(args: argparse.Namespace) -> int:
                               "--zenoh-config (the results service answers the latest calibration only)")
         bus = with_client_file(BusConfig(), args.connect, args.zenoh_config, keeps_connect=False)
         record, path = fetch_latest(args.serial, bus, args.line)
-    elif args.out:
-        found_path = find_record(args.out, args.serial, args.at)
+    elif args.out or args.database or args.config:
+        found_path = find_record(_where(args), args.serial, args.at)
         record, path = found_path[0], str(found_path[1])
     else:
-        raise ConfigError("say where to look: --out DIR (the results directory), --connect ENDPOINT or "
-                          "--zenoh-config FILE (on a secure line client-lookup.json5, with --line)")
+        raise ConfigError("say where to look: --out DIR (the results directory), --database URL or --config FILE "
+                          "(the plant's record database), --connect ENDPOINT or --zenoh-config FILE (on a secure line "
+                          "client-lookup.json5, with --line)")
     if record is None:
         raise DataError(f"no calibration of unit {args.serial!r} is stored in {args.out}")
     if args.at is not None:
@@ -366,20 +414,22 @@ def _parse_at(text: str) -> Any:
 
 
 def _results_history(args: argparse.Namespace) -> int:
-    from services.results.store import ResultStore
     from shared.errors import DataError
     from shared.serials import check_serial
 
     check_serial(args.serial, "serial")
-    with ResultStore(args.out, create=False) as store:
-        entries = store.history(args.serial)
+    where = _where(args)
+    with where.open() as index:
+        entries = index.history(args.serial, where.line)
     if not entries:
-        raise DataError(f"no calibration of unit {args.serial!r} is stored in {args.out}; `linecal results list "
-                        f"--out {args.out}` lists the units there")
-    rows = [[e.row.ended_at, e.row.station, e.row.verdict, e.row.run_id,
+        raise DataError(f"no calibration of unit {args.serial!r} is stored in {where}; `linecal results list "
+                        f"{where.options()}` lists the units there")
+    lines = where.database is not None  # the plant database holds every line's runs: say which each was on
+    rows = [[e.row.ended_at, *([e.row.line] if lines else []), e.row.station, e.row.verdict, e.row.run_id,
              f"unreadable: {e.problem}" if e.problem else (", ".join(e.failed_checks) or "-")] for e in entries]
-    print("\n".join(_table(["ended", "station", "verdict", "run", "failed checks"], rows)))
-    print(f"{len(entries)} run(s) of unit {args.serial} in {store.out}; the last is in force now")
+    header = ["ended", *(["line"] if lines else []), "station", "verdict", "run", "failed checks"]
+    print("\n".join(_table(header, rows)))
+    print(f"{len(entries)} run(s) of unit {args.serial} in {where}; the last is in force now")
     return 0
 
 
@@ -391,7 +441,7 @@ def _results_export(args: argparse.Namespace) -> int:
     from shared.version import __version__
 
     check_serial(args.serial, "serial")
-    record, path = find_record(args.out, args.serial, args.at)
+    record, path = find_record(_where(args), args.serial, args.at)
     check_usable(record, args.allow_fail)
     fmt = ExportFormat(args.format)
     text = export(record, fmt, __version__)
@@ -423,7 +473,7 @@ def _results_page(args: argparse.Namespace) -> int:
     from shared.serials import check_serial
 
     check_serial(args.serial, "serial")
-    record, path = find_record(args.out, args.serial, args.at, args.run)
+    record, path = find_record(_where(args), args.serial, args.at, args.run)
     html = UnitFolder(path.parent).page(embed=True)
     dest = _write_file(args.to or Path(), f"{record.unit_serial}-{record.run_id}.html", html)
     print(f"report of unit {record.unit_serial}, run {record.run_id} ({record.verdict.value}) written to "

@@ -11,6 +11,8 @@ from pydantic import BaseModel, ValidationError
 from shared.errors import ConfigError
 
 M = TypeVar("M", bound=BaseModel)
+#: The error type of a value that may hold a secret (a database URL's password): said without the value given.
+SECRET_ERROR = "secret_value"
 
 
 def _where(loc: tuple[int | str, ...]) -> str:
@@ -37,7 +39,8 @@ def describe_validation_error(exc: ValidationError) -> str:
             parts.append(f"{where} is not a known key (remove it or check its spelling)")
         else:
             msg = str(err["msg"]).removeprefix("Value error, ")
-            given = "" if isinstance(err["input"], dict | list) else f" (got {_shown(err['input'])})"
+            hidden = isinstance(err["input"], dict | list) or kind == SECRET_ERROR
+            given = "" if hidden else f" (got {_shown(err['input'])})"
             parts.append(f"{where}: {msg}{given}")
     return "; ".join(parts)
 

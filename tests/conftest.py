@@ -19,6 +19,8 @@ from services.solver.fitting import BatchFitter, FitSettings, UnitFit
 from shared.bus import BusConfig, open_session
 from shared.limits import Limits
 from shared.unit_dataset import UnitDataset
+from tests import postgres
+from tests.record_db import RecordDb
 
 # -- tiers ----------------------------------------------------------------------------------------------------
 #: The tiers, cheapest first; a test is in the highest one it reaches.
@@ -29,6 +31,8 @@ BUS_FIXTURES = frozenset({"router", "client", "make_line", "demo_unit"})
 #: A test module that uses one of these names starts real sessions (bus) or other processes (process) itself.
 _MODULE_NAMES = {"process": ("subprocess", "Proc"),
                  "bus": ("zenoh", "free_port", "open_session", "InProcessLine", "build_station", "run_demo_unit")}
+#: The record database's parameter that talks to the session's PostgreSQL server (a real server on loopback).
+SERVER_BACKENDS = frozenset({"postgresql"})
 #: Tests of these tiers run on one xdist worker, one after the other: each drives a line in real time, and two
 #: of them side by side on two cores stretch each other's segments.
 REALTIME_GROUP = "realtime"
@@ -49,7 +53,9 @@ def tier_of(item: pytest.Item) -> str:
     marked = [t for t in TIERS if item.get_closest_marker(t) is not None]
     fixtures = set(getattr(item, "fixturenames", ()))
     by_module = _module_tier(getattr(item, "module", None))
-    by_fixture = "bus" if fixtures & BUS_FIXTURES else "unit"
+    callspec = getattr(item, "callspec", None)
+    on_server = callspec is not None and callspec.params.get("record_db") in SERVER_BACKENDS
+    by_fixture = "bus" if fixtures & BUS_FIXTURES or on_server or "postgres_url" in fixtures else "unit"
     return max([*marked, by_module, by_fixture], key=TIERS.index)
 
 
@@ -187,3 +193,34 @@ def shared_fits() -> SharedFits:
 def fitter_for(shared_fits: SharedFits) -> Callable[[FitSettings], Any]:
     """``fitter_for(settings)``: a batch fitter on the session's solvers, for a solver service under test."""
     return shared_fits.batch
+
+
+# -- the record database --------------------------------------------------------------------------------------
+@pytest.fixture(scope="session")
+def postgres_cluster() -> Iterator[postgres.Cluster]:
+    """One throw-away PostgreSQL cluster for the session (each xdist worker its own): ``tests.postgres``."""
+    bindir = postgres.find_bindir()
+    if bindir is None:
+        if postgres.required():
+            pytest.fail(f"PostgreSQL's server programs are not installed and {postgres.REQUIRE_ENV}=1 asks for "
+                        f"them; {postgres.INSTALL_HINT}")
+        pytest.skip(f"PostgreSQL's server programs (initdb, pg_ctl) are not installed; {postgres.INSTALL_HINT}")
+    cluster = postgres.Cluster.start(bindir, free_port())
+    yield cluster
+    cluster.stop()
+
+
+@pytest.fixture
+def postgres_url(postgres_cluster: postgres.Cluster) -> Iterator[str]:
+    """A new empty database on the session's cluster, dropped after the test."""
+    url, drop = postgres_cluster.create_database()
+    yield url
+    drop()
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def record_db(request: pytest.FixtureRequest) -> RecordDb:
+    """The back-end a results test runs on: each such test runs on both."""
+    if request.param == "sqlite":
+        return RecordDb("sqlite", None)
+    return RecordDb("postgresql", request.getfixturevalue("postgres_url"))

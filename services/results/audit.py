@@ -1,30 +1,30 @@
 """The audit trail: who did what on the line, when, from where, to what, and how it ended.
 
-One SQLite file beside the results index (``<results dir>/audit.sqlite`` by default), one table, rows only ever
-added: every login (accepted or not), logout, station command (start, abort, home, jog), export and change of
-the console's accounts. Each row is chained to the one before it: its ``hash`` is the SHA-256 of the previous
-row's hash (64 zeros for the first) followed by the row's canonical JSON (every field but ``hash``, keys
-sorted, no spaces: ``shared.chain``, whose helpers the results index chains its rows with too), so a row
-changed, removed or put in between breaks the chain from there on, and ``verify`` names the first row that
-does not follow. Triggers refuse UPDATE and DELETE, so the programs that
-write it can only append. The chain shows edits made without the key to every later row's hash, not a writer
-who rewrites the whole file from the changed row on, nor a tail cut off: keep the head (``linecal audit
-verify`` prints its hash and row number) somewhere else to see that too.
+Kept in one SQLite file beside the results index (``<results dir>/audit.sqlite`` by default,
+``services.results.sqlite_audit``), or in the plant's PostgreSQL database with the console's ``database`` setting
+(``services.results.postgres.audit``: each line's trail a chain of its own); the rows and their chain are the
+same. Rows are only ever added: every login (accepted or not), logout, station command (start, abort, home,
+jog), export and change of the console's accounts. Each row is chained to the one before it: its ``hash`` is the
+SHA-256 of the previous row's hash (64 zeros for the first) followed by the row's canonical JSON (every field but
+``hash``, keys sorted, no spaces: ``shared.chain``, whose helpers the results index chains its rows with too), so
+a row changed, removed or put in between breaks the chain from there on, and ``verify`` names the first row that
+does not follow. Triggers refuse UPDATE and DELETE, so the programs that write it can only append. The chain
+shows edits made without the key to every later row's hash, not a writer who rewrites the whole trail from the
+changed row on, nor a tail cut off: keep the head (``linecal audit verify`` prints its hash and row number)
+somewhere else to see that too.
 
 Several processes may append at once (the console, ``linecal console user``): each append reads the last row
-and writes the next in one immediate transaction.
+and writes the next in one transaction no other append interleaves.
 """
 
 from __future__ import annotations
 
-import os
-import sqlite3
-import threading
 from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from services.results.database import DatabaseError, backend
 from shared.chain import GENESIS, ChainCheck, Link, canonical_json, chain_hash, walk
 from shared.errors import DataError
 
@@ -37,20 +37,6 @@ ACTIONS = ("login", "logout", "start", "abort", "home", "jog", "export", "user.a
            "user.remove")
 #: Characters each text field keeps (a field given longer is cut, saying so).
 LIMITS = {"user": 64, "role": 16, "source": 80, "action": 16, "target": 200, "outcome": 32, "detail": 1000}
-
-_SCHEMA = (
-    """CREATE TABLE IF NOT EXISTS audit (
-        seq INTEGER PRIMARY KEY, at TEXT NOT NULL, user TEXT NOT NULL, role TEXT NOT NULL, source TEXT NOT NULL,
-        action TEXT NOT NULL, target TEXT NOT NULL, outcome TEXT NOT NULL, detail TEXT NOT NULL,
-        prev TEXT NOT NULL, hash TEXT NOT NULL)""",
-    "CREATE INDEX IF NOT EXISTS audit_at ON audit (at)",
-    "CREATE INDEX IF NOT EXISTS audit_user ON audit (user)",
-    """CREATE TRIGGER IF NOT EXISTS audit_append_only_update BEFORE UPDATE ON audit
-        BEGIN SELECT RAISE(ABORT, 'the audit trail is append-only: rows are never changed'); END""",
-    """CREATE TRIGGER IF NOT EXISTS audit_append_only_delete BEFORE DELETE ON audit
-        BEGIN SELECT RAISE(ABORT, 'the audit trail is append-only: rows are never removed'); END""",
-)
-_COLUMNS = "seq, at, user, role, source, action, target, outcome, detail, prev, hash"
 
 
 @dataclass(frozen=True)
@@ -92,35 +78,44 @@ def _bounded(name: str, value: str) -> str:
     return value[: limit - len(tail)] + tail if limit > 2 * len(tail) else value[:limit]
 
 
-class AuditTrail:
-    """The trail in ``path``. ``create``: make the file (0600) if it is not there; its folder must exist (the
-    results directory: the results service makes it)."""
+@dataclass(frozen=True)
+class AuditQuery:
+    """The filters of ``AuditTrail.entries``, as one SELECT for either back-end."""
 
-    def __init__(self, path: Path, create: bool = True) -> None:
+    user: str | None = None
+    action: str | None = None
+    #: ``utc_text`` of the earliest instant.
+    since: str | None = None
+    limit: int | None = None
+    newest_first: bool = False
+
+    def sql(self, columns: str, mark: str, scope: tuple[str, str] | None = None) -> tuple[str, list[Any]]:
+        """The statement and its arguments; ``mark`` is the driver's placeholder, ``scope`` a first condition."""
+        conditions: list[tuple[str, str | None]] = [scope] if scope is not None else []
+        conditions += [(f'"user" = {mark}', self.user), (f"action = {mark}", self.action),
+                       (f"at >= {mark}", self.since)]
+        where = [condition for condition, value in conditions if value is not None]
+        args: list[Any] = [value for _, value in conditions if value is not None]
+        q = f"SELECT {columns} FROM audit" + (" WHERE " + " AND ".join(where) if where else "")
+        q += " ORDER BY seq DESC" if self.newest_first or self.limit is not None else " ORDER BY seq"
+        if self.limit is not None:
+            q += f" LIMIT {mark}"
+            args.append(self.limit)
+        return q, args
+
+
+class AuditTrail:
+    """The trail in ``path`` (SQLite), or, with ``database``, the trail of line ``trail`` in that database.
+    ``create``: make the file (0600) if it is not there (its folder must exist: the results directory, which
+    the results service makes), or bring the database's schema to this linecal's."""
+
+    def __init__(self, path: Path, create: bool = True, *, database: str | None = None, trail: str = "line") -> None:
         self.path = path
-        if not path.parent.is_dir():
-            raise DataError(f"the audit trail's folder {path.parent} does not exist: it is kept beside the results "
-                            "index; start the results service first (it makes its directory), or set `audit_file` "
-                            "in the console's file to a file in an existing folder")
-        if not path.exists():
-            if not create:
-                raise DataError(f"{path} does not exist: no audit trail was written there yet; give the results "
-                                "directory the console writes its trail into (`audit_file` of console.toml)")
-            try:
-                os.close(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
-            except FileExistsError:
-                pass  # another process made it first
-            except OSError as exc:
-                raise DataError(f"cannot create the audit trail {path}: {exc.strerror}; the folder must be writable "
-                                "by the console's user") from exc
-        self._lock = threading.Lock()
         try:
-            self._db = sqlite3.connect(path, timeout=30.0, isolation_level=None, check_same_thread=False)
-            for statement in _SCHEMA:
-                self._db.execute(statement)
-        except sqlite3.Error as exc:
-            raise DataError(f"cannot open the audit trail {path}: {exc}; it must be a linecal audit file, "
-                            "writable by the console's user") from exc
+            self._db = backend(database).open_audit(path, trail, create)
+        except DatabaseError as exc:
+            raise DataError(str(exc)) from exc
+        self.where = self._db.where
 
     def append(self, *, user: str, role: str, source: str, action: str, target: str = "", outcome: str,
                detail: str = "", at: datetime | None = None) -> AuditEntry:
@@ -131,71 +126,44 @@ class AuditTrail:
                   "outcome": outcome, "detail": detail}
         texts = {k: _bounded(k, v) for k, v in fields.items()}
         when = utc_text(at if at is not None else datetime.now(UTC))
-        with self._lock:
-            try:
-                self._db.execute("BEGIN IMMEDIATE")
-                try:
-                    last = self._db.execute("SELECT seq, hash FROM audit ORDER BY seq DESC LIMIT 1").fetchone()
-                    seq, prev = (last[0] + 1, last[1]) if last is not None else (1, GENESIS)
-                    partial = AuditEntry(seq=seq, at=when, prev=prev, hash="", **texts)
-                    entry = AuditEntry(**{**asdict(partial), "hash": chain_hash(prev, partial.body())})
-                    self._db.execute(f"INSERT INTO audit ({_COLUMNS}) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                                     tuple(asdict(entry).values()))
-                    self._db.execute("COMMIT")
-                except BaseException:
-                    self._db.execute("ROLLBACK")
-                    raise
-            except sqlite3.Error as exc:
-                raise DataError(f"cannot write to the audit trail {self.path}: {exc}; the file must be writable by "
-                                "the console's user and its disk not full") from exc
-        return entry
+
+        def make(seq: int, prev: str) -> AuditEntry:
+            partial = AuditEntry(seq=seq, at=when, prev=prev, hash="", **texts)
+            return AuditEntry(**{**asdict(partial), "hash": chain_hash(prev, partial.body())})
+
+        try:
+            return self._db.append(make)
+        except DatabaseError as exc:
+            raise DataError(str(exc)) from exc
 
     def entries(self, *, user: str | None = None, action: str | None = None, since: datetime | None = None,
                 limit: int | None = None, newest_first: bool = False) -> list[AuditEntry]:
         """Rows matching every filter given (``since``: at or after that instant), oldest first unless
         ``newest_first``; at most ``limit`` (the newest ones when both are given)."""
-        where: list[str] = []
-        args: list[Any] = []
-        for column, value in (("user", user), ("action", action)):
-            if value is not None:
-                where.append(f"{column} = ?")
-                args.append(value)
-        if since is not None:
-            where.append("at >= ?")
-            args.append(utc_text(since))
-        q = f"SELECT {_COLUMNS} FROM audit" + (" WHERE " + " AND ".join(where) if where else "")
-        q += " ORDER BY seq DESC" if newest_first or limit is not None else " ORDER BY seq"
-        if limit is not None:
-            q += " LIMIT ?"
-            args.append(limit)
-        with self._lock:
-            try:
-                rows = [AuditEntry(*r) for r in self._db.execute(q, args).fetchall()]
-            except sqlite3.Error as exc:
-                raise DataError(f"cannot read the audit trail {self.path}: {exc}") from exc
+        query = AuditQuery(user, action, utc_text(since) if since is not None else None, limit, newest_first)
+        try:
+            rows = self._db.select(query)
+        except DatabaseError as exc:
+            raise DataError(str(exc)) from exc
         return rows if newest_first or limit is None else rows[::-1]
 
     def row(self, seq: int) -> AuditEntry | None:
-        with self._lock:
-            try:
-                found = self._db.execute(f"SELECT {_COLUMNS} FROM audit WHERE seq = ?", (seq,)).fetchone()
-            except sqlite3.Error as exc:
-                raise DataError(f"cannot read the audit trail {self.path}: {exc}") from exc
-        return None if found is None else AuditEntry(*found)
+        try:
+            return self._db.row(seq)
+        except DatabaseError as exc:
+            raise DataError(str(exc)) from exc
 
     def verify(self) -> ChainCheck:
         """Walk the whole chain: numbers without gaps from 1, each row's ``prev`` the hash of the one before it,
         each ``hash`` its own."""
-        with self._lock:
-            try:
-                cursor = self._db.execute(f"SELECT {_COLUMNS} FROM audit ORDER BY seq")
-                return walk(Link(e.seq, e.prev, e.hash, e.body()) for e in (AuditEntry(*row) for row in cursor))
-            except sqlite3.Error as exc:
-                raise DataError(f"cannot read the audit trail {self.path}: {exc}") from exc
+        try:
+            rows = self._db.ordered()
+        except DatabaseError as exc:
+            raise DataError(str(exc)) from exc
+        return walk(Link(e.seq, e.prev, e.hash, e.body()) for e in rows)
 
     def close(self) -> None:
-        with self._lock:
-            self._db.close()
+        self._db.close()
 
     def __enter__(self) -> AuditTrail:
         return self

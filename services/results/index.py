@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import json
 import sqlite3
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 from shared.chain import GENESIS, Link, canonical_json, chain_hash
@@ -46,6 +46,21 @@ FILES_TABLE = """CREATE TABLE IF NOT EXISTS files (
     unit_serial TEXT NOT NULL, run_id TEXT NOT NULL, name TEXT NOT NULL, sha256 TEXT NOT NULL,
     PRIMARY KEY (unit_serial, run_id, name))"""
 _COLUMNS = "seq, unit_serial, run_id, station, line, verdict, ended_at, path, stored_at, digests, prev, hash"
+
+
+@dataclass(frozen=True)
+class Filing:
+    """What a unit's row says of it, before it is numbered and chained."""
+
+    unit_serial: str
+    run_id: str
+    station: str
+    line: str
+    verdict: str
+    ended_at: str
+    #: The unit's folder, relative to the results directory.
+    path: str
+    stored_at: str
 
 
 @dataclass(frozen=True)
@@ -81,6 +96,12 @@ class ChainedRow:
         if not isinstance(found, dict) or not all(isinstance(v, str) for v in found.values()):
             return None
         return found
+
+
+def chained(filing: Filing, digests: dict[str, str], seq: int, prev: str) -> ChainedRow:
+    """The row ``seq`` of ``filing``, chained to the row whose hash is ``prev`` (every back-end chains so)."""
+    partial = ChainedRow(seq=seq, **asdict(filing), digests=canonical_json(digests), prev=prev, hash="")
+    return replace(partial, hash=chain_hash(prev, partial.body()))
 
 
 def _version(db: sqlite3.Connection) -> int:
@@ -132,9 +153,9 @@ def _migrate_unchained(db: sqlite3.Connection) -> None:
         db.execute("ALTER TABLE calibrations RENAME TO calibrations_unchained")
         for statement in (_TABLE, *_TRIGGERS):
             db.execute(statement)
-        for serial, run_id, station, line, verdict, ended_at, path, stored_at in old:
-            _append(db, serial, run_id, station, line, verdict, ended_at, path, stored_at,
-                    kept.get((serial, run_id), {}))
+        for filed in old:
+            filing = Filing(*filed)
+            _append(db, filing, kept.get((filing.unit_serial, filing.run_id), {}))
         db.execute("DROP TABLE calibrations_unchained")
         db.execute(f"PRAGMA user_version = {INDEX_VERSION}")
         db.execute("COMMIT")
@@ -143,30 +164,25 @@ def _migrate_unchained(db: sqlite3.Connection) -> None:
         raise
 
 
-def _append(db: sqlite3.Connection, serial: str, run_id: str, station: str, line: str, verdict: str,
-            ended_at: str, path: str, stored_at: str, digests: dict[str, str]) -> ChainedRow:
+def _append(db: sqlite3.Connection, filing: Filing, digests: dict[str, str]) -> ChainedRow:
     last = db.execute("SELECT seq, hash FROM calibrations ORDER BY seq DESC LIMIT 1").fetchone()
     seq, prev = (last[0] + 1, last[1]) if last is not None else (1, GENESIS)
-    partial = ChainedRow(seq, serial, run_id, station, line, verdict, ended_at, path, stored_at,
-                         canonical_json(digests), prev, "")
-    row = ChainedRow(**{**asdict(partial), "hash": chain_hash(prev, partial.body())})
+    row = chained(filing, digests, seq, prev)
     db.execute(f"INSERT INTO calibrations ({_COLUMNS}) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                tuple(asdict(row).values()))
     return row
 
 
-def append_row(db: sqlite3.Connection, serial: str, run_id: str, station: str, line: str, verdict: str,
-               ended_at: str, path: str, stored_at: str, digests: dict[str, str]) -> ChainedRow | None:
+def append_row(db: sqlite3.Connection, filing: Filing, digests: dict[str, str]) -> ChainedRow | None:
     """Add the unit's row, chained to the last one, with its files' digests, in one transaction (read the last
     row, write the next); None (nothing written but digests not kept yet) when the unit has a row already: a
     row, once filed, is what was filed."""
     db.execute("BEGIN IMMEDIATE")
     try:
         have = db.execute("SELECT 1 FROM calibrations WHERE unit_serial = ? AND run_id = ?",
-                          (serial, run_id)).fetchone()
-        row = None if have is not None else _append(db, serial, run_id, station, line, verdict, ended_at, path,
-                                                    stored_at, digests)
-        insert_digests(db, serial, run_id, digests)
+                          (filing.unit_serial, filing.run_id)).fetchone()
+        row = None if have is not None else _append(db, filing, digests)
+        insert_digests(db, filing.unit_serial, filing.run_id, digests)
         db.execute("COMMIT")
     except BaseException:
         db.execute("ROLLBACK")

@@ -144,7 +144,7 @@ class Plotter:
             self._slots.release()
             return False
         try:
-            fut = self._pool.submit(draw_plots, path, *self._fields)
+            fut = self._pool.submit(draw_plots, path, *self._fields, self.store.place)
         except RuntimeError:  # the pool is shut down
             self._slots.release()
             return False

@@ -32,11 +32,13 @@ from pathlib import Path
 from typing import Any
 
 import zenoh
-from pydantic import Field, ValidationError
+from pydantic import Field, ValidationError, field_validator
+from pydantic_core import PydanticCustomError
 
 from services.metrics.config import MetricsConfig
 from services.metrics.endpoint import MetricsEndpoint
 from services.metrics.health import bus_problems
+from services.results.database import DatabaseError, check_url
 from services.results.mes_config import MesConfig
 from services.results.mes_push import MesPusher
 from services.results.metrics import ResultsMetrics
@@ -44,6 +46,7 @@ from services.results.plotting import Plotter
 from services.results.store import ResultStore, StoreClosedError, StoreWriteError
 from shared.bus import BusConfig
 from shared.errors import ConfigError, DataError
+from shared.fileconfig import SECRET_ERROR
 from shared.frozen import Frozen
 from shared.serials import check_serial
 from shared.wire.keys import LineKeys
@@ -59,6 +62,9 @@ LOOKUP_QUEUE = 64
 class ResultsConfig(Frozen):
     line: str = "line"
     out: Path = Path("linecal-results")
+    #: The plant's record database (``postgresql://USER@HOST:PORT/DBNAME``), which the results services of several
+    #: lines share; None: the SQLite index in ``out``. The files stay in ``out`` either way.
+    database: str | None = None
     bus: BusConfig = BusConfig(connect=["tcp/127.0.0.1:7447"])
     plots: bool = True
     #: Field magnitudes drawn as "known magnitude" in the plots (the solver's settings).
@@ -83,6 +89,14 @@ class ResultsConfig(Frozen):
     #: Push every filed record to the plant's MES (``services.results.mes_push``); None: no hand-off.
     mes: MesConfig | None = None
 
+    @field_validator("database")
+    @classmethod
+    def _database(cls, url: str | None) -> str | None:
+        try:
+            return None if url is None else check_url(url)
+        except ValueError as exc:  # a secret: the message names the URL without its password, the input is not shown
+            raise PydanticCustomError(SECRET_ERROR, str(exc)) from None
+
 
 @dataclass
 class _Job:
@@ -105,7 +119,7 @@ class ResultsService:
         self.failure = ""
         self._fatal_lock = threading.Lock()
         self._on_fatal: list[Callable[[], None]] = []
-        self.store = ResultStore(config.out)
+        self.store = ResultStore(config.out, database=config.database, line=config.line)
         try:
             swept = self.store.sweep_temporaries()
         except BaseException:
@@ -155,6 +169,8 @@ class ResultsService:
         out = [f"it cannot go on: {self.failure}"] if self.failed.is_set() else []
         if not os.access(self.store.out, os.W_OK | os.X_OK):
             out.append(f"its results directory {self.store.out} is not writable")
+        if self.store.index_problem:
+            out.append(f"its index cannot take records: {self.store.index_problem}")
         if not all(t.is_alive() for t in self._threads):
             out.append("a thread of it ended")
         return out + bus_problems(self._session)
@@ -319,7 +335,7 @@ class ResultsService:
             serial = str(query.key_expr).rsplit("/", 1)[-1]
             try:
                 found = self.store.latest_file(check_serial(serial))
-            except (DataError, StoreClosedError) as exc:
+            except (DataError, DatabaseError, StoreClosedError) as exc:
                 _reply_err(query, str(exc))
                 continue
             except Exception as exc:  # answered; the next look-up may well succeed

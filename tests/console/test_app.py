@@ -369,7 +369,7 @@ def test_validation_takes_at_most_a_stations_slots_and_asks_the_index_once(
     c = make_client("vera")
     assert c.post("/api/validate", json={"serials": ["A"]}).status_code == 200  # the store is open from here on
     queries: list[str] = []
-    c.app.state.store.get()._db.set_trace_callback(queries.append)  # type: ignore[attr-defined]
+    c.app.state.store.get().db._db.set_trace_callback(queries.append)  # type: ignore[attr-defined]
     res = c.post("/api/validate", json={"serials": ["SN-1", "SN-2", "SN-3", "NEW-1", "", "bad serial"]}).json()
     assert [s["retest"] for s in res["slots"]] == [True, True, False, False, False, False]
     assert len([q for q in queries if q.lstrip().upper().startswith("SELECT")]) == 1

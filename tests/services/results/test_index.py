@@ -1,5 +1,6 @@
-"""The results index's rows chained by hash: appended only, a run stored twice is one row, an index of the
-format before chaining is migrated by its writer (and named by ``verify`` until it is), a later one refused."""
+"""The results index's rows chained by hash: appended only, a run stored twice is one row (on either record
+database), an index of the format before chaining is migrated by its writer (and named by ``verify`` until it
+is; SQLite's alone had that format), a later one refused."""
 
 from __future__ import annotations
 
@@ -12,7 +13,8 @@ from linecal.cli import main
 from services.results.index import INDEX_VERSION, chained_rows
 from services.results.store import INDEX_FILE, ResultStore
 from shared.chain import GENESIS, canonical_json, chain_hash
-from shared.errors import DataError
+from shared.errors import DataError, LinecalError
+from tests.record_db import RAW_ERRORS, RecordDb
 from tests.services.results.test_verify import DATA
 from tests.shared.test_records import _record
 
@@ -36,8 +38,8 @@ def _rows(out: Path) -> list[tuple[int, str, str, str]]:
         db.close()
 
 
-def test_rows_are_chained_and_a_run_stored_again_adds_none(tmp_path: Path) -> None:
-    with ResultStore(tmp_path) as store:
+def test_rows_are_chained_and_a_run_stored_again_adds_none(record_db: RecordDb, tmp_path: Path) -> None:
+    with record_db.store(tmp_path) as store:
         store.store(_record(), {"accelMagData.csv": DATA})
         store.store(_record(unit_serial="U2", run_id="r2"), {})
         assert store.store(_record(), {"accelMagData.csv": DATA})[0] is False
@@ -48,12 +50,11 @@ def test_rows_are_chained_and_a_run_stored_again_adds_none(tmp_path: Path) -> No
     filed = rows[0].filed()
     assert filed is not None and set(filed) == {"accelMagData.csv", "calibration.json"}
     assert rows[0].digests == canonical_json(filed)
-    db = sqlite3.connect(tmp_path / INDEX_FILE)
-    assert db.execute("PRAGMA user_version").fetchone()[0] == INDEX_VERSION
-    for statement in ("UPDATE calibrations SET verdict = 'PASS'", "DELETE FROM calibrations WHERE seq = 1"):
-        with pytest.raises(sqlite3.IntegrityError, match="append-only"):
-            db.execute(statement)
-    db.close()
+    assert record_db.format(tmp_path) == INDEX_VERSION
+    for statement in ("UPDATE calibrations SET verdict = 'PASS' WHERE {scope}",
+                      "DELETE FROM calibrations WHERE seq = 1 AND {scope}"):
+        with pytest.raises(RAW_ERRORS, match="append-only"), record_db.raw(tmp_path, "calibrations") as run:
+            run(statement)
 
 
 def test_an_index_lost_after_filing_is_rebuilt_as_a_new_chained_row(tmp_path: Path) -> None:
@@ -120,11 +121,9 @@ def test_the_writer_migrates_when_it_opens_the_index(tmp_path: Path) -> None:
     assert len(_rows(tmp_path)) == 2
 
 
-def test_an_index_of_a_later_format_is_refused(tmp_path: Path) -> None:
-    ResultStore(tmp_path).close()
-    db = sqlite3.connect(tmp_path / INDEX_FILE)
-    db.execute(f"PRAGMA user_version = {INDEX_VERSION + 1}")
-    db.close()
+def test_an_index_of_a_later_format_is_refused(record_db: RecordDb, tmp_path: Path) -> None:
+    record_db.store(tmp_path).close()
+    newer = record_db.set_format(tmp_path, record_db.format(tmp_path) + 1)
     for create in (False, True):
-        with pytest.raises(DataError, match=f"format {INDEX_VERSION + 1}, newer than this linecal reads.*upgrade"):
-            ResultStore(tmp_path, create=create)
+        with pytest.raises(LinecalError, match=f"{newer}, newer than this linecal (reads|knows).*upgrade"):
+            record_db.store(tmp_path, create=create).list()

@@ -1,5 +1,5 @@
 """The store's look-ups by date and a unit's history: the calibration in force at a moment is the latest whose
-run ended at or before it, compared as instants whatever the UTC offsets."""
+run ended at or before it, compared as instants whatever the UTC offsets; on either record database."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ import pytest
 from services.results.store import ResultStore, record_time
 from shared.errors import DataError
 from shared.records import LimitCheck, Verdict
+from tests.record_db import RecordDb
 from tests.services.results.units import store_request
 
 # (run id, ended_at, station): the third ends after the second although its text sorts before it
@@ -18,8 +19,8 @@ RUNS = (("r1", "2026-01-10T08:00:00+00:00", "g1"), ("r2", "2026-03-01T12:00:00+0
         ("r3", "2026-03-01T13:30:00+01:00", "g1"))
 
 
-def _store(out: Path) -> ResultStore:
-    store = ResultStore(out)
+def _store(record_db: RecordDb, out: Path) -> ResultStore:
+    store = record_db.store(out)
     for i, (run, ended, station) in enumerate(RUNS):
         req = store_request("U1", run_id=run, seed=i)
         update: dict[str, object] = {"ended_at": ended, "station": station}
@@ -38,8 +39,8 @@ def _at(store: ResultStore, when: datetime) -> str | None:
     return None if found is None else found[0].run_id
 
 
-def test_the_calibration_in_force_is_the_latest_at_or_before(tmp_path: Path) -> None:
-    store = _store(tmp_path)
+def test_the_calibration_in_force_is_the_latest_at_or_before(record_db: RecordDb, tmp_path: Path) -> None:
+    store = _store(record_db, tmp_path)
     t1, t2 = record_time(RUNS[0][1]), record_time(RUNS[1][1])
     t3 = record_time(RUNS[2][1])
     assert t3 - t2 == timedelta(minutes=30)  # 12:30 UTC
@@ -58,8 +59,8 @@ def test_the_calibration_in_force_is_the_latest_at_or_before(tmp_path: Path) -> 
     store.close()
 
 
-def test_history_lists_every_run_with_its_failed_checks(tmp_path: Path) -> None:
-    store = _store(tmp_path)
+def test_history_lists_every_run_with_its_failed_checks(record_db: RecordDb, tmp_path: Path) -> None:
+    store = _store(record_db, tmp_path)
     history = store.history("U1")
     assert [(e.row.run_id, e.row.station, e.row.verdict) for e in history] == [
         ("r1", "g1", "PASS"), ("r2", "g2", "FAIL"), ("r3", "g1", "PASS")]
@@ -73,8 +74,8 @@ def test_history_lists_every_run_with_its_failed_checks(tmp_path: Path) -> None:
     store.close()
 
 
-def test_one_run_by_id_and_bad_times(tmp_path: Path) -> None:
-    store = _store(tmp_path)
+def test_one_run_by_id_and_bad_times(record_db: RecordDb, tmp_path: Path) -> None:
+    store = _store(record_db, tmp_path)
     found = store.run_file("U1", "r2")
     assert found is not None and found[0].verdict is Verdict.FAIL
     assert store.run_file("U1", "r9") is None

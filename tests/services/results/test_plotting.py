@@ -15,9 +15,10 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from services.results.service import ResultsConfig, ResultsService
-from services.results.store import PLOTS_PENDING, ResultStore
+from services.results.service import ResultsService
+from services.results.store import PLOTS_PENDING
 from tests.faults.mounts import fill, tmpfs
+from tests.record_db import RecordDb
 from tests.services.results.units import store_request
 
 #: Room for the index and one unit's record and datasets (about 100 KiB), not for much more.
@@ -34,15 +35,15 @@ def small_disk(tmp_path: Path) -> Iterator[Path]:
 
 
 def test_plots_a_full_disk_refused_are_drawn_once_there_is_space_again(
-        small_disk: Path, client: Callable[[], zenoh.Session]) -> None:
+        record_db: RecordDb, small_disk: Path, client: Callable[[], zenoh.Session]) -> None:
     out = small_disk / "out"
-    store = ResultStore(out)
+    store = record_db.store(out)
     req = store_request("U1")
     _, unit = store.store(req.record, {k: v.encode() for k, v in req.files.items()}, plots_pending=True)
     store.close()
     filled = fill(small_disk)  # the record is filed, its plots have no room ...
     os.truncate(filled, filled.stat().st_size - ROOM_BYTES)  # ... but the service's start-up probe has
-    service = ResultsService(client(), ResultsConfig(line="l", out=out, plots=True, plot_processes=1,
+    service = ResultsService(client(), record_db.config(line="l", out=out, plots=True, plot_processes=1,
                                                      plot_retry_s=0.2))
     try:
         assert service.wait_plots(60, space_ok=True)  # tried, and waiting for space

@@ -28,6 +28,7 @@ from shared.wire.keys import LineKeys
 from shared.wire.results import StoreAck
 from tests.conftest import free_port
 from tests.faults.mounts import fill, make_read_only, tmpfs
+from tests.record_db import RecordDb
 from tests.services.results.units import store_request
 
 KEYS = LineKeys("l")
@@ -66,20 +67,21 @@ def small_disk(tmp_path: Path) -> Iterator[Path]:
         yield disk
 
 
-def test_unit_directories_are_readable_by_everyone(tmp_path: Path) -> None:
-    store = ResultStore(tmp_path / "out")
+def test_unit_directories_are_readable_by_everyone(record_db: RecordDb, tmp_path: Path) -> None:
+    store = record_db.store(tmp_path / "out")
     req = store_request("U1")
     _, unit = store.store(req.record, {k: v.encode() for k, v in req.files.items()})
     store.close()
     assert stat.S_IMODE(unit.stat().st_mode) == UNIT_DIR_MODE == 0o755
-    assert draw_plots(unit, 9.81, 1.0) == 6  # five plots and the report page
+    assert draw_plots(unit, 9.81, 1.0, store.place) == 6  # five plots and the report page
     modes = {p.name: stat.S_IMODE(p.stat().st_mode) for p in unit.iterdir()}
     assert set(modes.values()) == {PLOT_FILE_MODE} == {0o644}, modes  # the plots too, not 0600
 
 
-def test_a_killed_writers_temporaries_are_swept_at_start(tmp_path: Path, client: Callable[[], zenoh.Session]) -> None:
+def test_a_killed_writers_temporaries_are_swept_at_start(
+        record_db: RecordDb, tmp_path: Path, client: Callable[[], zenoh.Session]) -> None:
     out = tmp_path / "out"
-    store = ResultStore(out)
+    store = record_db.store(out)
     req = store_request("U1")
     _, unit = store.store(req.record, {k: v.encode() for k, v in req.files.items()})
     store.close()
@@ -88,14 +90,14 @@ def test_a_killed_writers_temporaries_are_swept_at_start(tmp_path: Path, client:
     (half / RECORD_FILE).write_text("{")
     plot_tmp = unit / ".accel.png.8s7d.tmp"  # an atomic write of a plot, interrupted
     plot_tmp.write_bytes(b"\x89PNG")
-    service = ResultsService(client(), ResultsConfig(line="l", out=out, plots=False))
+    service = ResultsService(client(), record_db.config(line="l", out=out, plots=False))
     service.close()
     assert not half.exists() and not plot_tmp.exists()
     assert (unit / RECORD_FILE).is_file() and (out / "U2").is_dir()  # what was filed stays
 
 
-def test_a_look_up_never_serves_a_record_whose_file_is_gone(tmp_path: Path) -> None:
-    store = ResultStore(tmp_path / "out")
+def test_a_look_up_never_serves_a_record_whose_file_is_gone(record_db: RecordDb, tmp_path: Path) -> None:
+    store = record_db.store(tmp_path / "out")
     for run in ("run-1", "run-2"):
         req = store_request("U1", run_id=run)
         store.store(req.record, {k: v.encode() for k, v in req.files.items()})
@@ -108,7 +110,8 @@ def test_a_look_up_never_serves_a_record_whose_file_is_gone(tmp_path: Path) -> N
 
 
 def test_an_unexpected_error_is_answered_and_the_writer_goes_on(
-        tmp_path: Path, client: Callable[[], zenoh.Session], monkeypatch: pytest.MonkeyPatch) -> None:
+        record_db: RecordDb, tmp_path: Path, client: Callable[[], zenoh.Session],
+        monkeypatch: pytest.MonkeyPatch) -> None:
     real = ResultStore.store
     calls: list[str] = []
 
@@ -119,7 +122,7 @@ def test_an_unexpected_error_is_answered_and_the_writer_goes_on(
         return real(self, *args, **kwargs)  # type: ignore[arg-type]
 
     monkeypatch.setattr(ResultStore, "store", once_broken)
-    service = ResultsService(client(), ResultsConfig(line="l", out=tmp_path / "out", plots=False))
+    service = ResultsService(client(), record_db.config(line="l", out=tmp_path / "out", plots=False))
     asker = client()
     try:
         first = _store(asker, _payload("U1"))
@@ -133,8 +136,8 @@ def test_an_unexpected_error_is_answered_and_the_writer_goes_on(
 
 @pytest.mark.parametrize("payload", [b"\xff\xfe garbage", b'{"record": 1}', b"[]", b""])
 def test_malformed_requests_are_rejected_with_a_reason(
-        tmp_path: Path, client: Callable[[], zenoh.Session], payload: bytes) -> None:
-    service = ResultsService(client(), ResultsConfig(line="l", out=tmp_path / "out", plots=False))
+        record_db: RecordDb, tmp_path: Path, client: Callable[[], zenoh.Session], payload: bytes) -> None:
+    service = ResultsService(client(), record_db.config(line="l", out=tmp_path / "out", plots=False))
     try:
         ack = _store(client(), payload)
         assert isinstance(ack, StoreAck) and ack.status == "rejected" and ack.reason.startswith("invalid store")
@@ -144,9 +147,9 @@ def test_malformed_requests_are_rejected_with_a_reason(
 
 
 def test_a_request_over_the_size_limit_is_refused_before_it_is_queued(
-        tmp_path: Path, client: Callable[[], zenoh.Session]) -> None:
+        record_db: RecordDb, tmp_path: Path, client: Callable[[], zenoh.Session]) -> None:
     payload = _payload("U1")
-    service = ResultsService(client(), ResultsConfig(line="l", out=tmp_path / "out", plots=False,
+    service = ResultsService(client(), record_db.config(line="l", out=tmp_path / "out", plots=False,
                                                      max_request_bytes=len(payload)))
     asker = client()
     try:
@@ -159,8 +162,9 @@ def test_a_request_over_the_size_limit_is_refused_before_it_is_queued(
     assert ResultsConfig().max_request_bytes == 16 * 1024 * 1024
 
 
-def test_a_full_disk_is_answered_and_survived(small_disk: Path, client: Callable[[], zenoh.Session]) -> None:
-    service = ResultsService(client(), ResultsConfig(line="l", out=small_disk / "out", plots=False))
+def test_a_full_disk_is_answered_and_survived(
+        record_db: RecordDb, small_disk: Path, client: Callable[[], zenoh.Session]) -> None:
+    service = ResultsService(client(), record_db.config(line="l", out=small_disk / "out", plots=False))
     asker = client()
     try:
         filled = fill(small_disk)
@@ -175,9 +179,9 @@ def test_a_full_disk_is_answered_and_survived(small_disk: Path, client: Callable
         service.close()
 
 
-def test_a_directory_turned_read_only_ends_the_service(small_disk: Path,
+def test_a_directory_turned_read_only_ends_the_service(record_db: RecordDb, small_disk: Path,
                                                       client: Callable[[], zenoh.Session]) -> None:
-    service = ResultsService(client(), ResultsConfig(line="l", out=small_disk / "out", plots=False))
+    service = ResultsService(client(), record_db.config(line="l", out=small_disk / "out", plots=False))
     asker = client()
     try:
         make_read_only(small_disk / "out")
@@ -214,14 +218,14 @@ def test_a_service_on_a_directory_it_cannot_create_says_so_in_one_line_and_exits
 
 
 def test_a_service_started_on_a_full_disk_starts_and_files_once_there_is_space(
-        small_disk: Path, caplog: pytest.LogCaptureFixture) -> None:
+        record_db: RecordDb, small_disk: Path, caplog: pytest.LogCaptureFixture) -> None:
     """A results service killed and started again while its disk is full must not stay down: its records wait
     (the solver sends them again) until the space is back."""
     out = small_disk / "out"
-    ResultStore(out).close()
+    record_db.store(out).close()
     filler = fill(small_disk)
     with caplog.at_level("WARNING", logger="linecal.results"):
-        store = ResultStore(out)
+        store = record_db.store(out)
     try:
         assert any("is full" in r.getMessage() and "free space" in r.getMessage() for r in caplog.records)
         req = store_request("U1")

@@ -12,10 +12,11 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from services.results.service import ResultsConfig, ResultsService
+from services.results.service import ResultsService
 from services.results.store import PLOTS_PENDING, RECORD_FILE, ResultStore
 from shared.wire.keys import LineKeys
 from shared.wire.results import StoreAck, StoreRequest
+from tests.record_db import RecordDb
 from tests.services.results.units import store_request
 
 KEYS = LineKeys("l")
@@ -50,8 +51,9 @@ def _ask_store(session: zenoh.Session, req: StoreRequest, out: Path, answers: qu
 
 
 def test_callbacks_do_not_wait_for_the_disk_and_acks_follow_durable_storage(
-        tmp_path: Path, client: Callable[[], zenoh.Session], blocked_store: threading.Event) -> None:
-    service = ResultsService(client(), ResultsConfig(line="l", out=tmp_path / "out", plots=False))
+        record_db: RecordDb, tmp_path: Path, client: Callable[[], zenoh.Session],
+        blocked_store: threading.Event) -> None:
+    service = ResultsService(client(), record_db.config(line="l", out=tmp_path / "out", plots=False))
     asker = client()
     answers: queue.Queue[tuple[str, bool]] = queue.Queue()
     try:
@@ -67,8 +69,9 @@ def test_callbacks_do_not_wait_for_the_disk_and_acks_follow_durable_storage(
 
 
 def test_a_full_queue_answers_busy_at_once_and_loses_nothing(
-        tmp_path: Path, client: Callable[[], zenoh.Session], blocked_store: threading.Event) -> None:
-    service = ResultsService(client(), ResultsConfig(line="l", out=tmp_path / "out", plots=False, queue_size=2))
+        record_db: RecordDb, tmp_path: Path, client: Callable[[], zenoh.Session],
+        blocked_store: threading.Event) -> None:
+    service = ResultsService(client(), record_db.config(line="l", out=tmp_path / "out", plots=False, queue_size=2))
     asker = client()
     answers: queue.Queue[tuple[str, bool]] = queue.Queue()
     try:
@@ -84,8 +87,8 @@ def test_a_full_queue_answers_busy_at_once_and_loses_nothing(
 
 
 def test_plots_are_drawn_in_worker_processes_and_a_failed_plot_keeps_the_record(
-        tmp_path: Path, client: Callable[[], zenoh.Session]) -> None:
-    service = ResultsService(client(), ResultsConfig(line="l", out=tmp_path / "out", plots=True, plot_processes=2))
+        record_db: RecordDb, tmp_path: Path, client: Callable[[], zenoh.Session]) -> None:
+    service = ResultsService(client(), record_db.config(line="l", out=tmp_path / "out", plots=True, plot_processes=2))
     asker = client()
     answers: queue.Queue[tuple[str, bool]] = queue.Queue()
     try:
@@ -109,13 +112,13 @@ def test_plots_are_drawn_in_worker_processes_and_a_failed_plot_keeps_the_record(
         service.close()
 
 
-def test_plots_a_stop_interrupted_are_drawn_at_the_next_start(tmp_path: Path,
+def test_plots_a_stop_interrupted_are_drawn_at_the_next_start(record_db: RecordDb, tmp_path: Path,
                                                               client: Callable[[], zenoh.Session]) -> None:
-    store = ResultStore(tmp_path / "out")
+    store = record_db.store(tmp_path / "out")
     req = store_request("U7")
     _, unit = store.store(req.record, {k: v.encode() for k, v in req.files.items()}, plots_pending=True)
     store.close()
-    service = ResultsService(client(), ResultsConfig(line="l", out=tmp_path / "out", plots=True, plot_processes=1))
+    service = ResultsService(client(), record_db.config(line="l", out=tmp_path / "out", plots=True, plot_processes=1))
     try:
         assert service.wait_plots(60)
         assert len(list(unit.glob("*.png"))) == 5 and not (unit / PLOTS_PENDING).exists()
