@@ -19,7 +19,8 @@ def _where(p: argparse.ArgumentParser) -> None:
     g.add_argument("--out", type=Path, metavar="DIR", help="the results directory, whose audit.sqlite is read")
     g.add_argument("--file", type=Path, metavar="FILE", help="the audit file itself")
     g.add_argument("--config", type=Path, metavar="FILE",
-                   help="the console's file (console.toml): its audit_file, or audit.sqlite of its results_dir")
+                   help="the console's file (console.toml): its audit_file, or audit.sqlite of its results_dir, or its "
+                        "line's trail in the plant database its `database` names")
 
 
 def register(sub: Any) -> None:
@@ -61,30 +62,32 @@ def _parse_head(text: str) -> tuple[int, str]:
     return int(seq), digest
 
 
-def _path(args: argparse.Namespace) -> Path:
-    from services.results.audit import AUDIT_FILE
+def _trail(args: argparse.Namespace) -> Any:
+    """The trail the options name, opened to read: a file, or the console's (its file, or its line's in the plant
+    database when console.toml names one)."""
+    from services.results.audit import AUDIT_FILE, AuditTrail
 
     if args.file is not None:
-        return Path(args.file)
+        return AuditTrail(Path(args.file), create=False)
     if args.out is not None:
-        return Path(args.out) / AUDIT_FILE
+        return AuditTrail(Path(args.out) / AUDIT_FILE, create=False)
     if args.config is not None:
         from linecal.console.config import load_console
 
-        return load_console(args.config).audit_path
+        return load_console(args.config).audit_trail(create=False)
     raise ConfigError("say where the audit trail is: --out RESULTS_DIR (its audit.sqlite), --file FILE or "
-                      "--config console.toml")
+                      "--config console.toml (its audit_file, or its line's trail in its `database`)")
 
 
 def _run_list(args: argparse.Namespace) -> int:
-    from services.results.audit import ACTIONS, AuditTrail
+    from services.results.audit import ACTIONS
     from shared.logtext import printable
 
     if args.action is not None and args.action not in ACTIONS:
         raise ConfigError(f"--action {args.action!r} is not an audited action; expected one of {', '.join(ACTIONS)}")
     if args.limit is not None and args.limit < 1:
         raise ConfigError(f"--limit {args.limit}: give a positive number of rows")
-    with AuditTrail(_path(args), create=False) as trail:
+    with _trail(args) as trail:
         rows = trail.entries(user=args.user, action=args.action, since=args.since, limit=args.limit)
     print("seq\tat\tuser\trole\tsource\taction\ttarget\toutcome\tdetail")
     for r in rows:
@@ -94,10 +97,8 @@ def _run_list(args: argparse.Namespace) -> int:
 
 
 def _run_verify(args: argparse.Namespace) -> int:
-    from services.results.audit import AuditTrail
-
-    path = _path(args)
-    with AuditTrail(path, create=False) as trail:
+    with _trail(args) as trail:
+        path = trail.where
         check = trail.verify()
         row = trail.row(args.head[0]) if check.ok and args.head is not None else None
     if check.ok and args.head is not None:

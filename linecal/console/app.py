@@ -33,11 +33,20 @@ from linecal.console.auth import Auth, Login, principal
 from linecal.console.config import ConsoleConfig
 from linecal.console.guard import Guard
 from linecal.console.live import LineView
-from linecal.console.queries import StoreAccess, rows_csv, select_rows, start_slots, validate_batch, yields
+from linecal.console.queries import (
+    StoreAccess,
+    rows_csv,
+    select_rows,
+    start_slots,
+    unit_dir,
+    validate_batch,
+    yields,
+)
 from linecal.console.sessions import LoginLimiter, Sessions
 from linecal.console.trail import ConsoleAudit, Principal
 from linecal.console.users import PERMISSIONS, Accounts, may
 from services.results.export import ExportFormat, export, export_name
+from services.results.reader import unit_folder
 from services.results.unit_folder import FILE_NAME, UnitFolder
 from shared.errors import ConfigError, DataError, LinecalError
 from shared.serials import SERIAL_RULE, is_valid_serial, shown
@@ -108,7 +117,7 @@ def create_app(cfg: ConsoleConfig, view: LineView, send_command: CommandSender, 
     """The application. ``send_command(station, payload, timeout_s)`` returns the station's reply; ``accounts``
     None serves without logins (loopback only, see ``config.check_exposure``); ``stopping`` (an event) ends the
     event streams when the server shuts down; ``clock`` times sessions and login back-off."""
-    store = StoreAccess(cfg.results_dir)
+    store = StoreAccess(cfg.results_dir, cfg.database)
     sessions = Sessions(cfg.login, clock)
     login = Login(accounts, sessions, LoginLimiter(cfg.login, clock), audit, STATIC / "login.html", cfg.tls)
     stations = frozenset(cfg.stations) if cfg.stations is not None else None
@@ -229,7 +238,7 @@ def create_app(cfg: ConsoleConfig, view: LineView, send_command: CommandSender, 
         st = store.get()
         out = []
         for row in st.list(serial)[::-1]:
-            folder = UnitFolder.of(st.out, row.unit_serial, row.run_id)
+            folder = UnitFolder(unit_folder(row))
             try:
                 record = folder.record()
                 files = folder.files()
@@ -254,8 +263,7 @@ def create_app(cfg: ConsoleConfig, view: LineView, send_command: CommandSender, 
         if not (FILE_NAME.fullmatch(name) and is_valid_serial(serial) and FILE_NAME.fullmatch(run_id)):
             return PlainTextResponse("404: no such file", status_code=404)
         try:
-            out = (await asyncio.to_thread(store.get)).out
-            folder = UnitFolder.of(out, serial, run_id)
+            folder = UnitFolder(await asyncio.to_thread(lambda: unit_dir(store.get(), serial, run_id)))
         except DataError as exc:
             return PlainTextResponse(f"503: {exc}", status_code=503)
         path = await asyncio.to_thread(folder.file, name)  # nothing outside a unit's folder
@@ -280,7 +288,7 @@ def create_app(cfg: ConsoleConfig, view: LineView, send_command: CommandSender, 
             return PlainTextResponse("404: no such calibration", status_code=404)
 
         def read() -> Any:
-            folder = UnitFolder.of(store.get().out, serial, run_id)
+            folder = UnitFolder(unit_dir(store.get(), serial, run_id))
             return folder.record() if folder.exists() else None
         try:
             record = await asyncio.to_thread(read)

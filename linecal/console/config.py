@@ -9,13 +9,15 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from pydantic import Field, ValidationError, model_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
+from pydantic_core import PydanticCustomError
 
 from services.metrics.config import MetricsConfig
-from services.results.audit import AUDIT_FILE
+from services.results.audit import AUDIT_FILE, AuditTrail
+from services.results.database import check_url
 from shared.bus import BusConfig
 from shared.errors import ConfigError
-from shared.fileconfig import describe_validation_error, resolve_relative
+from shared.fileconfig import SECRET_ERROR, describe_validation_error, resolve_relative
 from shared.frozen import Frozen
 from shared.wire.keys import check_chunk
 
@@ -62,6 +64,9 @@ class ConsoleConfig(Frozen):
     users_file: Path | None = None
     #: The audit trail (SQLite); default ``audit.sqlite`` in ``results_dir``, beside the results index.
     audit_file: Path | None = None
+    #: The plant's record database (``postgresql://...``, as the results services' ``database``): the console
+    #: writes its line's audit trail there (not to ``audit_file``) and searches every line's records.
+    database: str | None = None
     #: The console's TLS certificate and key (PEM; ``linecal deploy certs`` makes them), both or neither.
     tls_cert_file: Path | None = None
     tls_key_file: Path | None = None
@@ -80,6 +85,14 @@ class ConsoleConfig(Frozen):
     #: The console's Prometheus metrics (the stations' gauges among them) and health endpoints, on a port of
     #: their own beside the web pages (off unless the file turns them on).
     metrics: MetricsConfig = MetricsConfig()
+
+    @field_validator("database")
+    @classmethod
+    def _database(cls, url: str | None) -> str | None:
+        try:
+            return None if url is None else check_url(url)
+        except ValueError as exc:  # the URL may hold a password: not shown
+            raise PydanticCustomError(SECRET_ERROR, str(exc)) from None
 
     @model_validator(mode="before")
     @classmethod
@@ -112,6 +125,10 @@ class ConsoleConfig(Frozen):
     @property
     def audit_path(self) -> Path:
         return self.audit_file if self.audit_file is not None else self.results_dir / AUDIT_FILE
+
+    def audit_trail(self, create: bool = True) -> AuditTrail:
+        """The line's audit trail: in the plant database with ``database``, else the SQLite file."""
+        return AuditTrail(self.audit_path, create, database=self.database, trail=self.line)
 
 
 def is_loopback(host: str) -> bool:

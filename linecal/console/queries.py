@@ -1,6 +1,6 @@
 """What the console asks of the results directory and of a batch typed in: the store opened read-only, a batch
-checked slot by slot, the index searched, yields, CSV. Everything here blocks (SQLite, files): the
-application calls it off the event loop."""
+checked slot by slot, the index searched (every line's, with the plant's record database), yields, CSV.
+Everything here blocks (the database, files): the application calls it off the event loop."""
 
 from __future__ import annotations
 
@@ -13,7 +13,9 @@ from pathlib import Path
 from typing import Any
 
 from linecal.console.config import MAX_SLOTS
+from services.results.reader import unit_folder
 from services.results.store import IndexRow, ResultStore
+from services.results.unit_folder import UnitFolder
 from shared.batch import Entry, batch_problems
 from shared.errors import DataError
 from shared.serials import shown
@@ -24,17 +26,19 @@ CSV_COLUMNS = ("unit_serial", "run_id", "station", "line", "verdict", "ended_at"
 
 class StoreAccess:
     """The results directory, opened read-only on first use: the console may start before the results
-    service has made it, and never creates it."""
+    service has made it, and never creates it. With ``database`` (the plant's record database) the index is
+    every line's: the search and the retest check see units tested on any line."""
 
-    def __init__(self, out: Path) -> None:
+    def __init__(self, out: Path, database: str | None = None) -> None:
         self.out = out
+        self.database = database
         self._store: ResultStore | None = None
         self._lock = threading.Lock()  # look-ups run on several threads at once
 
     def get(self) -> ResultStore:
         with self._lock:
             if self._store is None:
-                self._store = ResultStore(self.out, create=False)
+                self._store = ResultStore(self.out, create=False, database=self.database)
             return self._store
 
     def maybe(self) -> ResultStore | None:
@@ -93,15 +97,16 @@ def _date_arg(params: Mapping[str, str], name: str) -> str | None:
 
 
 def select_rows(store: ResultStore, params: Mapping[str, str]) -> list[IndexRow]:
-    """The index rows matching ``serial`` (substring, any case), ``station``, ``from``/``to`` (dates of
+    """The index rows matching ``serial`` (substring, any case), ``line``, ``station``, ``from``/``to`` (dates of
     ``ended_at``, inclusive) and ``verdict``; newest first."""
     serial = (params.get("serial") or "").strip().lower()
+    line = params.get("line") or None
     station = params.get("station") or ""
     verdict = params.get("verdict") or ""
     if verdict and verdict not in VERDICTS:
         raise DataError(f"verdict={shown(verdict)} is not a verdict; expected one of {', '.join(VERDICTS)}")
     start, end = _date_arg(params, "from"), _date_arg(params, "to")
-    rows = [r for r in store.list()
+    rows = [r for r in store.list(line=line)
             if (not serial or serial in r.unit_serial.lower()) and (not station or r.station == station)
             and (not verdict or r.verdict == verdict) and (start is None or r.ended_at[:10] >= start)
             and (end is None or r.ended_at[:10] <= end)]
@@ -118,6 +123,12 @@ def yields(rows: list[IndexRow]) -> dict[str, list[dict[str, Any]]]:
             n[1] += 1
         return [{"key": k, "passed": p, "total": t, "yield": p / t} for k, (p, t) in sorted(out.items())]
     return {"station": group(lambda r: r.station), "day": group(lambda r: r.ended_at[:10])}
+
+
+def unit_dir(store: ResultStore, serial: str, run_id: str) -> Path:
+    """A filed unit's folder: where its row says (another line's, with the plant database), else this line's."""
+    row = next((r for r in store.list(serial) if r.run_id == run_id), None)
+    return unit_folder(row) if row is not None else UnitFolder.of(store.out, serial, run_id).path
 
 
 def rows_csv(rows: list[IndexRow]) -> str:

@@ -26,7 +26,6 @@ from linecal.console.trail import ConsoleAudit
 from linecal.console.users import Accounts
 from services.metrics.endpoint import MetricsEndpoint
 from services.metrics.health import bus_problems
-from services.results.audit import AuditTrail
 from shared.bus import open_session
 from shared.errors import BusError, ConfigError, DataError
 from shared.wire.commands import COMMAND, CommandReply, send_command
@@ -82,7 +81,7 @@ class Console:
         _check_tls_files(cfg)
         self.cfg = cfg
         self.keys = LineKeys(cfg.line)
-        self.trail = AuditTrail(cfg.audit_path)  # before the bus: a console that cannot audit does not serve
+        self.trail = cfg.audit_trail()  # before the bus: a console that cannot audit does not serve
         log.info("console of line %s joining the bus (%s); it waits for the router", cfg.line,
                  ", ".join(cfg.bus.connect) or "configuration file")
         try:

@@ -88,14 +88,13 @@ def _change(args: argparse.Namespace, action: str, name: str) -> int:
     from argon2 import PasswordHasher
 
     from linecal.console.users import Role, check_name, new_account, read_accounts, write_accounts
-    from services.results.audit import AuditTrail
     from shared.errors import ConfigError
 
     cfg = _config(args)
     path = cfg.users_file
     assert path is not None
     check_name(name)
-    with AuditTrail(cfg.audit_path) as trail:
+    with cfg.audit_trail() as trail:
         accounts = read_accounts(path) if path.exists() or action != "user.add" else {}
         before = accounts.get(name)
         if action == "user.add":
