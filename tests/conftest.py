@@ -205,7 +205,15 @@ def postgres_cluster() -> Iterator[postgres.Cluster]:
             pytest.fail(f"PostgreSQL's server programs are not installed and {postgres.REQUIRE_ENV}=1 asks for "
                         f"them; {postgres.INSTALL_HINT}")
         pytest.skip(f"PostgreSQL's server programs (initdb, pg_ctl) are not installed; {postgres.INSTALL_HINT}")
-    cluster = postgres.Cluster.start(bindir, free_port())
+    failures: list[str] = []
+    for _ in range(3):  # a port free when it was chosen may be taken before the server listens on it
+        try:
+            cluster = postgres.Cluster.start(bindir, free_port())
+            break
+        except RuntimeError as exc:
+            failures.append(str(exc))
+    else:
+        pytest.fail("the test session's PostgreSQL did not start: " + " | ".join(failures))
     yield cluster
     cluster.stop()
 

@@ -19,89 +19,23 @@ and writes the next in one transaction no other append interleaves.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
 
-from services.results.database import DatabaseError, backend
+from services.results.audit_rows import AuditEntry, AuditQuery, bounded, utc_text
+from services.results.backends import backend
+from services.results.database import DatabaseError
 from shared.chain import GENESIS, ChainCheck, Link, canonical_json, chain_hash, walk
 from shared.errors import DataError
 
-__all__ = ["ACTIONS", "AUDIT_FILE", "GENESIS", "AuditEntry", "AuditTrail", "ChainCheck", "canonical_json",
-           "chain_hash"]
+__all__ = ["ACTIONS", "AUDIT_FILE", "GENESIS", "AuditEntry", "AuditQuery", "AuditTrail", "ChainCheck",
+           "canonical_json", "chain_hash", "utc_text"]
 
 AUDIT_FILE = "audit.sqlite"
 #: What a row may record; ``linecal audit --action`` takes these.
 ACTIONS = ("login", "logout", "start", "abort", "home", "jog", "export", "user.add", "user.passwd",
            "user.remove")
-#: Characters each text field keeps (a field given longer is cut, saying so).
-LIMITS = {"user": 64, "role": 16, "source": 80, "action": 16, "target": 200, "outcome": 32, "detail": 1000}
-
-
-@dataclass(frozen=True)
-class AuditEntry:
-    seq: int
-    #: ISO 8601, UTC, microseconds: rows sort by it as text.
-    at: str
-    user: str
-    role: str
-    #: The client's address (``203.0.113.7``), or ``cli`` for a command run on the server.
-    source: str
-    action: str
-    #: What the action was done to: a station id, a unit serial and run, a user name.
-    target: str
-    #: ``ok``, ``failed``, ``refused`` (the station said no), ``denied`` (the role may not), ``locked`` ...
-    outcome: str
-    detail: str
-    prev: str
-    hash: str
-
-    def body(self) -> dict[str, Any]:
-        """The row as it is hashed: every field but ``hash``."""
-        out = asdict(self)
-        del out["hash"]
-        return out
-
-
-def utc_text(when: datetime) -> str:
-    """An instant as the trail writes it (a naive one is UTC)."""
-    when = when if when.tzinfo is not None else when.replace(tzinfo=UTC)
-    return when.astimezone(UTC).isoformat(timespec="microseconds")
-
-
-def _bounded(name: str, value: str) -> str:
-    limit = LIMITS[name]
-    if len(value) <= limit:
-        return value
-    tail = f"...({len(value)} chars)"
-    return value[: limit - len(tail)] + tail if limit > 2 * len(tail) else value[:limit]
-
-
-@dataclass(frozen=True)
-class AuditQuery:
-    """The filters of ``AuditTrail.entries``, as one SELECT for either back-end."""
-
-    user: str | None = None
-    action: str | None = None
-    #: ``utc_text`` of the earliest instant.
-    since: str | None = None
-    limit: int | None = None
-    newest_first: bool = False
-
-    def sql(self, columns: str, mark: str, scope: tuple[str, str] | None = None) -> tuple[str, list[Any]]:
-        """The statement and its arguments; ``mark`` is the driver's placeholder, ``scope`` a first condition."""
-        conditions: list[tuple[str, str | None]] = [scope] if scope is not None else []
-        conditions += [(f'"user" = {mark}', self.user), (f"action = {mark}", self.action),
-                       (f"at >= {mark}", self.since)]
-        where = [condition for condition, value in conditions if value is not None]
-        args: list[Any] = [value for _, value in conditions if value is not None]
-        q = f"SELECT {columns} FROM audit" + (" WHERE " + " AND ".join(where) if where else "")
-        q += " ORDER BY seq DESC" if self.newest_first or self.limit is not None else " ORDER BY seq"
-        if self.limit is not None:
-            q += f" LIMIT {mark}"
-            args.append(self.limit)
-        return q, args
 
 
 class AuditTrail:
@@ -124,7 +58,7 @@ class AuditTrail:
             raise DataError(f"{action!r} is not an audited action; expected one of {', '.join(ACTIONS)}")
         fields = {"user": user, "role": role, "source": source, "action": action, "target": target,
                   "outcome": outcome, "detail": detail}
-        texts = {k: _bounded(k, v) for k, v in fields.items()}
+        texts = {k: bounded(k, v) for k, v in fields.items()}
         when = utc_text(at if at is not None else datetime.now(UTC))
 
         def make(seq: int, prev: str) -> AuditEntry:

@@ -9,10 +9,11 @@ and which back-end a ``database`` URL names.
   audit rows are chains of their own; the line's store says where its files are (host and results
   directory); look-ups see every line.
 
-Either way the rows are the same (``ChainedRow``, ``AuditEntry``), chained the same way, and the files
-(records, datasets, plots) stay on each line's disk. A back-end translates its driver's errors into
-``DatabaseError`` at its boundary, saying whether the failure may pass by itself (``transient``: a full disk,
-a database that does not answer) or needs someone to fix something.
+``services.results.backends`` picks the back-end a setting names. Either way the rows are the same
+(``ChainedRow``, ``AuditEntry``), chained the same way, and the files (records, datasets, plots) stay on each
+line's disk. A back-end translates its driver's errors into ``DatabaseError`` at its boundary, saying whether
+the failure may pass by itself (``transient``: a full disk, a database that does not answer) or needs someone
+to fix something.
 """
 
 from __future__ import annotations
@@ -24,10 +25,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
 from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
 
-from shared.errors import ConfigError, LinecalError
+from shared.errors import LinecalError
 
 if TYPE_CHECKING:
-    from services.results.audit import AuditEntry, AuditQuery
+    from services.results.audit_rows import AuditEntry, AuditQuery
     from services.results.index import ChainedRow, Filing
 
 #: URL schemes of the plant database (anything else is refused when the file is read).
@@ -151,38 +152,6 @@ def check_url(url: str) -> str:
     return url
 
 
-def backend(database: str | None) -> Backend:
-    """The back-end a ``database`` setting names: None, SQLite files; a ``postgresql://`` URL, that database."""
-    if database is None:
-        from services.results.sqlite_backend import SqliteBackend
-
-        return SqliteBackend()
-    try:
-        check_url(database)
-    except ValueError as exc:
-        raise ConfigError(str(exc)) from None
-    from services.results.postgres.backend import PostgresBackend  # psycopg: only where a plant database is used
-
-    return PostgresBackend(database)
-
-
 def this_host() -> str:
     """The name the database records a results directory's host under."""
     return socket.gethostname()
-
-
-@dataclass(frozen=True)
-class IndexPlace:
-    """Where a results directory's index is: enough to open it again in another process (the plot workers,
-    which keep the plots' digests)."""
-
-    out: Path
-    database: str | None
-    line: str
-
-    def add_digests(self, serial: str, run_id: str, digests: dict[str, str]) -> None:
-        db = backend(self.database).open_index(self.out, self.line, writer=True, migrate=False)
-        try:
-            db.add_digests(serial, run_id, digests)
-        finally:
-            db.close()

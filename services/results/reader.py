@@ -16,7 +16,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import TypeVar
 
-from services.results.database import DatabaseError, IndexRow, backend, this_host
+from services.results.backends import backend
+from services.results.database import DatabaseError, IndexRow, this_host
 from services.results.index import INDEX_VERSION, ChainedRow
 from services.results.unit_folder import RECORD_FILE
 from shared.errors import DataError, LinecalError

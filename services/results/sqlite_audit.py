@@ -14,7 +14,7 @@ from collections.abc import Callable
 from dataclasses import astuple
 from pathlib import Path
 
-from services.results.audit import AuditEntry, AuditQuery
+from services.results.audit_rows import AuditEntry, AuditQuery
 from shared.chain import GENESIS
 from shared.errors import DataError
 

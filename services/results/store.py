@@ -26,7 +26,8 @@ import threading
 from datetime import UTC, datetime
 from pathlib import Path
 
-from services.results.database import DatabaseError, IndexPlace, IndexRow
+from services.results.backends import IndexPlace
+from services.results.database import DatabaseError, IndexRow
 from services.results.index import Filing
 from services.results.integrity import FileAudit, FileProblem, audit_files, recorded, sha256_hex
 from services.results.reader import (

@@ -11,7 +11,7 @@ from dataclasses import astuple
 
 import psycopg
 
-from services.results.audit import AuditEntry, AuditQuery
+from services.results.audit_rows import AuditEntry, AuditQuery
 from services.results.postgres import schema
 from services.results.postgres.link import Link
 from shared.chain import GENESIS
