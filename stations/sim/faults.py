@@ -18,7 +18,13 @@
 - ``cal-write-corrupt``: the unit in ``slot`` acknowledges a calibration write (``$CAL,W``) but its register
   stores one value wrong: the float32 image of value ``index`` (0-35 in the write's order; 0: the
   accelerometer's K[0][0]) with bit ``bit`` flipped (22, the mantissa's top bit: the simulated units' accelerometer
-  x gain becomes 1.41x), a flash write error the unit does not notice. Only the verification poses can find it.
+  x gain becomes 1.41x), a flash write error the unit does not notice. Only the verification poses can find it;
+- ``servo-wear``: the servo of ``gimbal_axis`` wears run by run (its feedback potentiometer's track, its
+  gears): from run ``start_run`` on, every run its joint turns ``turn_error_per_run_deg`` more per 180 deg
+  commanded than in the run before (the pose angles away from the axis's zero by the same share), while the
+  Maestro reports its pulses at their targets. A fault over many runs, not one of the demo's ``--fault``:
+  one run cannot show it (``FAULT_NAMES`` are those); a station's ``[simulator]`` names it in ``faults``.
+  The run number is the station's batch count since it started (a restarted station starts unworn).
 """
 
 from __future__ import annotations
@@ -80,13 +86,28 @@ class CalWriteCorrupt(Frozen):
     bit: int = Field(default=22, ge=0, le=31)
 
 
-AnyFault = ServoShort | MovedPose | RateError | MountedRotated | Lag | CalWriteCorrupt
+class ServoWear(Frozen):
+    name: Literal["servo-wear"] = "servo-wear"
+    #: The roll axis: the shipped routines' x and z rotations turn it.
+    gimbal_axis: GimbalAxis = "roll"
+    #: How much more a 180 deg turn of the axis turns each run (negative: less); a rig check's limit is 1 deg.
+    turn_error_per_run_deg: float = Field(default=0.05, ge=-5.0, le=5.0)
+    #: The last run before the wear: its error is zero there and grows by the amount above every run after.
+    start_run: int = Field(default=0, ge=0)
+
+    def turn_error_rel(self, run: int) -> float:
+        """The joint's extra turn in run ``run``, relative to the commanded angle from the axis's zero."""
+        return self.turn_error_per_run_deg / 180.0 * max(0, run - self.start_run)
+
+
+AnyFault = ServoShort | MovedPose | RateError | MountedRotated | Lag | CalWriteCorrupt | ServoWear
 Fault = Annotated[AnyFault, Field(discriminator="name")]
 
 _BY_NAME: dict[str, type[AnyFault]] = {
     "servo-short": ServoShort, "moved-pose": MovedPose, "rate-error": RateError,
     "mounted-rotated": MountedRotated, "lag": Lag, "cal-write-corrupt": CalWriteCorrupt,
 }
+#: The faults one run shows, by name (``linecal demo --fault``); ``servo-wear`` needs many runs and is not one.
 FAULT_NAMES: tuple[str, ...] = tuple(_BY_NAME)
 _OF_ONE_UNIT = (RateError, MountedRotated, CalWriteCorrupt)
 

@@ -6,7 +6,8 @@ as an under-damped second-order system with a slew-rate limit (HS-785HB through 
 180 deg; HS-645MG: about 0.7 s per 180 deg): it overshoots a little and rings after the pulse reaches
 its target, settled to well under 0.001 deg within the gimbal's 0.3 s settle time. Its feedback
 potentiometer is not linear: the joint settles at ``cmd + pot(cmd)``, a smooth error of up to
-``pot_nonlinearity_deg`` (so a 180 deg rotation really turns 180 +- up to twice that).
+``pot_nonlinearity_deg`` (so a 180 deg rotation really turns 180 +- up to twice that); a worn one
+(``servo-wear``) adds ``wear * cmd``, a share of the commanded angle that grows run by run.
 
 Semi-implicit Euler (``angle += dt * rate`` with the new rate): between steps the joint angle is linear
 in time, so the fake IMU interpolates it at its own sample times and the rates it derives integrate to
@@ -92,9 +93,15 @@ class _Axis:
     #: An obstruction: the joint cannot pass ``stop_deg`` in direction ``stop_dir`` (+1/-1) this move.
     stop_deg: float | None = None
     stop_dir: float = 0.0
+    #: A worn servo's extra turn, relative to the commanded angle from the axis's zero (``servo-wear``).
+    wear_rel: float = 0.0
 
     def commanded_deg(self, qus: float) -> float:
         return self.deg_at_zero_qus + qus * self.deg_per_qus
+
+    def setpoint_deg(self, cmd_deg: float) -> float:
+        """Where the joint settles when commanded to ``cmd_deg``: the pot's curve and its wear."""
+        return cmd_deg + self.pot(cmd_deg) + self.wear_rel * cmd_deg
 
 
 @dataclass(frozen=True)
@@ -143,8 +150,7 @@ class GimbalPhysics:
             self.channels[ax.channel] = _Channel(lo, hi, home, float(home), float(home))
             dpq = (ax.max_deg - ax.min_deg) / (hi - lo)
             axis = _Axis(name, ax.channel, dpq, ax.min_deg - lo * dpq, servos[name], pots.get(name, PotCurve()), 0.0)
-            cmd = axis.commanded_deg(home)
-            axis.angle = cmd + axis.pot(cmd)
+            axis.angle = axis.setpoint_deg(axis.commanded_deg(home))
             self.axes.append(axis)
         self._stalls = {s.axis: s for s in stalls}
         self._wobbles = wobbles
@@ -200,8 +206,7 @@ class GimbalPhysics:
                     arrived = False
         rest = arrived
         for ax in self.axes:
-            cmd = ax.commanded_deg(self.channels[ax.channel].out)
-            setpoint = cmd + ax.pot(cmd)
+            setpoint = ax.setpoint_deg(ax.commanded_deg(self.channels[ax.channel].out))
             wn = 2 * math.pi * ax.servo.natural_hz
             acc = wn * wn * (setpoint - ax.angle) - 2 * ax.servo.damping * wn * ax.rate
             ax.rate = max(-ax.servo.slew_dps, min(ax.servo.slew_dps, ax.rate + dt * acc))
@@ -288,7 +293,7 @@ class GimbalPhysics:
             ax.stop_deg = None
             stall = self._stalls.get(ax.name)
             if stall is not None and span >= stall.min_span_deg:
-                goal = ax.commanded_deg(new) + ax.pot(ax.commanded_deg(new))
+                goal = ax.setpoint_deg(ax.commanded_deg(new))
                 ax.stop_dir = 1.0 if goal > ax.angle else -1.0
                 ax.stop_deg = goal - ax.stop_dir * stall.short_deg
             self._wobble_at = None  # the gimbal leaves: a swing under way ends with the visit
@@ -303,6 +308,14 @@ class GimbalPhysics:
             (w for w in self._wobbles if all(targets.get(c) == q for c, q in w.targets.items())), None)
         if self._wobble_pending is not None:
             self._rest = False
+
+    def set_wear(self, axis: str, wear_rel: float) -> None:
+        """A worn servo on ``axis`` from now on: its joint settles ``wear_rel`` times the commanded angle further
+        from the axis's zero (between runs, the gimbal at home: nothing moves at zero)."""
+        with self._lock:
+            self._advance_locked()
+            next(a for a in self.axes if a.name == axis).wear_rel = wear_rel
+            self._rest = False  # a joint away from zero follows its new set-point
 
     def set_speed(self, channel: int, speed: int) -> None:
         with self._lock:

@@ -29,6 +29,7 @@ from stations.sim.faults import (
     MovedPose,
     RateError,
     ServoShort,
+    ServoWear,
     fault_slot,
 )
 from stations.sim.imu_fake import FakeImu
@@ -160,8 +161,12 @@ class SimWorld:
 
     def new_units(self, run: int) -> None:
         """Put a fresh batch of units in the slots (a new run): new true parameters, new noise. They stream
-        from now on; sequence numbers go on from the units before them."""
+        from now on; sequence numbers go on from the units before them. A worn servo (``servo-wear``) is as
+        worn as run ``run`` makes it."""
         present = self.physics.present_s()
+        for f in self.config.faults:
+            if isinstance(f, ServoWear):
+                self.physics.set_wear(f.gimbal_axis, f.turn_error_rel(run))
         for slot, fmt in self._slots.items():
             rng = np.random.default_rng([self.config.seed, run, slot])
             truth = self.config.units.get(slot) or random_unit(rng, self.config.spread, self.config.environment)

@@ -11,7 +11,7 @@ from shared.wire.messages import Pose
 from stations.clock import ScaledClock
 from stations.gimbal import GimbalConfig
 from stations.imu.line import LineFormat
-from stations.sim.faults import FAULT_NAMES, Lag, MountedRotated, fault_named, fault_slot
+from stations.sim.faults import FAULT_NAMES, Lag, MountedRotated, ServoWear, fault_named, fault_slot
 from stations.sim.world import SimConfig, SimWorld
 from tests.stations.test_sim_physics import calibrated, quiet_unit, world
 
@@ -34,6 +34,46 @@ def test_servo_short_stalls_30_deg_before_the_target_while_the_maestro_reports_i
     g.move(Pose(roll_deg=-90))
     clock.sleep(1.0)
     assert w.physics.joint_deg("roll") == pytest.approx(-90.0, abs=0.2)
+
+
+def _roll_turn(w: SimWorld, g: object, clock: object) -> float:
+    """The angle the roll joint turns from -90 to 90 deg commanded (the shipped routines' x rotation)."""
+    g.move(Pose(roll_deg=-90))  # type: ignore[attr-defined]
+    clock.sleep(1.0)  # type: ignore[attr-defined]
+    start = w.physics.joint_deg("roll")
+    g.move(Pose(roll_deg=90))  # type: ignore[attr-defined]
+    clock.sleep(1.0)  # type: ignore[attr-defined]
+    assert w.physics.position(GIMBAL.roll.channel) == GIMBAL.roll.to_qus(90, "roll")  # the Maestro says: there
+    return w.physics.joint_deg("roll") - start
+
+
+def test_servo_wear_turns_the_axis_further_every_run_from_its_start_run() -> None:
+    w, g, clock = world(faults=[{"name": "servo-wear", "turn_error_per_run_deg": 0.05, "start_run": 2}],
+                        pot_nonlinearity_deg=0.0)
+    turns = []
+    for run in range(6):
+        if run:
+            w.new_units(run)  # the next batch, as a station's run does
+        turns.append(_roll_turn(w, g, clock))
+        g.move(Pose())  # type: ignore[attr-defined]
+    assert turns == pytest.approx([180.0, 180.0, 180.0, 180.05, 180.10, 180.15], abs=1e-4)
+    g.move(Pose(roll_deg=45, tilt_deg=30))
+    clock.sleep(1.0)
+    assert w.physics.joint_deg("roll") == pytest.approx(45 * (1 + 3 * 0.05 / 180), abs=1e-4)  # a pose's share
+    assert w.physics.joint_deg("tilt") == pytest.approx(30.0, abs=0.01)  # not worn (its pulse step: 0.007 deg)
+    g.move(Pose())
+    clock.sleep(1.0)
+    assert w.physics.joint_deg("roll") == pytest.approx(0.0, abs=1e-6)  # home is home
+
+
+def test_an_unworn_servo_turns_the_same_every_run() -> None:
+    w, g, clock = world(pot_nonlinearity_deg=0.0)
+    turns = []
+    for run in range(3):
+        if run:
+            w.new_units(run)
+        turns.append(_roll_turn(w, g, clock))
+    assert turns == pytest.approx([180.0] * 3, abs=1e-4)
 
 
 def _roll_during_dwell(w: SimWorld, g: object, clock: object, pose: Pose) -> np.ndarray:
@@ -124,3 +164,8 @@ def test_faults_are_checked_against_the_station() -> None:
     with pytest.raises(ValueError, match="unknown fault"):
         fault_named("servo-long")
     assert [fault_slot(fault_named(n, 1)) for n in FAULT_NAMES] == [None, None, 1, 1, None, 1]
+    assert fault_slot(ServoWear()) is None  # the gimbal's: every unit on it
+    with pytest.raises(ValueError, match="unknown fault"):
+        fault_named("servo-wear")  # many runs show it, not the demo's one
+    with pytest.raises(ValidationError):
+        SimConfig(faults=[{"name": "servo-wear", "per_run_deg": 0.1}])  # type: ignore[list-item]
