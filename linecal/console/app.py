@@ -18,6 +18,7 @@ import json
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import asdict
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -30,6 +31,7 @@ from starlette.staticfiles import StaticFiles
 
 from linecal.console.audit_view import audit_routes
 from linecal.console.auth import Auth, Login, principal
+from linecal.console.chart_view import chart_routes
 from linecal.console.config import ConsoleConfig
 from linecal.console.guard import Guard
 from linecal.console.live import LineView
@@ -104,10 +106,12 @@ def _command_payload(body: dict[str, Any], ordered: list[str] | None, who: Princ
 
 def create_app(cfg: ConsoleConfig, view: LineView, send_command: CommandSender, *, audit: ConsoleAudit,
                accounts: Accounts | None, stopping: Stopping | None = None,
-               clock: Callable[[], float] = time.monotonic) -> Starlette:
+               clock: Callable[[], float] = time.monotonic,
+               now: Callable[[], datetime] = lambda: datetime.now(UTC)) -> Starlette:
     """The application. ``send_command(station, payload, timeout_s)`` returns the station's reply; ``accounts``
     None serves without logins (loopback only, see ``config.check_exposure``); ``stopping`` (an event) ends the
-    event streams when the server shuts down; ``clock`` times sessions and login back-off."""
+    event streams when the server shuts down; ``clock`` times sessions and login back-off; ``now`` is the present
+    the yield by hour counts back from."""
     store = StoreAccess(cfg.results_dir)
     sessions = Sessions(cfg.login, clock)
     login = Login(accounts, sessions, LoginLimiter(cfg.login, clock), audit, STATIC / "login.html", cfg.tls)
@@ -298,6 +302,7 @@ def create_app(cfg: ConsoleConfig, view: LineView, send_command: CommandSender, 
         Route("/results", page("results")),
         Route("/unit/{serial}", page("unit")),
         Route("/station/{sid}", page("station")),
+        Route("/charts", page("charts")),
         Route("/audit", page("audit", "audit")),
         Route("/login", login.page),
         Route("/login", login.submit, methods=["POST"]),
@@ -312,6 +317,7 @@ def create_app(cfg: ConsoleConfig, view: LineView, send_command: CommandSender, 
         Route("/api/results.csv", results_csv),
         Route("/api/unit/{serial}", unit),
         *audit_routes(audit.trail),
+        *chart_routes(store, cfg.control, now),
         Route("/files/{serial}/{run_id}/{name}", unit_file),
         Route("/export/{serial}/{run_id}", unit_export),
         Mount("/static", StaticFiles(directory=STATIC), name="static"),

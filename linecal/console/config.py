@@ -6,11 +6,13 @@ from __future__ import annotations
 import ipaddress
 import socket
 import tomllib
+from datetime import datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import Field, ValidationError, model_validator
 
+from linecal.console.rig_checks import FLAG_CHECKS, RIG_CHECK_KEYS
 from services.metrics.config import MetricsConfig
 from services.results.audit import AUDIT_FILE
 from shared.bus import BusConfig
@@ -50,6 +52,39 @@ class LoginPolicy(Frozen):
         return self
 
 
+class ControlCharts(Frozen):
+    """The control charts of each station's rig checks (``charts.py``, ``control.py``) and the yield by hour."""
+
+    #: Each station's first runs, which set its charts' centre lines and limits. Limits from fewer runs scatter
+    #: with the baseline's own noise and signal falsely more often (docs/control-charts.md: a stable gimbal is
+    #: flagged at 9 % of its runs with 50, 15 % with 25).
+    baseline_runs: int = Field(default=50, ge=2, le=1000)
+    #: Runs after the baseline that a chart shows and judges at most: the station's latest.
+    history_runs: int = Field(default=200, ge=8, le=5000)
+    #: A rule that fired at one of a station's latest this many runs flags the station on the line page.
+    recent_runs: int = Field(default=1, ge=1, le=1000)
+    #: The charts (checks as ``charts.RIG_CHECKS`` names them) and the Western Electric rules that flag a
+    #: station on the line page; every chart is judged by every rule on the Charts page.
+    flag_checks: list[str] = list(FLAG_CHECKS)
+    flag_rules: list[Literal[1, 2, 3, 4]] = [1, 2, 3, 4]
+    #: Hours the yield by hour covers, the present one the last.
+    yield_hours: int = Field(default=24, ge=1, le=24 * 31)
+    #: Per station, when its baseline starts again (a serviced gimbal, a servo replaced): its runs before this
+    #: time are left out of its charts and the first runs after it are its new baseline. A time without an
+    #: offset is UTC.
+    baseline_from: dict[str, datetime] = {}
+
+    @model_validator(mode="after")
+    def _check(self) -> ControlCharts:
+        for sid in self.baseline_from:
+            check_chunk(sid, "station id")
+        unknown = [k for k in self.flag_checks if k not in RIG_CHECK_KEYS]
+        if unknown:
+            raise ValueError(f"flag_checks names {', '.join(unknown)}, which the console does not chart; the charted "
+                             f"checks are {', '.join(RIG_CHECK_KEYS)}")
+        return self
+
+
 class ConsoleConfig(Frozen):
     line: str
     #: Address and port the web server binds. Off loopback the console needs its accounts and TLS.
@@ -80,6 +115,8 @@ class ConsoleConfig(Frozen):
     #: The console's Prometheus metrics (the stations' gauges among them) and health endpoints, on a port of
     #: their own beside the web pages (off unless the file turns them on).
     metrics: MetricsConfig = MetricsConfig()
+    #: The control charts of the rig checks and the yield by hour (the Charts page; flags on the line page).
+    control: ControlCharts = ControlCharts()
 
     @model_validator(mode="before")
     @classmethod

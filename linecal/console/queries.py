@@ -8,12 +8,12 @@ import csv
 import io
 import threading
 from collections.abc import Callable, Mapping
-from datetime import date
+from datetime import UTC, date, datetime, timedelta
 from pathlib import Path
 from typing import Any
 
 from linecal.console.config import MAX_SLOTS
-from services.results.store import IndexRow, ResultStore
+from services.results.store import IndexRow, ResultStore, record_time
 from shared.batch import Entry, batch_problems
 from shared.errors import DataError
 from shared.serials import shown
@@ -118,6 +118,33 @@ def yields(rows: list[IndexRow]) -> dict[str, list[dict[str, Any]]]:
             n[1] += 1
         return [{"key": k, "passed": p, "total": t, "yield": p / t} for k, (p, t) in sorted(out.items())]
     return {"station": group(lambda r: r.station), "day": group(lambda r: r.ended_at[:10])}
+
+
+def _hour(t: datetime) -> datetime:
+    return t.astimezone(UTC).replace(minute=0, second=0, microsecond=0)
+
+
+def yields_by_hour(rows: list[IndexRow], now: datetime, hours: int) -> dict[str, Any]:
+    """PASS count over the calibrations that ended in each of the ``hours`` hours (UTC) up to ``now``'s, for
+    the line and per station (a station with none in those hours is not listed); ``yield`` is None for an hour
+    without calibrations."""
+    end = _hour(now)
+    starts = [end - timedelta(hours=hours - 1 - i) for i in range(hours)]
+    at = {t: i for i, t in enumerate(starts)}
+    line = [[0, 0] for _ in starts]
+    per: dict[str, list[list[int]]] = {}
+    for r in rows:
+        i = at.get(_hour(record_time(r.ended_at, r.path)))
+        if i is None:
+            continue
+        for counts in (line, per.setdefault(r.station, [[0, 0] for _ in starts])):
+            counts[i][0] += r.verdict == "PASS"
+            counts[i][1] += 1
+
+    def hourly(counts: list[list[int]]) -> list[dict[str, Any]]:
+        return [{"hour": starts[i].strftime("%Y-%m-%dT%H:00Z"), "passed": p, "total": t,
+                 "yield": p / t if t else None} for i, (p, t) in enumerate(counts)]
+    return {"line": hourly(line), "station": {sid: hourly(c) for sid, c in sorted(per.items())}}
 
 
 def rows_csv(rows: list[IndexRow]) -> str:

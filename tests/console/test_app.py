@@ -37,7 +37,7 @@ def test_without_accounts_on_loopback_everything_is_open_as_user_local(make_clie
     assert [(r.user, r.action) for r in trail.entries()] == [("local", "export")]  # still audited
 
 
-@pytest.mark.parametrize("path", ["/", "/results", "/unit/SN-1", "/station/g1", "/audit"])
+@pytest.mark.parametrize("path", ["/", "/results", "/unit/SN-1", "/station/g1", "/audit", "/charts"])
 def test_a_page_without_a_session_goes_to_the_login_page_and_back(make_client: Callable[..., TestClient],
                                                                   path: str) -> None:
     c = make_client()
@@ -51,7 +51,8 @@ def test_a_page_without_a_session_goes_to_the_login_page_and_back(make_client: C
 
 @pytest.mark.parametrize("path", ["/api/line", "/api/results", "/api/results.csv", "/static/line.js",
                                   "/files/SN-1/g1-run-2/calibration.json", "/api/unit/SN-1", "/api/events",
-                                  "/export/SN-1/g1-run-2?format=c-header", "/api/me", "/api/audit"])
+                                  "/export/SN-1/g1-run-2?format=c-header", "/api/me", "/api/audit",
+                                  "/api/control", "/api/control/flags"])
 def test_a_session_is_required_on_every_route(make_client: Callable[..., TestClient], path: str) -> None:
     c = make_client()
     assert c.get(path).status_code == 401
@@ -324,7 +325,7 @@ def test_favicon_is_an_svg_on_every_page_and_the_login_page(make_client: Callabl
     assert r.content.startswith(b"<svg") and len(r.content) < 1024  # small, and no 404 on every page
     assert '<link rel="icon" href="/favicon.ico"' in c.get("/login").text
     login(c, "vera")
-    for page in ("/", "/results", "/unit/SN-1", "/station/g1"):
+    for page in ("/", "/results", "/unit/SN-1", "/station/g1", "/charts"):
         assert '<link rel="icon" href="/favicon.ico"' in c.get(page).text
 
 

@@ -1,5 +1,6 @@
-// The line page: one card per station, live from the server's event stream; a batch form on each card.
-import { deg, h, health, may, postJSON, verdictBadge, watchLine } from "/static/common.js";
+// The line page: one card per station, live from the server's event stream; a batch form on each card; a
+// station a Western Electric rule flags on its control charts says so on its card.
+import { deg, getJSON, h, health, may, postJSON, verdictBadge, watchLine } from "/static/common.js";
 
 const main = document.getElementById("main");
 const grid = h("div", { class: "cards", id: "cards" });
@@ -7,6 +8,8 @@ const empty = h("p", { hidden: true });
 main.append(empty, grid);
 document.querySelector('[data-nav="line"]').setAttribute("aria-current", "page");
 const cards = new Map(); // station -> {root, parts, form}
+const control = new Map(); // station -> its flags from /api/control/flags ({runs, flags})
+const filed = new Map(); // station -> the run last seen filed: a newly filed run asks for the flags again
 
 // Pause in typing (ms) after which the batch form's fields are checked.
 const VALIDATE_DEBOUNCE_MS = 250;
@@ -17,6 +20,7 @@ function makeCard(sid) {
   const parts = {
     alive: h("span", { class: "alive", "data-role": "alive" }),
     degraded: h("div", { class: "degraded", hidden: true, "data-role": "degraded" }),
+    control: h("div", { class: "control-flag", hidden: true, "data-role": "control" }),
     run: h("div", { class: "run", "data-role": "run" }),
     bar: h("div", { class: "bar" }),
     pose: h("div", { class: "run", "data-role": "pose" }),
@@ -27,7 +31,7 @@ function makeCard(sid) {
   const form = makeBatchForm(sid, parts);
   const root = h("section", { class: "card", "data-station": sid },
     h("h2", {}, sid, parts.alive),
-    parts.degraded, parts.run, h("div", { class: "progress" }, parts.bar), parts.pose, parts.slots, parts.units,
+    parts.degraded, parts.control, parts.run, h("div", { class: "progress" }, parts.bar), parts.pose, parts.slots, parts.units,
     form.el,
     h("div", { class: "buttons" }, form.start, form.abort,
       h("a", { href: `/station/${encodeURIComponent(sid)}`, "data-role": "manual" }, "manual control"),
@@ -137,6 +141,45 @@ function makeBatchForm(sid, parts) {
   return form;
 }
 
+// The card's flag: each chart a rule flags, naming the rule; data-control-runs says how many of the station's
+// runs on file the flags were judged on.
+function showControl(card, sid) {
+  const got = control.get(sid) || { runs: 0, flags: [] };
+  card.root.dataset.controlRuns = String(got.runs);
+  card.parts.control.hidden = got.flags.length === 0;
+  card.parts.control.replaceChildren(...(got.flags.length ? [
+    h("div", {}, "CONTROL CHART SIGNAL: drifting or wearing? ",
+      h("a", { href: `/charts?station=${encodeURIComponent(sid)}`, "data-role": "charts" }, "see its charts")),
+    ...got.flags.map((f) => h("div", { class: "flag", "data-check": f.check, "data-rule": f.rule, title: f.text },
+      f.summary)),
+  ] : []));
+}
+
+// One look-up at a time; a request while one is under way asks again once it has answered.
+let asking = false;
+let askAgain = false;
+async function refreshControl() {
+  if (asking) {
+    askAgain = true;
+    return;
+  }
+  asking = true;
+  try {
+    const data = await getJSON("/api/control/flags");
+    control.clear();
+    for (const st of data.stations) control.set(st.station, st);
+    for (const [sid, card] of cards) showControl(card, sid);
+  } catch (err) {
+    // no charts for now (no results directory yet): the cards stay as they are
+  } finally {
+    asking = false;
+    if (askAgain) {
+      askAgain = false;
+      refreshControl();
+    }
+  }
+}
+
 const STATUS = { idle: "idle", starting: "starting…", running: "running", fitting: "routine done, fitting…", filing: "fitted, filing…",
   done: "done", failed: "run failed", aborted: "ABORTED" };
 
@@ -193,9 +236,15 @@ watchLine((snap) => {
       card = makeCard(st.station);
       cards.set(st.station, card);
       grid.append(card.root);
+      showControl(card, st.station);
     }
     update(card, st);
+    if (["done", "failed"].includes(st.run_status) && st.run_id && filed.get(st.station) !== st.run_id) {
+      filed.set(st.station, st.run_id);
+      refreshControl(); // its records are on file now: its charts have a new run
+    }
   }
   empty.hidden = snap.stations.length > 0;
   empty.textContent = `No station of line ${snap.line} on the bus yet.`;
 });
+refreshControl();
