@@ -16,8 +16,8 @@ from typing import Any
 
 from linecal.console.charts import rig_values, shown_runs, station_charts, station_runs
 from linecal.console.config import ControlCharts
-from services.results.store import IndexRow
 from services.results.reader import unit_folder
+from services.results.store import IndexRow
 from services.results.unit_folder import UnitFolder
 from shared.errors import DataError
 
