@@ -15,9 +15,13 @@ PIP := pip install --quiet --disable-pip-version-check
 
 .PHONY: demo test test-quick test-statistics test-browser test-faults test-soak test-honesty test-latest lint lock bench clean
 
-# The suite on two xdist workers; the tests that drive a line in real time (the process tier) share one worker,
-# one after another (--dist loadgroup), so that they do not stretch each other's segments.
-XDIST := -n 2 --dist loadgroup
+# The suite on three xdist workers on two cores: many of its tests spend their time waiting on a line that runs in
+# real time, so a third worker fills the cores those waits leave idle (measured: 4:48 against 5:40 on two, slower
+# again on four). The tests that drive a line in real time (the process tier) share one worker, one after another
+# (--dist loadgroup), so that they do not stretch each other's segments. The unit tier alone (test-quick) is all
+# computation: two workers, one a core.
+XDIST := -n 3 --dist loadgroup
+XDIST_QUICK := -n 2 --dist loadgroup
 
 $(VENV)/.installed: pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -35,13 +39,13 @@ test: $(VENV)/.installed
 
 # The unit tier alone: no bus, no other process, and not its statistics: under a minute.
 test-quick: $(VENV)/.installed
-	$(BIN)/python -m pytest -q $(XDIST) -m "unit and not statistics and not honesty"
+	$(BIN)/python -m pytest -q $(XDIST_QUICK) -m "unit and not statistics and not honesty"
 
 # The statistics: thousands of fits on data of a known answer against their stated uncertainty (the
 # Monte-Carlo checks, each shipped routine's predicted against its fitted spread) and the routines designed from
 # scratch; in the unit tier, but minutes of fitting: CI runs them after make test.
 test-statistics: $(VENV)/.installed
-	$(BIN)/python -m pytest -q $(XDIST) -m "statistics"
+	$(BIN)/python -m pytest -q $(XDIST_QUICK) -m "statistics"
 
 # The console in a real browser: Playwright drives Debian's chromium (/usr/bin/chromium, apt-get install chromium).
 test-browser: $(VENV)/.installed

@@ -200,10 +200,14 @@ def _bus_override(cfg: Any, args: argparse.Namespace) -> Any:
 
 def _serve(cfg: Any, make: Any, who: str) -> int:
     """Run a service on its own session until SIGINT or SIGTERM."""
-    from shared.bus import open_session, watch_bus
+    from shared.bus import open_session_unless, watch_bus
 
     stop = stop_on_signals()
-    session = open_session(cfg.bus)
+    log.info("%s connecting to the bus (%s)", who, ", ".join(cfg.bus.connect) or "its Zenoh file's endpoints")
+    session = open_session_unless(cfg.bus, stop)
+    if session is None:  # stopped while it waited for the router
+        log.info("%s stopped before it reached the bus", who)
+        return 0
     try:
         watch = watch_bus(session, who)
         service = make(session, cfg)

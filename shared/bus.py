@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import threading
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Literal
@@ -70,6 +71,34 @@ def open_session(config: BusConfig) -> zenoh.Session:
             f"cannot open a Zenoh {config.mode} session (connect {config.connect or '-'}, listen "
             f"{config.listen or '-'}): {exc}. Check that the endpoints are free / reachable."
         ) from exc
+
+
+def open_session_unless(config: BusConfig, stop: threading.Event, poll_s: float = 0.1) -> zenoh.Session | None:
+    """``open_session``, given up when ``stop`` is set first (a signal's handler sets it): None then.
+
+    A client that waits for its router blocks in Zenoh's open, in native code, until the router answers, and
+    Python runs a signal's handler only between its own steps: a service stopped while its router is down
+    would not stop. Opened on a thread of its own, the main thread keeps waiting on ``stop`` too; a thread
+    still opening when it is given up is left to the process's exit."""
+    done = threading.Event()
+    got: list[zenoh.Session | BaseException] = []
+
+    def open_it() -> None:
+        try:
+            got.append(open_session(config))
+        except BaseException as exc:  # handed to the caller's thread
+            got.append(exc)
+        finally:
+            done.set()
+
+    threading.Thread(target=open_it, name="bus open", daemon=True).start()
+    while not done.wait(poll_s):
+        if stop.is_set():
+            return None
+    result = got[0]
+    if isinstance(result, BaseException):
+        raise result
+    return result
 
 
 log = logging.getLogger("linecal.bus")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+import signal
 import urllib.request
 from pathlib import Path
 
@@ -115,3 +116,23 @@ def test_services_carry_on_when_the_router_restarts(tmp_path: Path) -> None:
     finally:
         for p in reversed(procs):
             p.stop()
+
+
+def test_services_waiting_for_a_router_that_is_down_stop_on_sigterm(tmp_path: Path) -> None:
+    """A service waits for its router for ever (it may start first), in Zenoh's native open: a stop then (a
+    service manager's, Ctrl-C) still ends it at once, cleanly."""
+    d = copy_deploy(tmp_path, free_port())  # nothing listens there
+    procs = [Proc(kind, "--config", str(d / f"{kind}.toml"), name=kind) for kind in ("solver", "results")]
+    try:
+        for p in procs:
+            p.wait_for("connecting to the bus")
+            assert p.p.poll() is None  # waiting, not failed
+        for p in procs:
+            p.p.send_signal(signal.SIGTERM)
+        for p in procs:
+            assert p.exit_code(timeout_s=30) == 0, "\n".join(p.lines[-20:])
+            assert p.wait_for("stopped before it reached the bus", timeout_s=5)
+    finally:
+        for p in procs:
+            p.stop()
+

@@ -79,7 +79,8 @@ def test_every_record_reaches_a_receiver_that_was_down(make_pusher: Callable[[],
     assert all(n == 1 for n in receiver.accepted.values()), receiver.accepted  # each accepted once
     assert not receiver.mismatched  # the header and the body name the same record
     assert receiver.records[record_id(records[0])]["unit_serial"] == "SN-1"
-    assert pusher.counters["accepted"] == 3 and pusher.counters["dead_lettered"] == 1
+    # the pusher counts a record once it is out of the outbox: a moment after waiting() saw it gone
+    assert _poll(lambda: pusher.counters["accepted"] == 3 and pusher.counters["dead_lettered"] == 1), pusher.counters
     dead = pusher.outbox.dead_letters()
     assert len(dead) == 1
     letter = json.loads(dead[0].read_text())
