@@ -108,13 +108,14 @@ class Cluster:
     def url(self, database: str = "postgres") -> str:
         return f"postgresql://{SUPERUSER}@127.0.0.1:{self.port}/{database}"
 
-    def create_database(self) -> tuple[str, Callable[[], None]]:
-        """A new empty database: its URL, and what drops it (with whatever is still connected to it)."""
+    def create_database(self, template: str = "template0") -> tuple[str, Callable[[], None]]:
+        """A new database, empty or a copy of the database ``template`` of this cluster (which nobody may be
+        connected to then): its URL, and what drops it (with whatever is still connected to it)."""
         import psycopg
 
         name = f"test_{os.getpid()}_{next(self._names)}"
         with psycopg.connect(self.url(), autocommit=True) as conn:
-            conn.execute(f"CREATE DATABASE {name} TEMPLATE template0".encode())
+            conn.execute(f"CREATE DATABASE {name} TEMPLATE {template}".encode())
 
         return self.url(name), lambda: self._drops.put(name)
 
