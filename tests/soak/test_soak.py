@@ -139,6 +139,26 @@ class Soaked:
     pending: list[Started]
     other_reasons: dict[str, str]
     tenths: dict[str, tuple[float, float]]
+    #: The services' last lines (``_service_tails``), for a failure's message.
+    tails: str = ""
+
+
+#: The services whose logs a failure shows, and how much of each.
+SERVICES = ("router", "solver", "results")
+TAIL_LINES = 25
+TAIL_STARTS = 2
+
+
+def _service_tails(line: Line) -> str:
+    """The last lines each service logged in its latest starts (the soak kills and starts them again): what
+    the services made of a run that a failed assertion names."""
+    parts = []
+    for service in SERVICES:
+        starts = [p for p in line.procs if p.name.split()[0] == service][-TAIL_STARTS:]
+        for p in starts:
+            parts.append(f"--- {p.name}: its last {min(len(p.lines), TAIL_LINES)} lines\n"
+                         + "\n".join(p.lines[-TAIL_LINES:]))
+    return "\n".join(parts)
 
 
 def _soak(line: Line) -> Soaked:
@@ -191,7 +211,7 @@ def _soak(line: Line) -> Soaked:
                  memory_mib={k: (round(a, 1), round(b, 1), round(anonymous[k][0], 1), round(anonymous[k][1], 1))
                              for k, (a, b) in tenths.items()},
                  faults=chaos.done, took=took, problems=outcome.problems[:40], memory_by_process=memory.by_pid)
-    return Soaked(table, pending, other, tenths)
+    return Soaked(table, pending, other, tenths, _service_tails(line))
 
 
 @pytest.fixture(scope="module")
@@ -208,14 +228,15 @@ def soaked(tmp_path_factory: pytest.TempPathFactory, pytestconfig: pytest.Config
 
 def test_every_run_is_filed_or_ends_with_its_reason(soaked: Soaked) -> None:
     t = soaked.table
-    assert not soaked.pending, f"runs still in flight after the drain: {soaked.pending}"
-    assert t.runs >= MIN_RUNS, t
-    assert t.lost == 0 and t.duplicated == 0 and t.half_written == 0, t.problems
-    assert t.filed + t.never_measured == t.runs, t.problems
+    logs = "\n\nthe services' logs:\n" + soaked.tails
+    assert not soaked.pending, f"runs still in flight after the drain: {soaked.pending}{logs}"
+    assert t.runs >= MIN_RUNS, f"{t}{logs}"
+    assert t.lost == 0 and t.duplicated == 0 and t.half_written == 0, f"{t.problems}{logs}"
+    assert t.filed + t.never_measured == t.runs, f"{t.problems}{logs}"
     assert t.took["runs with blocks asked again of their station"] > 0, t.took
     assert t.took["lines logged on the full disk (No space left on device)"] > 0, t.took
     # a run not filed is one whose units were never measured whole, and says so
-    assert not soaked.other_reasons, soaked.other_reasons
+    assert not soaked.other_reasons, f"{soaked.other_reasons}{logs}"
 
 
 def test_no_service_memory_grows(soaked: Soaked) -> None:
